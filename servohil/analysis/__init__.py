@@ -1,0 +1,1 @@
+"""Model versus measurement: compare, locate, explain, add, re-fit."""

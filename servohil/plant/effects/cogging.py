@@ -1,0 +1,29 @@
+"""`cogging`: torque ripple periodic in motor angle, a sum of harmonics.
+
+T_cog(θ) = Σ amplitude_i · sin(harmonic_i · θ + phase_i).
+TOML: ``amplitude`` [N m], ``harmonic`` [cycles per motor revolution], ``phase`` [rad],
+three lists of equal length.
+"""
+
+from servohil.plant.effects.base import Effect, Param, Terms
+
+
+class Cogging(Effect):
+    type = "cogging"
+    doc = "torque ripple periodic in motor angle"
+    params = (
+        Param("amplitude", "N m", "amplitude of each harmonic", is_list=True),
+        Param("harmonic", "cycles/rev", "order of each harmonic", is_list=True, check="positive"),
+        Param("phase", "rad", "phase of each harmonic", is_list=True),
+    )
+
+    def check(self) -> tuple[str, str] | None:
+        n = len(self.values["amplitude"])
+        for key in ("harmonic", "phase"):
+            if len(self.values[key]) != n:
+                return key, f"has {len(self.values[key])} entries, amplitude has {n}"
+        return None
+
+    def contribute(self, terms: Terms) -> None:
+        v = self.values
+        terms.cogging.extend(zip(v["amplitude"], v["harmonic"], v["phase"], strict=True))

@@ -1,0 +1,66 @@
+"""LuGre friction of the ball-screw nut, seed eq. (2)-(5), as numba kernels.
+
+Units: table velocity v [m/s], bristle deflection z [m], force [N].
+Parameter vector layout is `servohil.plant.params` (indices ``S0 .. VS``).
+
+The seed leaves the Stribeck velocity out (its printed value is a copy of sigma2);
+``vs`` is a parameter with the documented default 1e-3 m/s (DESIGN.md section 3).
+"""
+
+from __future__ import annotations
+
+import math
+
+from numba import njit
+
+from servohil.plant.params import FCN, FCP, FSN, FSP, S0, S1, S2, VS
+
+
+@njit(cache=True)
+def stribeck_g(v: float, p) -> float:
+    """g(v) of eq. (5); with fc_neg = fc_pos and fs_neg = fs_pos it is eq. (4).
+
+    At v = 0 eq. (5) gives (Fs+ + Fs-)/2.
+    """
+    if v > 0.0:
+        return p[FCP] + (p[FSP] - p[FCP]) * math.exp(-v / p[VS])
+    if v < 0.0:
+        return p[FCN] + (p[FSN] - p[FCN]) * math.exp(v / p[VS])
+    return 0.5 * (p[FSP] + p[FSN])
+
+
+@njit(cache=True)
+def bristle_rate_coefficient(v: float, p) -> float:
+    """sigma0 |v| / g(v): the decay rate [1/s] of z in eq. (3) at velocity v."""
+    if v == 0.0 or p[S0] == 0.0:
+        return 0.0
+    return p[S0] * abs(v) / stribeck_g(v, p)
+
+
+@njit(cache=True)
+def bristle_advance(z: float, v: float, h: float, p) -> float:
+    """Exact solution of eq. (3), dz/dt = v - sigma0 |v| z / g(v), over h with v held.
+
+    For frozen v eq. (3) is linear in z with rate a = sigma0|v|/g: z relaxes
+    exponentially to the sliding deflection v/a = sign(v) g/sigma0.  Exact for any
+    a*h, so the stiff bristle state never limits the step.
+    """
+    a = bristle_rate_coefficient(v, p)
+    ah = a * h
+    if ah < 1e-9:
+        return z + v * h * (1.0 - 0.5 * ah)
+    return z * math.exp(-ah) - v * math.expm1(-ah) / a
+
+
+@njit(cache=True)
+def lugre_force(z: float, v: float, p) -> float:
+    """F = sigma0 z + sigma1 dz/dt + sigma2 v, eq. (2) with dz/dt from eq. (3)."""
+    dz = v - bristle_rate_coefficient(v, p) * z
+    return p[S0] * z + p[S1] * dz + p[S2] * v
+
+
+@njit(cache=True)
+def lugre_force_and_rate(z: float, v: float, p):
+    """(F, dz/dt) of eq. (2)-(3)."""
+    dz = v - bristle_rate_coefficient(v, p) * z
+    return p[S0] * z + p[S1] * dz + p[S2] * v, dz

@@ -1,0 +1,1 @@
+"""Recording (MCAP), reading, rerun streaming and replay of runs."""
