@@ -1,1 +1,4 @@
-"""CANopen CiA 301/402 subset spoken by the drives: object dictionary, EDS, frame codecs, bus opening."""
+"""CANopen CiA 301/402 subset spoken by the drives.
+
+Object dictionary, EDS, frame codecs, bus opening.
+"""
