@@ -1,1 +1,1 @@
-"""The drive-emulator process: two CiA 402 drive nodes, each driving a plant from `servohil.plant`."""
+"""The drive-emulator process: two CiA 402 drive nodes, each driving a plant."""

@@ -68,7 +68,7 @@ def advance(state, torque: float, dt: float, nsub: int, p, cog) -> None:
 @njit(cache=True)
 def encoder_counts(theta: float, p) -> int:
     """Multi-turn integer encoder reading: floor(θ · counts/rev / 2π)."""
-    return int(math.floor(theta * p[CPR] / TWO_PI))
+    return math.floor(theta * p[CPR] / TWO_PI)
 
 
 def simulate_open_loop(state0, torques, dt: float, nsub: int, p, cog) -> np.ndarray:

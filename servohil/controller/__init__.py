@@ -1,0 +1,1 @@
+"""PTC (LQ + multirate feedforward), the LuGre DOB, references, and the control law."""

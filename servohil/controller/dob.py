@@ -1,0 +1,272 @@
+"""The LuGre disturbance observer (seed eq. (11)-(16)): design and the per-cycle update.
+
+Observer state x̂ = [θ̂, ω̂, ẑ].  With α = |Rω| / g(Rω) (eq. (12), misprint mended) the
+friction force of eq. (2)-(3) is F = σ1·Rω + (σ0 − σ0σ1α)·z + σ2·Rω; the σ2 part is in
+the nominal model A_m, the rest enters through the screw.  Discretised at Ts as the
+seed does (eq. (11), (13)):
+
+    A_Ld = [[A_md − B_mgd2·σ1 e₂ᵀ,  −B_mgd1·(σ0 − σ0σ1α)],
+            [0, −a_f,                b_f]]
+
+with B_mg1 = [0, R/Jt]ᵀ (force → ω̇), B_mg2 = [0, R²/Jt]ᵀ (velocity-proportional
+force → ω̇), b_f = e^{−σ0αTs} and −a_f = (1 − b_f)R/(σ0α) (→ R·Ts as α → 0).  The
+seed prints B_mgd1 and B_mgd2 swapped and σ0 for σ1 in A_Ld11; the forms above are
+the ones that follow from eq. (1)-(3) and are dimensionally consistent.
+
+Gain: eq. (15)-(16), the steady Kalman predictor gain K = A P Cᵀ (R_Ld + C P Cᵀ)⁻¹ of
+the frozen-velocity model, Q_Ld = I₃, R_Ld = 1e9.  Tabulated over ±2 rad/s and fitted
+by a 4th-degree polynomial per velocity sign (the seed's implementation), or used
+exactly from the table (linear interpolation).  Beyond ±2 rad/s the gain is held.
+Mode ``none`` is a plain 2-state Kalman predictor on the nominal model (same weights),
+so PTC alone has a velocity estimate; its friction estimate is zero.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+from scipy.linalg import solve_discrete_are
+
+from servohil.controller.lq import NominalModel, zoh
+from servohil.plant import params as P
+from servohil.plant.friction import bristle_rate_coefficient
+from servohil.plant.machine import Axis, Friction
+
+Q_LD = np.eye(3)  # seed section 5
+R_LD = 1e9
+GAIN_RANGE = 2.0  # rad/s, seed section 5
+POLY_DEGREE = 4
+TABLE_POINTS = 401  # per sign, including 0
+
+MODE_NONE, MODE_LUGRE = 0, 1
+GAIN_POLY, GAIN_TABLE = 0, 1
+DISC_SEED, DISC_EXACT = 0, 1
+DISCRETISATIONS = ("seed", "exact")
+
+
+@dataclass(frozen=True)
+class DobDesign:
+    """Everything the observer update needs, as arrays the numba kernel takes."""
+
+    mode: int
+    gain_kind: int
+    disc_kind: int
+    fric: np.ndarray  # plant-layout parameter vector of the observer's friction model
+    amd: np.ndarray  # (2, 2)
+    bmd: np.ndarray  # (2,)
+    bmgd1: np.ndarray  # (2,)
+    bmgd2: np.ndarray  # (2,)
+    ts: float
+    poly: np.ndarray  # (2, 3, POLY_DEGREE + 1): [0] for ω >= 0, [1] for ω < 0 (np.polyval order)
+    grid: np.ndarray  # (2 * TABLE_POINTS - 1,) uniform over [-2, 2]
+    table: np.ndarray  # (len(grid), 3) exact gains
+    ad_table: np.ndarray  # (len(grid), 3, 3) exact discretisation (DISC_EXACT), else empty
+    bd_table: np.ndarray  # (len(grid), 3)
+
+    def a_ld(self, omega: float) -> np.ndarray:
+        """A_Ld(ω) of eq. (13), or its exact counterpart."""
+        if self.disc_kind == DISC_EXACT:
+            return exact_discretisation(omega, self.fric, self.ts)[0]
+        return a_ld_matrix(omega, self.fric, self.amd, self.bmgd1, self.bmgd2, self.ts)
+
+    def arrays(self) -> tuple:
+        """The arguments of `observer_update` after (xhat, u, innovation)."""
+        return (self.mode, self.gain_kind, self.disc_kind, self.fric, self.amd, self.bmd,
+                self.bmgd1, self.bmgd2, self.ts, self.poly, self.grid, self.table,
+                self.ad_table, self.bd_table)
+
+    def exact_gain(self, omega: float) -> np.ndarray:
+        return riccati_gain(self.a_ld(omega))
+
+    def poly_gain(self, omega: np.ndarray) -> np.ndarray:
+        """Polynomial gains at each ω (clipped to ±2 rad/s), shape (len, 3)."""
+        om = np.clip(np.asarray(omega, dtype=float), -GAIN_RANGE, GAIN_RANGE)
+        out = np.empty((om.size, 3))
+        for j in range(3):
+            out[:, j] = np.where(om >= 0, np.polyval(self.poly[0, j], om),
+                                 np.polyval(self.poly[1, j], om))
+        return out
+
+
+@njit(cache=True)
+def bristle_coefficients(omega, fric, ts):
+    """(b_f, −a_f, σ0 − σ0σ1α) of eq. (11)-(13) at velocity ω."""
+    r, s0, s1 = fric[P.R], fric[P.S0], fric[P.S1]
+    rate = bristle_rate_coefficient(r * omega, fric)  # σ0 α
+    x = rate * ts
+    neg_af = r * ts if x < 1e-12 else -math.expm1(-x) / rate * r
+    return math.exp(-x), neg_af, s0 - s1 * rate
+
+
+def exact_discretisation(omega: float, fric: np.ndarray,
+                         ts: float) -> tuple[np.ndarray, np.ndarray]:
+    """(A, B) of the frozen-α linear 3-state model discretised exactly (ZOH) at Ts.
+
+    With α held, eq. (1)-(3) are linear in [θ, ω, z]:
+    Jt ω̇ = u − R²(σ1 + σ2) ω − R σ0 (1 − σ1 α) z,  ż = R ω − σ0 α z.
+    Our departure from the seed's eq. (13), whose ZOH of frozen z and ω misses the
+    77 Hz pre-sliding mode within a 1 ms step (the σ1 damping alone has |λ Ts| ≈ 0.8).
+    """
+    r, s0, s1, s2, jt = fric[P.R], fric[P.S0], fric[P.S1], fric[P.S2], fric[P.JT]
+    rate = bristle_rate_coefficient(r * omega, fric)
+    ac = np.array([[0.0, 1.0, 0.0],
+                   [0.0, -r * r * (s1 + s2) / jt, -r * (s0 - s1 * rate) / jt],
+                   [0.0, r, -rate]])
+    a, b = zoh(ac, np.array([[0.0], [1.0 / jt], [0.0]]), ts)
+    return a, b[:, 0]
+
+
+def a_ld_matrix(omega, fric, amd, bmgd1, bmgd2, ts) -> np.ndarray:
+    bf, neg_af, cz = bristle_coefficients(omega, fric, ts)
+    a = np.zeros((3, 3))
+    a[:2, :2] = amd
+    a[:2, 1] -= bmgd2 * fric[P.S1]
+    a[:2, 2] = -bmgd1 * cz
+    a[2, 1] = neg_af
+    a[2, 2] = bf
+    return a
+
+
+def riccati_gain(a: np.ndarray, q: np.ndarray | None = None, r: float = R_LD) -> np.ndarray:
+    """Predictor gain of eq. (15) from the filter Riccati equation (16)."""
+    n = a.shape[0]
+    c = np.zeros((1, n))
+    c[0, 0] = 1.0
+    q = np.eye(n) if q is None else q
+    p = solve_discrete_are(a.T, c.T, q, np.array([[r]]))
+    return (a @ p @ c.T / (r + (c @ p @ c.T)[0, 0])).ravel()
+
+
+def design(axis: Axis, mode: str, ts: float, exact_gain: bool = False,
+           discretisation: str = "seed", friction: Friction | None = None) -> DobDesign:
+    """Design the observer for an axis of the model; ``mode`` is none, sym or asym.
+
+    ``sym`` uses eq. (4) with the positive-direction levels for both directions (the
+    seed: "let F_c and F_s be F_c+ and F_s+"); ``asym`` uses eq. (5).
+    """
+    f = friction or axis.friction
+    if mode == "asym" and not f.asymmetric:
+        raise ValueError("dob asym needs fc_neg and fs_neg in the model's friction")
+    if mode == "sym":
+        f = f.symmetric()
+    fric, _cog = axis.kernel_params(f)
+    key = (fric.tobytes(), mode, ts, exact_gain, discretisation)
+    if key not in _DESIGNS:
+        _DESIGNS[key] = _design(axis, fric, f, mode, ts, exact_gain, discretisation)
+    return _DESIGNS[key]
+
+
+_DESIGNS: dict[tuple, DobDesign] = {}  # the Riccati table costs ~0.5 s; axes often share it
+
+
+def _design(axis: Axis, fric: np.ndarray, f: Friction, mode: str, ts: float, exact_gain: bool,
+            discretisation: str) -> DobDesign:
+    nominal = NominalModel.of(axis)
+    amd, bmd = nominal.discrete(ts)
+    r, jt = axis.screw_constant, axis.total_inertia
+    _, bmgd1 = zoh(nominal.a, np.array([[0.0], [r / jt]]), ts)
+    _, bmgd2 = zoh(nominal.a, np.array([[0.0], [r * r / jt]]), ts)
+    grid = np.linspace(-GAIN_RANGE, GAIN_RANGE, 2 * TABLE_POINTS - 1)
+    poly = np.zeros((2, 3, POLY_DEGREE + 1))
+    exact = discretisation == "exact" and mode != "none"
+    ad_table = np.zeros((grid.size if exact else 1, 3, 3))
+    bd_table = np.zeros((grid.size if exact else 1, 3))
+    if exact:
+        for i, w in enumerate(grid):
+            ad_table[i], bd_table[i] = exact_discretisation(w, fric, ts)
+    if mode == "none":
+        k2 = riccati_gain(amd, np.eye(2))
+        table = np.tile(np.r_[k2, 0.0], (grid.size, 1))
+        poly[:, :, -1] = np.r_[k2, 0.0]
+    else:
+        mats = ad_table if exact else [a_ld_matrix(w, fric, amd, bmgd1[:, 0], bmgd2[:, 0], ts)
+                                       for w in grid]
+        table = np.array([riccati_gain(a) for a in mats])
+        mid = TABLE_POINTS - 1
+        for side, sl in ((0, slice(mid, None)), (1, slice(None, mid + 1))):
+            for j in range(3):
+                poly[side, j] = np.polyfit(grid[sl], table[sl, j], POLY_DEGREE)
+    return DobDesign(
+        mode=MODE_NONE if mode == "none" else MODE_LUGRE,
+        gain_kind=GAIN_TABLE if exact_gain else GAIN_POLY,
+        disc_kind=DISC_EXACT if exact else DISC_SEED,
+        fric=fric, amd=amd, bmd=bmd[:, 0], bmgd1=bmgd1[:, 0], bmgd2=bmgd2[:, 0], ts=ts,
+        poly=poly, grid=grid, table=table, ad_table=ad_table, bd_table=bd_table,
+    )
+
+
+@njit(cache=True)
+def _grid_position(omega, grid):
+    """(index, fraction) of ω (held within the grid) for linear interpolation."""
+    w = min(max(omega, grid[0]), grid[-1])
+    x = (w - grid[0]) / (grid[1] - grid[0])
+    i = min(int(x), grid.shape[0] - 2)
+    return i, x - i
+
+
+@njit(cache=True)
+def _gain(omega, j, gain_kind, poly, grid, table):
+    if gain_kind == GAIN_POLY:
+        w = min(max(omega, -GAIN_RANGE), GAIN_RANGE)
+        c = poly[0, j] if w >= 0.0 else poly[1, j]
+        acc = 0.0
+        for i in range(c.shape[0]):
+            acc = acc * w + c[i]
+        return acc
+    i, t = _grid_position(omega, grid)
+    return table[i, j] * (1.0 - t) + table[i + 1, j] * t
+
+
+@njit(cache=True)
+def friction_estimate(xhat, mode, fric) -> float:
+    """F̂ = σ1·R·ω̂ + (σ0 − σ0σ1α̂)·ẑ (the seed's estimate; the σ2 part is in the nominal model)."""
+    if mode == MODE_NONE:
+        return 0.0
+    r = fric[P.R]
+    cz = fric[P.S0] - fric[P.S1] * bristle_rate_coefficient(r * xhat[1], fric)
+    return fric[P.S1] * r * xhat[1] + cz * xhat[2]
+
+
+@njit(cache=True)
+def observer_update(xhat, u, innovation, mode, gain_kind, disc_kind, fric, amd, bmd, bmgd1,
+                    bmgd2, ts, poly, grid, table, ad_table, bd_table) -> None:
+    """x̂ ← A_Ld(ω̂) x̂ + B_Ld u + K_Ld(ω̂) (θ − θ̂), eq. (13), in place."""
+    th, om, z = xhat[0], xhat[1], xhat[2]
+    k0 = _gain(om, 0, gain_kind, poly, grid, table)
+    k1 = _gain(om, 1, gain_kind, poly, grid, table)
+    if mode == MODE_NONE:
+        xhat[0] = amd[0, 0] * th + amd[0, 1] * om + bmd[0] * u + k0 * innovation
+        xhat[1] = amd[1, 0] * th + amd[1, 1] * om + bmd[1] * u + k1 * innovation
+        return
+    k2 = _gain(om, 2, gain_kind, poly, grid, table)
+    if disc_kind == DISC_EXACT:
+        i, t = _grid_position(om, grid)
+        a0, a1, b0, b1 = ad_table[i], ad_table[i + 1], bd_table[i], bd_table[i + 1]
+        s = 1.0 - t
+        k = (k0, k1, k2)
+        n0 = n1 = n2 = 0.0
+        for row in range(3):
+            acc = (b0[row] * s + b1[row] * t) * u + k[row] * innovation
+            acc += (a0[row, 0] * s + a1[row, 0] * t) * th
+            acc += (a0[row, 1] * s + a1[row, 1] * t) * om
+            acc += (a0[row, 2] * s + a1[row, 2] * t) * z
+            if row == 0:
+                n0 = acc
+            elif row == 1:
+                n1 = acc
+            else:
+                n2 = acc
+        xhat[0] = n0
+        xhat[1] = n1
+        xhat[2] = n2
+        return
+    s1 = fric[P.S1]
+    bf, neg_af, cz = bristle_coefficients(om, fric, ts)
+    xhat[0] = (amd[0, 0] * th + (amd[0, 1] - bmgd2[0] * s1) * om - bmgd1[0] * cz * z
+               + bmd[0] * u + k0 * innovation)
+    xhat[1] = (amd[1, 0] * th + (amd[1, 1] - bmgd2[1] * s1) * om - bmgd1[1] * cz * z
+               + bmd[1] * u + k1 * innovation)
+    xhat[2] = neg_af * om + bf * z + k2 * innovation

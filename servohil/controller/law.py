@@ -1,0 +1,170 @@
+"""The control law of one axis, pure: measured angle in, torque out; no bus, no clock.
+
+Per cycle k (Ts = 1 ms) with the measured angle θ(k):
+
+    c = u₀(m) + F_LQ (x̂(m) − x₀(m)) + R·F̂(m),   m = k + d,
+
+PTC feedforward u₀ and model state x₀ (eq. (9)-(10), `ptc`), LQ feedback F_LQ
+(eq. (6)-(8), `lq`) and friction feedforward R·F̂ from the LuGre DOB (eq. (11)-(16),
+`dob`).  The seed applies c at once (d = 0).  On a CAN bus with synchronous PDOs
+the torque computed at SYNC k reaches the motor at SYNC k+1 (d = 1): the observer is
+then fed the torque actually applied in [k, k+1) — the command of the previous cycle
+— and the state is predicted d steps ahead with the commands already sent, so
+feedback, feedforward and friction compensation all refer to the instant the new
+command takes effect.  This delay handling is ours; the seed has none.
+
+Torque quantisation (the bus carries per-mille of rated torque): with ``quantum`` > 0
+the command is rounded to the quantum with error feedback (first-order noise shaping:
+the rounding error of one cycle is added to the next command), so the mean torque is
+exact and the error is pushed to high frequency; the observer is fed the quantised
+torque actually sent.  ``shaped=False`` rounds plainly, for comparison.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from servohil.controller import dob as dobmod
+from servohil.controller.lq import NominalModel, lq_gain
+from servohil.controller.ptc import N_FRAME, Feedforward
+from servohil.plant.machine import Axis
+
+TS = 1e-3  # Ts = Tu = Ty, seed section 5
+DOB_MODES = ("none", "sym", "asym")
+QUANTIZE_MODES = ("none", "round", "shaped")
+
+
+@dataclass(frozen=True)
+class Settings:
+    dob: str = "asym"
+    exact_gain: bool = False
+    delay: int = 1  # cycles between measurement and the command taking effect
+    quantize: str = "shaped"  # torque quantisation to the bus's per-mille steps
+    discretisation: str = "seed"  # DOB model: the seed's eq. (13) or exact ZOH (dob.py)
+    ts: float = TS
+
+    def __post_init__(self) -> None:
+        if self.dob not in DOB_MODES:
+            raise ValueError(f"dob must be one of {DOB_MODES}, got {self.dob!r}")
+        if self.quantize not in QUANTIZE_MODES:
+            raise ValueError(f"quantize must be one of {QUANTIZE_MODES}, got {self.quantize!r}")
+        if self.discretisation not in dobmod.DISCRETISATIONS:
+            raise ValueError(f"discretisation must be one of {dobmod.DISCRETISATIONS}")
+        if not 0 <= self.delay <= 10:
+            raise ValueError(f"delay must be 0..10 cycles, got {self.delay}")
+
+
+def default_dob(axis: Axis) -> str:
+    """asym when the model has negative-direction friction levels, else sym."""
+    return "asym" if axis.friction.asymmetric else "sym"
+
+
+@njit(cache=True)
+def _command(x, m, u0, x0, flq, r, tmax, mode, fric, out) -> float:
+    fhat = dobmod.friction_estimate(x, mode, fric)
+    c = u0[m] + flq[0] * (x[0] - x0[m, 0]) + flq[1] * (x[1] - x0[m, 1]) + r * fhat
+    out[1] = fhat
+    out[2] = x[0]
+    out[3] = x[1]
+    out[4] = x[2]
+    return min(max(c, -tmax), tmax)
+
+
+@njit(cache=True)
+def _quantize(c, quantum, shaped, qerr, tmax) -> float:
+    if quantum <= 0.0:
+        return c
+    v = c + qerr[0] if shaped else c
+    q = quantum * math.floor(v / quantum + 0.5)
+    if abs(q) > tmax:
+        q = math.copysign(quantum * math.floor(tmax / quantum), q)
+    if shaped:
+        qerr[0] = min(max(v - q, -quantum), quantum)
+    return q
+
+
+@njit(cache=True)
+def law_step(theta, k, xhat, pend, qerr, out, u0, x0, flq, r, tmax, delay, quantum, shaped,
+             mode, gain_kind, disc_kind, fric, amd, bmd, bmgd1, bmgd2, ts, poly, grid, table,
+             ad_table, bd_table) -> float:
+    """One cycle; returns the torque command to apply at cycle k + delay.
+
+    ``out`` receives [command, F̂, θ̂, ω̂, ẑ] of the state the command was computed from.
+    """
+    innovation = theta - xhat[0]
+    if delay == 0:
+        c = _quantize(_command(xhat, k, u0, x0, flq, r, tmax, mode, fric, out),
+                      quantum, shaped, qerr, tmax)
+        dobmod.observer_update(xhat, c, innovation, mode, gain_kind, disc_kind, fric, amd, bmd,
+                               bmgd1, bmgd2, ts, poly, grid, table, ad_table, bd_table)
+    else:
+        dobmod.observer_update(xhat, pend[0], innovation, mode, gain_kind, disc_kind, fric,
+                               amd, bmd, bmgd1, bmgd2, ts, poly, grid, table, ad_table,
+                               bd_table)
+        xp = xhat
+        if delay > 1:
+            xp = xhat.copy()
+            for j in range(1, delay):
+                dobmod.observer_update(xp, pend[j], 0.0, mode, gain_kind, disc_kind, fric, amd,
+                                       bmd, bmgd1, bmgd2, ts, poly, grid, table, ad_table,
+                                       bd_table)
+        c = _quantize(_command(xp, k + delay, u0, x0, flq, r, tmax, mode, fric, out),
+                      quantum, shaped, qerr, tmax)
+        for j in range(delay - 1):
+            pend[j] = pend[j + 1]
+        pend[delay - 1] = c
+    out[0] = c
+    return c
+
+
+class AxisLaw:
+    """PTC + DOB for one axis of a model, planned for a reference sampled at Ts."""
+
+    def __init__(self, axis: Axis, settings: Settings) -> None:
+        if settings.dob == "asym" and not axis.friction.asymmetric:
+            raise ValueError(f"axis {axis.name}: dob asym needs fc_neg and fs_neg in the model")
+        self.axis = axis
+        self.settings = settings
+        nominal = NominalModel.of(axis)
+        self.amd, bmd = nominal.discrete(settings.ts)
+        self.bmd = bmd[:, 0]
+        self.flq = lq_gain(self.amd, bmd)[0]
+        self.feedforward = Feedforward(self.amd, self.bmd)
+        self.dob = dobmod.design(axis, settings.dob, settings.ts, settings.exact_gain,
+                                 settings.discretisation)
+        self.quantum = axis.rated_torque / 1000.0 if settings.quantize != "none" else 0.0
+        self.u0 = np.zeros(0)
+        self.x0 = np.zeros((0, 2))
+        self.reset(0.0)
+
+    def plan(self, pos: np.ndarray, vel: np.ndarray) -> None:
+        """Feedforward for a reference given at frame instants (every N_FRAME·Ts)."""
+        self.u0, self.x0 = self.feedforward.plan(np.column_stack([pos, vel]))
+
+    @staticmethod
+    def frame_times(n_samples: int, delay: int, ts: float = TS) -> np.ndarray:
+        """Frame instants covering samples 0 .. n_samples + delay."""
+        frames = (n_samples + delay) // N_FRAME + 2
+        return np.arange(frames + 1) * N_FRAME * ts
+
+    def reset(self, theta0: float) -> None:
+        """Observer at the measured angle, at rest, bristles relaxed; nothing pending."""
+        self.xhat = np.array([theta0, 0.0, 0.0])
+        self.pend = np.zeros(max(self.settings.delay, 1))
+        self.qerr = np.zeros(1)
+        self.out = np.zeros(5)
+
+    def kernel_args(self) -> tuple:
+        """Arguments of `law_step` after (θ, k, xhat, pend, qerr, out)."""
+        return (self.u0, self.x0, self.flq, self.axis.screw_constant, self.axis.max_torque,
+                self.settings.delay, self.quantum, self.settings.quantize == "shaped",
+                *self.dob.arrays())
+
+    def step(self, theta: float, k: int) -> float:
+        """Torque for cycle k + delay from the angle measured at cycle k."""
+        return law_step(theta, k, self.xhat, self.pend, self.qerr, self.out,
+                        *self.kernel_args())
