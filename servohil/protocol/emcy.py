@@ -100,4 +100,3 @@ def decode_emcy(msg: object) -> Emcy:
     cob_id, data = frame_payload(msg, dlc=8)
     node_id = node_of(cob_id, EMCY_BASE)
     return Emcy(node_id, int.from_bytes(data[0:2], "little"), data[2], data[3:8])
-
