@@ -4,12 +4,14 @@ Each axis runs the control law of `controller.law` against its plant from
 `plant.dynamics`, sample by sample at Ts: encoder counts in, torque out, the torque
 reaching the plant ``delay`` cycles later as on a bus with synchronous PDOs.  The axes
 are mechanically independent, so each axis' loop is one numba call; the contour error
-joins them afterwards.  Deterministic: same inputs, same arrays.
+joins them afterwards.  The loop releases the GIL, so the two axes run on two
+threads.  Deterministic: same inputs, same arrays.
 """
 
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -24,8 +26,8 @@ from servohil.plant.machine import Axis, Machine
 SUBSTEPS = 10  # plant sub-steps per Ts (100 µs); see tests/test_plant.py for convergence
 
 
-@njit(cache=True)
-def _closed_loop(n, state, pp, cog, nsub, ts, theta0, xhat, pend, qerr, out, rec,
+@njit(cache=True, nogil=True)
+def _closed_loop(n, state, pp, cog, nsub, ts, xhat, pend, qerr, out, rec,
                  u0, x0, flq, r, tmax, delay, quantum, shaped,
                  mode, gain_kind, disc_kind, fric, amd, bmd, bmgd1, bmgd2, dts, poly, grid, table,
                  ad_table, bd_table):
@@ -98,24 +100,51 @@ class Run:
         return out
 
 
-def run_axis(plant: Axis, model: Axis, settings: Settings, t: np.ndarray, ref_of,
-             column: int, nsub: int = SUBSTEPS) -> AxisRun:
-    """Closed loop of one axis; ``ref_of(times) -> (pos, vel)`` gives both axes' reference."""
-    n = t.size
+@dataclass
+class _AxisJob:
+    """One axis' loop, designed and planned, ready to run (on any thread)."""
+
+    law: AxisLaw
+    state: np.ndarray
+    pp: np.ndarray
+    cog: np.ndarray
+    nsub: int
+    ts: float
+    ref: np.ndarray
+    t: np.ndarray
+    cpr: int
+
+    def run(self) -> AxisRun:
+        law = self.law
+        rec = np.zeros((self.t.size, len(COLUMNS)))
+        _closed_loop(self.t.size, self.state, self.pp, self.cog, self.nsub, self.ts,
+                     law.xhat, law.pend, law.qerr, law.out, rec,
+                     *law.kernel_args())
+        return AxisRun(t=self.t, ref=self.ref, cpr=self.cpr,
+                       data={c: rec[:, i].copy() for i, c in enumerate(COLUMNS)})
+
+
+def prepare_axis(plant: Axis, model: Axis, settings: Settings, t: np.ndarray, ref_of,
+                 column: int, nsub: int = SUBSTEPS) -> _AxisJob:
+    """Design and plan one axis; ``ref_of(times) -> (pos, vel)`` gives both axes' reference.
+
+    The plant starts at rest at the reference's start; the observer at its encoder reading.
+    """
     law = AxisLaw(model, settings)
-    tf = AxisLaw.frame_times(n, settings.delay, settings.ts)
+    tf = AxisLaw.frame_times(t.size, settings.delay, settings.ts)
     pos, vel = ref_of(tf)
     law.plan(pos[:, column], vel[:, column])
     ref = ref_of(t)[0][:, column]
     pp, cog = plant.kernel_params()
-    state = np.array([ref[0], 0.0, 0.0])
-    theta0 = dynamics.encoder_counts(ref[0], pp) * 2 * math.pi / plant.encoder_counts
-    law.reset(theta0)
-    rec = np.zeros((n, len(COLUMNS)))
-    _closed_loop(n, state, pp, cog, nsub, settings.ts, theta0, law.xhat, law.pend, law.qerr,
-                 law.out, rec, *law.kernel_args())
-    return AxisRun(t=t, ref=ref, cpr=plant.encoder_counts,
-                   data={c: rec[:, i].copy() for i, c in enumerate(COLUMNS)})
+    law.reset(dynamics.encoder_counts(ref[0], pp) * 2 * math.pi / plant.encoder_counts)
+    return _AxisJob(law, np.array([ref[0], 0.0, 0.0]), pp, cog, nsub, settings.ts, ref, t,
+                    plant.encoder_counts)
+
+
+def run_axis(plant: Axis, model: Axis, settings: Settings, t: np.ndarray, ref_of,
+             column: int, nsub: int = SUBSTEPS) -> AxisRun:
+    """Closed loop of one axis."""
+    return prepare_axis(plant, model, settings, t, ref_of, column, nsub).run()
 
 
 def simulate(plant: Machine, model: Machine, reference: references.Reference,
@@ -123,11 +152,13 @@ def simulate(plant: Machine, model: Machine, reference: references.Reference,
              nsub: int = SUBSTEPS) -> Run:
     n = round(duration / TS)
     t = np.arange(n) * TS
-    axes: dict[str, AxisRun] = {}
-    for column, name in enumerate(("x", "y")):
-        if name in plant.axes and name in model.axes:
-            axes[name] = run_axis(plant.axis(name), model.axis(name), settings_by_axis[name],
-                                  t, reference.at, column, nsub)
+    jobs = {name: prepare_axis(plant.axis(name), model.axis(name), settings_by_axis[name], t,
+                               reference.at, column, nsub)
+            for column, name in enumerate(("x", "y"))
+            if name in plant.axes and name in model.axes}
+    with ThreadPoolExecutor(max_workers=len(jobs) or 1) as pool:
+        futures = {name: pool.submit(job.run) for name, job in jobs.items()}
+        axes = {name: f.result() for name, f in futures.items()}
     contour_um = contour_counts = None
     if set(axes) == {"x", "y"}:
         ref_xy = reference.at(t)[0]

@@ -44,7 +44,7 @@ class Settings:
     exact_gain: bool = False
     delay: int = 1  # cycles between measurement and the command taking effect
     quantize: str = "shaped"  # torque quantisation to the bus's per-mille steps
-    discretisation: str = "seed"  # DOB model: the seed's eq. (13) or exact ZOH (dob.py)
+    discretisation: str = "exact"  # DOB model: exact ZOH (dob.py) or the seed's eq. (13)
     ts: float = TS
 
     def __post_init__(self) -> None:

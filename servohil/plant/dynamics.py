@@ -7,10 +7,10 @@ Motion (seed eq. (1) with the friction force of eq. (2) acting through the screw
 state ``[θ rad, ω rad/s, z m]``.  One sub-step of length h is the exponential
 midpoint rule: explicit midpoint (RK2) for θ and ω, and the bristle state advanced
 with the exact exponential solution of eq. (3) at the midpoint velocity
-(`friction.bristle_advance`).  The bristle state is stiff (σ0|v|/g up to ~1.6e3 1/s
-at 2 rad/s); the exponential update removes that limit, and the remaining stiffest
-mode is pre-sliding (≈77 Hz, damping rate R²σ1/Jt ≈ 820 1/s), which the default
-100 µs sub-step resolves with |hλ| ≈ 0.05.  Second order: the test suite shows the
+(`friction.relax`).  The bristle state is stiff (σ0|v|/g up to ~1.6e3 1/s at
+2 rad/s); the exponential update removes that limit, and the remaining stiffest mode
+is pre-sliding (≈77 Hz, damping rate R²σ1/Jt ≈ 820 1/s), which the default 100 µs
+sub-step resolves with |hλ| ≈ 0.05.  Second order: tests/test_plant.py shows the
 error falling ~4× per halving of h.
 """
 
@@ -21,8 +21,8 @@ import math
 import numpy as np
 from numba import njit
 
-from servohil.plant.friction import bristle_advance, lugre_force_and_rate
-from servohil.plant.params import CPR, GAIN, JT, LOAD, R
+from servohil.plant.friction import bristle_rate_coefficient, relax
+from servohil.plant.params import CPR, GAIN, JT, LOAD, S0, S1, S2, R
 
 TWO_PI = 2.0 * math.pi
 
@@ -37,10 +37,19 @@ def external_torque(theta: float, p, cog) -> float:
 
 
 @njit(cache=True)
+def _rates(theta, omega, z, torque, p, cog):
+    """(dω/dt, F, a): acceleration, friction force and bristle decay rate σ0|v|/g."""
+    v = p[R] * omega
+    a = bristle_rate_coefficient(v, p)
+    f = p[S0] * z + p[S1] * (v - a * z) + p[S2] * v
+    return (p[GAIN] * torque + external_torque(theta, p, cog) - p[R] * f) / p[JT], f, a
+
+
+@njit(cache=True)
 def accel(theta: float, omega: float, z: float, torque: float, p, cog):
     """(dω/dt, F): angular acceleration and friction force at a state."""
-    f, _ = lugre_force_and_rate(z, p[R] * omega, p)
-    return (p[GAIN] * torque + external_torque(theta, p, cog) - p[R] * f) / p[JT], f
+    acc, f, _a = _rates(theta, omega, z, torque, p, cog)
+    return acc, f
 
 
 @njit(cache=True)
@@ -52,14 +61,14 @@ def advance(state, torque: float, dt: float, nsub: int, p, cog) -> None:
     z = state[2]
     r = p[R]
     for _ in range(nsub):
-        a0, _f = accel(th, om, z, torque, p, cog)
-        om_m = om + 0.5 * h * a0
+        acc0, _f, a0 = _rates(th, om, z, torque, p, cog)
+        om_m = om + 0.5 * h * acc0
         th_m = th + 0.5 * h * om
-        z_m = bristle_advance(z, r * om, 0.5 * h, p)
-        a_m, _f = accel(th_m, om_m, z_m, torque, p, cog)
+        z_m = relax(z, r * om, a0, 0.5 * h)
+        acc_m, _f, a_m = _rates(th_m, om_m, z_m, torque, p, cog)
         th = th + h * om_m
-        om = om + h * a_m
-        z = bristle_advance(z, r * om_m, h, p)
+        om = om + h * acc_m
+        z = relax(z, r * om_m, a_m, h)
     state[0] = th
     state[1] = om
     state[2] = z

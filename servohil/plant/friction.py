@@ -38,18 +38,23 @@ def bristle_rate_coefficient(v: float, p) -> float:
 
 
 @njit(cache=True)
-def bristle_advance(z: float, v: float, h: float, p) -> float:
-    """Exact solution of eq. (3), dz/dt = v - sigma0 |v| z / g(v), over h with v held.
+def relax(z: float, v: float, a: float, h: float) -> float:
+    """Exact solution of eq. (3) over h with v held, given the decay rate a = σ0|v|/g(v).
 
-    For frozen v eq. (3) is linear in z with rate a = sigma0|v|/g: z relaxes
-    exponentially to the sliding deflection v/a = sign(v) g/sigma0.  Exact for any
-    a*h, so the stiff bristle state never limits the step.
+    For frozen v eq. (3) is linear in z: z relaxes exponentially to the sliding
+    deflection v/a = sign(v) g/σ0.  Exact for any a·h, so the stiff bristle state
+    never limits the step.
     """
-    a = bristle_rate_coefficient(v, p)
-    ah = a * h
-    if ah < 1e-9:
-        return z + v * h * (1.0 - 0.5 * ah)
-    return z * math.exp(-ah) - v * math.expm1(-ah) / a
+    if a * h < 1e-9:
+        return z + v * h * (1.0 - 0.5 * a * h)
+    e = math.expm1(-a * h)
+    return z + e * z - v * e / a
+
+
+@njit(cache=True)
+def bristle_advance(z: float, v: float, h: float, p) -> float:
+    """Eq. (3), dz/dt = v − σ0|v| z / g(v), advanced exactly over h with v held."""
+    return relax(z, v, bristle_rate_coefficient(v, p), h)
 
 
 @njit(cache=True)
@@ -57,10 +62,3 @@ def lugre_force(z: float, v: float, p) -> float:
     """F = sigma0 z + sigma1 dz/dt + sigma2 v, eq. (2) with dz/dt from eq. (3)."""
     dz = v - bristle_rate_coefficient(v, p) * z
     return p[S0] * z + p[S1] * dz + p[S2] * v
-
-
-@njit(cache=True)
-def lugre_force_and_rate(z: float, v: float, p):
-    """(F, dz/dt) of eq. (2)-(3)."""
-    dz = v - bristle_rate_coefficient(v, p) * z
-    return p[S0] * z + p[S1] * dz + p[S2] * v, dz

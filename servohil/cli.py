@@ -1,0 +1,153 @@
+"""The `servohil` command line (DESIGN.md section 8).
+
+Every problem with the user's input ends in one line on stderr and exit code 2;
+commands that measure accept ``--json`` and then print one JSON object on stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+
+from servohil.errors import ServohilError
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line (no usage dump) and exit code 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        raise ServohilError(f"{self.prog}: {message}")
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
+    return v
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
+    return v
+
+
+def _add_loop_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--dob", choices=("none", "sym", "asym"), default=None,
+                   help="disturbance observer design (default: asym if the model has "
+                        "fc_neg/fs_neg, else sym)")
+    p.add_argument("--dob-gain", choices=("poly", "exact"), default="poly",
+                   help="observer gain: the seed's 4th-degree polynomial, or the exact table")
+    p.add_argument("--dob-discretisation", choices=("seed", "exact"), default="exact",
+                   help="observer model: the seed's eq. (13), or exact ZOH of the frozen-α "
+                        "model (default; resolves pre-sliding within a cycle)")
+    p.add_argument("--delay", type=int, choices=(0, 1), default=1,
+                   help="cycles from measurement to torque: 1 as on a CAN bus with "
+                        "synchronous PDOs (default), 0 as in the seed")
+    p.add_argument("--quantize", choices=("none", "round", "shaped"), default="shaped",
+                   help="torque command quantised to the bus's per-mille steps: with error "
+                        "feedback (default), plain rounding, or not at all (the seed)")
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="servohil", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    sim = sub.add_parser("simulate", help="closed loop of both axes in one process, no bus")
+    sim.add_argument("--plant", default="plant", help="true plant description (TOML, or a "
+                     "shipped name: plant, model, model_sym)")
+    sim.add_argument("--model", default="model", help="the controller's model (TOML or name)")
+    sim.add_argument("--reference", default="paper1",
+                     help="paper1, paper2, circle, or a CSV file of t, x, y [rad]")
+    sim.add_argument("--duration", type=_positive_float, default=30.0, help="seconds")
+    sim.add_argument("--substeps", type=_positive_int, default=10,
+                     help="plant integration sub-steps per 1 ms cycle")
+    _add_loop_options(sim)
+    sim.add_argument("--json", action="store_true", help="print one JSON object")
+
+    paper = sub.add_parser("paper", help="reproduce the seed's figures 4-7 and a table of errors")
+    paper.add_argument("--out", default="paper", help="output directory")
+    paper.add_argument("--duration", type=_positive_float, default=30.0, help="seconds per run")
+    paper.add_argument("--json", action="store_true", help="print the table as one JSON object")
+    return parser
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from servohil import simulation
+    from servohil.controller import references
+    from servohil.controller.law import Settings, default_dob
+    from servohil.plant import machine
+
+    plant = machine.load(args.plant)
+    model = machine.load(args.model)
+    reference = references.get(args.reference)
+    common = [a for a in ("x", "y") if a in plant.axes and a in model.axes]
+    if not common:
+        raise ServohilError(f"{args.plant} and {args.model} share no axis")
+    settings = {}
+    for name in common:
+        axis = model.axis(name)
+        dob = args.dob or default_dob(axis)
+        if dob == "asym" and not axis.friction.asymmetric:
+            raise ServohilError(f"{model.source}: axes.{name}.friction: --dob asym needs "
+                                "fc_neg and fs_neg")
+        settings[name] = Settings(dob=dob, exact_gain=args.dob_gain == "exact",
+                                  delay=args.delay, quantize=args.quantize,
+                                  discretisation=args.dob_discretisation)
+    run = simulation.simulate(plant, model, reference, settings, args.duration, args.substeps)
+    summary = run.summary()
+    summary["settings"] = {
+        "plant": plant.source, "model": model.source, "reference": reference.name,
+        "duration_s": args.duration, "delay_cycles": args.delay, "quantize": args.quantize,
+        "dob": {n: s.dob for n, s in settings.items()}, "dob_gain": args.dob_gain,
+        "dob_discretisation": args.dob_discretisation, "substeps": args.substeps,
+    }
+    if args.json:
+        print(json.dumps(summary, sort_keys=True))
+        return 0
+    print(f"{reference.name}, {args.duration:g} s, delay {args.delay}, quantize {args.quantize}, "
+          f"plant {plant.source}, model {model.source}")
+    for name, a in summary["axes"].items():
+        print(f"  axis {name} (dob {settings[name].dob}): RMS error {a['rms_error_counts']:.2f} "
+              f"counts, max {a['max_error_counts']:.1f} counts")
+    if "contour" in summary:
+        c = summary["contour"]
+        print(f"  contour error: RMS {c['rms_um']:.4f} um ({c['rms_counts']:.2f} counts), "
+              f"max {c['max_um']:.4f} um")
+    return 0
+
+
+def _cmd_paper(args: argparse.Namespace) -> int:
+    from servohil import paper
+
+    table = paper.reproduce(args.out, args.duration)
+    if args.json:
+        print(json.dumps(table, sort_keys=True))
+    else:
+        print(paper.markdown(table))
+        print(f"figures and table written to {args.out}/")
+    return 0
+
+
+COMMANDS = {"simulate": _cmd_simulate, "paper": _cmd_paper}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        args = _build_parser().parse_args(argv)
+        return COMMANDS[args.command](args)
+    except ServohilError as exc:
+        print(f"servohil: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("servohil: interrupted", file=sys.stderr)
+        return 130
