@@ -1,0 +1,143 @@
+"""Bus specs and opening: virtual, socketcan (where vcan0 exists), host-local UDP multicast."""
+
+import importlib.util
+import uuid
+from pathlib import Path
+
+import can
+import pytest
+
+from servohil.errors import ServohilError
+from servohil.protocol.bus import (
+    DEFAULT_BUS_SPEC,
+    is_host_local_group,
+    multicast_spec,
+    open_bus,
+    parse_bus_spec,
+    run_channel,
+)
+
+needs_msgpack = pytest.mark.skipif(
+    importlib.util.find_spec("msgpack") is None,
+    reason="udp_multicast needs msgpack (python-can[multicast]) and it is not installed",
+)
+RECV_TIMEOUT = 2.0  # generous upper bound for a frame to arrive; never asserted on
+
+
+def frame(cob_id: int, data: bytes = b"") -> can.Message:
+    return can.Message(arbitration_id=cob_id, data=data, is_extended_id=False)
+
+
+def drain(bus: can.BusABC, timeout: float = 0.2) -> list[can.Message]:
+    out = []
+    while (m := bus.recv(timeout)) is not None:
+        out.append(m)
+    return out
+
+
+@pytest.mark.parametrize(
+    ("spec", "parsed"),
+    [
+        ("virtual", ("virtual", None, {})),
+        ("socketcan:vcan0", ("socketcan", "vcan0", {})),
+        ("pcan:PCAN_USBBUS1,bitrate=1000000", ("pcan", "PCAN_USBBUS1", {"bitrate": 1000000})),
+        (
+            "udp_multicast:ff11::1,port=0x1234,fd=false,x=1.5,name=foo",
+            ("udp_multicast", "ff11::1", {"port": 0x1234, "fd": False, "x": 1.5, "name": "foo"}),
+        ),
+        (
+            " kvaser:0 , receive_own_messages = yes ",
+            ("kvaser", "0", {"receive_own_messages": True}),
+        ),
+    ],
+)
+def test_parse_bus_spec(spec, parsed):
+    assert parse_bus_spec(spec) == parsed
+
+
+@pytest.mark.parametrize(
+    ("spec", "reason"),
+    [
+        ("", "no interface"),
+        (":vcan0", "no interface"),
+        ("virtual,bitrate", "malformed option"),
+        ("virtual,=3", "malformed option"),
+        ("nosuchbus:0", "unknown interface 'nosuchbus'"),
+        ("virtual:a,channel=b", "channel given twice"),
+        ("virtual,interface=socketcan", "interface first"),
+        ("udp_multicast:ff15::1", "not interface-local"),
+        ("udp_multicast:ff02::1", "not interface-local"),
+        ("udp_multicast:239.1.2.3", "not interface-local"),
+        ("udp_multicast,channel=ff05::1", "not interface-local"),
+        ("udp_multicast:ff11::1,hop_limit=1", "hop_limit must be 0"),
+    ],
+)
+def test_bad_specs_are_one_line_servohil_errors(spec, reason):
+    with pytest.raises(ServohilError, match=reason) as info:
+        open_bus(spec)
+    assert "\n" not in str(info.value)
+
+
+def test_python_can_errors_become_servohil_errors():
+    with pytest.raises(ServohilError, match="cannot open bus 'socketcan:nosuchcan9'"):
+        open_bus("socketcan:nosuchcan9")
+
+
+def test_virtual_bus_carries_frames_between_two_ends():
+    channel = f"test-{uuid.uuid4()}"
+    with open_bus(f"virtual:{channel}") as a, open_bus(f"virtual:{channel}") as b:
+        a.send(frame(0x601, bytes(8)))
+        got = b.recv(RECV_TIMEOUT)
+        assert got is not None and got.arbitration_id == 0x601
+        assert a.recv(0) is None  # virtual does not echo to the sender by default
+
+
+@pytest.mark.skipif(not Path("/sys/class/net/vcan0").exists(), reason="no vcan0 on this host")
+def test_socketcan_vcan0():
+    with open_bus("socketcan:vcan0") as a, open_bus("socketcan:vcan0") as b:
+        a.send(frame(0x080))
+        got = b.recv(RECV_TIMEOUT)
+        assert got is not None and got.arbitration_id == 0x080
+
+
+def test_run_channels_are_host_local_and_distinct():
+    assert run_channel("run-1") == run_channel("run-1")
+    groups = {run_channel(f"run-{i}") for i in range(200)} | {run_channel() for _ in range(50)}
+    assert len({g for g, _ in groups}) == 250
+    assert all(is_host_local_group(g) and 20000 <= p < 65536 for g, p in groups)
+    assert multicast_spec("x").startswith("udp_multicast:ff11:")
+
+
+def test_default_spec_is_udp_multicast():
+    assert parse_bus_spec(DEFAULT_BUS_SPEC)[0] == "udp_multicast"
+
+
+@needs_msgpack
+def test_multicast_echoes_own_frames_and_reaches_peers_only_on_the_same_run():
+    spec = multicast_spec()
+    with open_bus(spec) as a, open_bus(spec) as b, open_bus(multicast_spec()) as other:
+        a.send(frame(0x181, b"\x27\x02"))
+        mine, theirs = a.recv(RECV_TIMEOUT), b.recv(RECV_TIMEOUT)
+        # The sender hears itself: receivers must filter their own frames.
+        assert mine is not None and mine.arbitration_id == 0x181
+        assert theirs is not None and bytes(theirs.data) == b"\x27\x02"
+        assert drain(other) == []
+
+
+def _tx_packets_off_host() -> int:
+    total = 0
+    for dev in Path("/sys/class/net").iterdir():
+        if dev.name != "lo" and (dev / "statistics/tx_packets").exists():
+            total += int((dev / "statistics/tx_packets").read_text())
+    return total
+
+
+@needs_msgpack
+def test_multicast_frames_do_not_leave_the_host():
+    count = 200
+    with open_bus(multicast_spec()) as bus:
+        before = _tx_packets_off_host()
+        for i in range(count):
+            bus.send(frame(0x080, bytes([i % 240 + 1])))
+        sent_off_host = _tx_packets_off_host() - before
+    assert sent_off_host < count // 2  # other traffic may add a few; our frames add none
