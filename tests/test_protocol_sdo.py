@@ -1,10 +1,12 @@
 """SDO server and client codecs against each other: every object, abort codes, segmenting."""
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from servohil.protocol import objects
 from servohil.protocol.od import Access, DataType, OdValues, encode_value, load_od, parse_eds
-from servohil.protocol.sdo import SdoServer, abort_payload
+from servohil.protocol.sdo import SdoServer, abort_payload, mux
 from servohil.protocol.sdo_abort import AbortCode, SdoAbort
 from servohil.protocol.sdo_client import RemoteSdoAbort, SdoDownload, SdoUpload
 
@@ -236,3 +238,48 @@ def test_client_rejects_protocol_violations():
         SdoUpload(0x1000, 0).feed(bytes([0x43, 0x01, 0x10, 0, 0, 0, 0, 0]))
     with pytest.raises(SdoAbort):
         SdoUpload(0x1000, 0).feed(b"\x43")
+
+
+REQUESTS = st.one_of(
+    st.binary(min_size=0, max_size=10),
+    st.builds(
+        lambda command, key, tail: bytes([command]) + mux(*key) + tail,
+        st.integers(0, 255),
+        st.sampled_from([*OD, (0x2000, 0), (0x1018, 9)]),
+        st.binary(min_size=4, max_size=4),
+    ),
+)
+
+
+@settings(max_examples=500)
+@given(st.lists(REQUESTS, max_size=8))
+def test_server_answers_any_request_sequence_without_raising(requests):
+    server = SdoServer(OdValues(OD, NODE))
+    for request in requests:
+        response = server.handle(request)
+        assert response is None or len(response) == 8
+
+
+@settings(max_examples=300)
+@given(st.lists(st.binary(min_size=8, max_size=8), min_size=1, max_size=4), st.booleans())
+def test_client_raises_only_sdo_abort_on_any_response(responses, upload):
+    transfer = SdoUpload(0x1008, 0) if upload else SdoDownload(0x1008, 0, b"abcdefghij")
+    transfer.request()
+    for response in responses:
+        try:
+            if transfer.feed(response) is None:
+                break
+        except SdoAbort:
+            break
+
+
+@given(st.sampled_from(WRITABLE), st.data())
+def test_any_in_range_value_round_trips(key, data):
+    entry = OD[key]
+    lo, hi = entry.limits()
+    value = data.draw(st.integers(lo, hi))
+    server = SdoServer(OdValues(OD, NODE))
+    run(server, SdoDownload.of_value(*key, entry.data_type, value))
+    upload = SdoUpload(*key)
+    run(server, upload)
+    assert upload.value(entry.data_type) == value
