@@ -141,3 +141,17 @@ def test_multicast_frames_do_not_leave_the_host():
             bus.send(frame(0x080, bytes([i % 240 + 1])))
         sent_off_host = _tx_packets_off_host() - before
     assert sent_off_host < count // 2  # other traffic may add a few; our frames add none
+
+
+def test_no_spec_takes_python_can_environment(monkeypatch):
+    monkeypatch.setenv("CAN_INTERFACE", "virtual")
+    monkeypatch.setenv("CAN_CHANNEL", f"env-{uuid.uuid4()}")
+    with open_bus(None) as bus:
+        assert bus.channel_info.startswith("Virtual bus channel env-")
+
+
+def test_python_can_environment_cannot_send_off_host(monkeypatch):
+    monkeypatch.setenv("CAN_INTERFACE", "udp_multicast")
+    monkeypatch.setenv("CAN_CHANNEL", "ff15::1")
+    with pytest.raises(ServohilError, match="not interface-local"):
+        open_bus(None)
