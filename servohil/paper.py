@@ -55,7 +55,7 @@ def gain_figure(model: machine.Machine, path: Path) -> dict:
             ax.grid(True, alpha=0.3)
             err = np.max(np.abs(fit[:, j] - d.table[:, j])) / np.max(np.abs(d.table[:, j]))
             worst[f"{mode}_K{j + 1}"] = float(err)
-        axes[0, col].set_title(f"{mode} DOB observer gain (fig. 4/5)")
+        axes[0, col].set_title(f"{mode} DOB observer gain, seed eq. (13) model (fig. 4/5)")
         axes[2, col].set_xlabel("velocity ω̂ [rad/s]")
     axes[0, 0].legend(fontsize=8)
     fig.tight_layout()
