@@ -128,7 +128,8 @@ def prepare_axis(plant: Axis, model: Axis, settings: Settings, t: np.ndarray, re
                  column: int, nsub: int = SUBSTEPS) -> _AxisJob:
     """Design and plan one axis; ``ref_of(times) -> (pos, vel)`` gives both axes' reference.
 
-    The plant starts at rest at the reference's start; the observer at its encoder reading.
+    The plant starts at rest at θ = 0 with relaxed bristles, as the emulated drive does
+    at boot; the observer starts at its encoder reading.
     """
     law = AxisLaw(model, settings)
     tf = AxisLaw.frame_times(t.size, settings.delay, settings.ts)
@@ -136,9 +137,8 @@ def prepare_axis(plant: Axis, model: Axis, settings: Settings, t: np.ndarray, re
     law.plan(pos[:, column], vel[:, column])
     ref = ref_of(t)[0][:, column]
     pp, cog = plant.kernel_params()
-    law.reset(dynamics.encoder_counts(ref[0], pp) * 2 * math.pi / plant.encoder_counts)
-    return _AxisJob(law, np.array([ref[0], 0.0, 0.0]), pp, cog, nsub, settings.ts, ref, t,
-                    plant.encoder_counts)
+    law.reset(0.0)
+    return _AxisJob(law, np.zeros(3), pp, cog, nsub, settings.ts, ref, t, plant.encoder_counts)
 
 
 def run_axis(plant: Axis, model: Axis, settings: Settings, t: np.ndarray, ref_of,
