@@ -12,14 +12,14 @@ from __future__ import annotations
 
 import math
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
 
 from servohil.controller import references
-from servohil.controller.contour import contour_error
 from servohil.controller.law import TS, AxisLaw, Settings, law_step
+from servohil.controller.tracking import AxisRun, Run
 from servohil.plant import dynamics
 from servohil.plant.machine import Axis, Machine
 
@@ -61,43 +61,6 @@ def _closed_loop(n, state, pp, cog, nsub, ts, xhat, pend, qerr, out, rec,
 
 COLUMNS = ("counts", "torque", "fhat", "theta_hat", "omega_hat", "z_hat",
            "theta", "omega", "z", "command")
-
-
-@dataclass
-class AxisRun:
-    t: np.ndarray
-    ref: np.ndarray  # rad
-    cpr: int
-    data: dict[str, np.ndarray] = field(default_factory=dict)
-
-    @property
-    def ref_counts(self) -> np.ndarray:
-        return self.ref * self.cpr / (2 * math.pi)
-
-    @property
-    def error_counts(self) -> np.ndarray:
-        """Tracking error r − θ_measured in encoder counts."""
-        return self.ref_counts - self.data["counts"]
-
-
-@dataclass
-class Run:
-    axes: dict[str, AxisRun]
-    contour_um: np.ndarray | None
-    contour_counts: np.ndarray | None
-
-    def summary(self) -> dict:
-        out: dict = {"axes": {}}
-        for name, a in self.axes.items():
-            e = a.error_counts
-            out["axes"][name] = {"rms_error_counts": float(np.sqrt(np.mean(e**2))),
-                                 "max_error_counts": float(np.max(np.abs(e)))}
-        if self.contour_um is not None:
-            out["contour"] = {"rms_um": float(np.sqrt(np.mean(self.contour_um**2))),
-                              "max_um": float(np.max(self.contour_um)),
-                              "rms_counts": float(np.sqrt(np.mean(self.contour_counts**2))),
-                              "max_counts": float(np.max(self.contour_counts))}
-        return out
 
 
 @dataclass
@@ -159,12 +122,4 @@ def simulate(plant: Machine, model: Machine, reference: references.Reference,
     with ThreadPoolExecutor(max_workers=len(jobs) or 1) as pool:
         futures = {name: pool.submit(job.run) for name, job in jobs.items()}
         axes = {name: f.result() for name, f in futures.items()}
-    contour_um = contour_counts = None
-    if set(axes) == {"x", "y"}:
-        ref_xy = reference.at(t)[0]
-        cpr = plant.axis("x").encoder_counts
-        meas = np.column_stack([axes["x"].data["counts"], axes["y"].data["counts"]])
-        d_rad = contour_error(meas * 2 * math.pi / cpr, ref_xy)
-        contour_um = d_rad * plant.axis("x").screw_constant * 1e6
-        contour_counts = d_rad * cpr / (2 * math.pi)
-    return Run(axes=axes, contour_um=contour_um, contour_counts=contour_counts)
+    return Run.of(axes, {name: plant.axis(name).screw_constant for name in axes})

@@ -1,0 +1,207 @@
+"""The cyclic phase of the master: SYNC, TPDOs in, control law, RPDOs out, every 1 ms.
+
+Per cycle k: SYNC goes out; each drive answers with TPDO1 (statusword, position latched
+at this SYNC); the control law computes the torque for cycle k + 1 (delay 1: the drive
+applies an RPDO at the next SYNC); RPDO1 carries controlword and target torque in
+per-mille of the drive's 0x6076.
+
+Clocks: ``realtime`` sends SYNC k at t0 + k·Ts (sleep, then spin the last few hundred
+µs; GC frozen and disabled in the loop; SCHED_FIFO where permitted); ``lockstep`` sends
+the next SYNC as soon as every TPDO of the cycle is in and the RPDOs are out, so runs
+go faster than real time and the emulator's plant advances exactly one period per SYNC.
+
+An isolated missing TPDO is bridged with the observer's own prediction (counted);
+``max_missing`` in a row, a drive leaving Operation Enabled, or an EMCY ends the loop
+with a reason.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import gc
+import math
+import os
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from servohil.controller.busio import MasterPort
+from servohil.controller.law import AxisLaw
+from servohil.controller.master import Drive
+from servohil.protocol import cia402, frames
+from servohil.protocol import objects as obj
+
+SPIN_S = 3e-4  # sleep until this long before a SYNC, then spin
+LOCKSTEP_TPDO_TIMEOUT_S = 0.5
+
+
+@dataclass
+class Record:
+    """Everything the loop measured, one row per cycle."""
+
+    n: int
+    axes: tuple[str, ...]
+    counts: np.ndarray = field(init=False)
+    command_permille: np.ndarray = field(init=False)
+    fhat: np.ndarray = field(init=False)
+    statusword: np.ndarray = field(init=False)
+    bridged: np.ndarray = field(init=False)
+    sync_time: np.ndarray = field(init=False)  # perf_counter at SYNC send [s]
+    scheduled: np.ndarray = field(init=False)
+    compute_s: np.ndarray = field(init=False)  # last TPDO in -> last RPDO out
+    cycles: int = 0
+    stop_reason: str | None = None
+    late_tpdo: int = 0
+
+    def __post_init__(self) -> None:
+        shape = (self.n, len(self.axes))
+        self.counts = np.zeros(shape, dtype=np.int64)
+        self.command_permille = np.zeros(shape, dtype=np.int64)
+        self.fhat = np.zeros(shape)
+        self.statusword = np.zeros(shape, dtype=np.int64)
+        self.bridged = np.zeros(shape, dtype=bool)
+        self.sync_time = np.zeros(self.n)
+        self.scheduled = np.zeros(self.n)
+        self.compute_s = np.zeros(self.n)
+
+    def timing(self, ts: float, realtime: bool) -> dict:
+        """period_error_us, compute_us (p50/p99/p99.9/max), missed cycles and their indices."""
+        n = self.cycles
+        if n == 0:
+            return {}
+        comp = self.compute_s[:n] * 1e6
+        if realtime:
+            err = (self.sync_time[:n] - self.scheduled[:n]) * 1e6
+        else:
+            err = np.abs(np.diff(self.sync_time[:n])) * 1e6 if n > 1 else np.zeros(1)
+        missed = np.flatnonzero((err > 0.5 * ts * 1e6) if realtime else np.zeros(n, bool))
+        missed = np.union1d(missed, np.flatnonzero(self.bridged[:n].any(axis=1)))
+        wall = self.sync_time[n - 1] - self.sync_time[0] if n > 1 else 0.0
+
+        def pct(a):
+            return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
+                    "p99_9": float(np.percentile(a, 99.9)), "max": float(np.max(a))}
+
+        return {"clock": "realtime" if realtime else "lockstep",
+                ("period_error_us" if realtime else "period_us"): pct(err),
+                "compute_us": pct(comp), "cycles": n, "missed_cycles": int(missed.size),
+                "missed_cycle_indices": missed[:1000].tolist(),
+                "wall_s": float(wall), "speed_vs_realtime": float((n - 1) * ts / wall)
+                if wall > 0 else None}
+
+
+def _realtime_setup() -> None:
+    """SCHED_FIFO where permitted; silently normal priority where not."""
+    with contextlib.suppress(AttributeError, OSError):
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+
+
+def _wait_until(t: float) -> None:
+    left = t - time.perf_counter()
+    if left > SPIN_S:
+        time.sleep(left - SPIN_S)
+    while time.perf_counter() < t:
+        pass
+
+
+def run(port: MasterPort, drives: list[Drive], laws: list[AxisLaw], n: int, ts: float,
+        realtime: bool, max_missing: int = 10) -> Record:
+    rec = Record(n=n, axes=tuple(d.axis for d in drives))
+    by_cob = {d.tpdo.cob_id: i for i, d in enumerate(drives)}
+    quanta = [d.torque_quantum for d in drives]
+    two_pi = 2.0 * math.pi
+    missing_run = [0] * len(drives)
+    emcy_seen = len(port.emcy)
+    if realtime:
+        _realtime_setup()
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    sync = frames.encode_sync()
+    t0 = time.perf_counter() + 2 * ts
+    deadline_after = 0.9 * ts if realtime else LOCKSTEP_TPDO_TIMEOUT_S
+    try:
+        for k in range(n):
+            scheduled = t0 + k * ts
+            if realtime:
+                _wait_until(scheduled)
+            rec.late_tpdo += _drain_stale(port, by_cob)
+            t_sync = time.perf_counter()
+            port.send(sync)
+            rec.sync_time[k], rec.scheduled[k] = t_sync, scheduled
+            got: dict[int, dict] = {}
+            end = t_sync + deadline_after
+            while len(got) < len(drives):
+                left = end - time.perf_counter()
+                if left <= 0:
+                    break
+                msg = port.recv(left)
+                if msg is None:
+                    break
+                i = by_cob.get(msg.arbitration_id)
+                if i is None or i in got:
+                    continue
+                try:
+                    got[i] = drives[i].tpdo.decode(msg)
+                except frames.FrameError as exc:
+                    port.bad[f"tpdo1: {exc}"] += 1
+            t_rx = time.perf_counter()
+            for i, (d, law) in enumerate(zip(drives, laws, strict=True)):
+                fields = got.get(i)
+                if fields is None:
+                    missing_run[i] += 1
+                    rec.bridged[k, i] = True
+                    if missing_run[i] >= max_missing:
+                        rec.stop_reason = (f"node {d.node_id}: no TPDO for {max_missing} "
+                                           "cycles in a row (drive or emulator gone?)")
+                        break
+                    theta = float(law.xhat[0])  # bridge: the observer's own prediction
+                else:
+                    missing_run[i] = 0
+                    sw = fields[obj.STATUSWORD]
+                    rec.statusword[k, i] = sw
+                    if cia402.state_from_statusword(sw) != cia402.State.OPERATION_ENABLED:
+                        rec.stop_reason = (f"node {d.node_id}: drive left Operation Enabled "
+                                           f"({cia402.state_from_statusword(sw).value}, "
+                                           f"statusword 0x{sw:04X})")
+                        break
+                    counts = fields[obj.POSITION_ACTUAL]
+                    rec.counts[k, i] = counts
+                    theta = counts * two_pi / d.counts_per_rev
+                torque = law.step(theta, k)
+                permille = round(torque / quanta[i])
+                rec.command_permille[k, i] = permille
+                rec.fhat[k, i] = law.out[1]
+                port.send(d.rpdo.encode({obj.CONTROLWORD: cia402.ENABLE_OPERATION,
+                                         obj.TARGET_TORQUE: permille}))
+            rec.compute_s[k] = time.perf_counter() - t_rx
+            rec.cycles = k + 1
+            if rec.stop_reason is None and len(port.emcy) > emcy_seen:
+                _t, node, code = port.emcy[emcy_seen]
+                rec.stop_reason = f"node {node}: EMCY 0x{code:04X}"
+            if rec.stop_reason:
+                break
+    finally:
+        gc.enable()
+        gc.unfreeze()
+    return rec
+
+
+def _drain_stale(port: MasterPort, by_cob: dict[int, int]) -> int:
+    """TPDOs still queued before a new SYNC answer an older one: drop and count them."""
+    stale = 0
+    while True:
+        msg = port.bus.recv(timeout=0.0)
+        if msg is None:
+            return stale
+        if port._consume(msg) == "tpdo1" and msg.arbitration_id in by_cob:
+            stale += 1
+
+
+def zero_torque(port: MasterPort, drives: list[Drive]) -> None:
+    """One more cycle with zero torque, so the drives stop pushing before they disable."""
+    for d in drives:
+        port.send(d.rpdo.encode({obj.CONTROLWORD: cia402.ENABLE_OPERATION,
+                                 obj.TARGET_TORQUE: 0}))
+    port.send(frames.encode_sync())

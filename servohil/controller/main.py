@@ -1,0 +1,174 @@
+"""`servohil control`: the controller process, a CiA 402 master running PTC + DOB at 1 kHz.
+
+Boot the drives, check identity and scaling, configure mode 10 and the watchdogs,
+enable, run the cyclic loop with delay = 1 cycle, then zero torque, quick stop,
+disable and NMT pre-operational.  Exit 0 after a clean run; 1 when the run was cut
+short (a drive faulted or went silent); 2 for bad input or a drive that cannot be used.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+
+import numpy as np
+
+from servohil.controller import cyclic, master, references
+from servohil.controller.busio import MasterPort
+from servohil.controller.law import TS, AxisLaw, Settings, default_dob
+from servohil.controller.tracking import AxisRun, Run
+from servohil.errors import ServohilError
+from servohil.plant import machine
+from servohil.protocol.bus import open_bus
+
+HEARTBEAT_PERIOD_S = 0.02
+HEARTBEAT_TIMEOUT_MS = 200
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--bus", default="udp_multicast", help="bus spec INTERFACE[:CHANNEL][,k=v]")
+    p.add_argument("--model", default="model", help="the controller's model (TOML or name)")
+    p.add_argument("--reference", default="paper1",
+                   help="paper1, paper2, circle, or a CSV file of t, x, y [rad]")
+    p.add_argument("--duration", type=_positive_float, default=30.0, help="seconds")
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default="realtime")
+    p.add_argument("--dob", choices=("none", "sym", "asym"), default=None)
+    p.add_argument("--dob-gain", choices=("poly", "exact"), default="poly")
+    p.add_argument("--dob-discretisation", choices=("seed", "exact"), default="exact")
+    p.add_argument("--quantize", choices=("round", "shaped"), default="shaped",
+                   help="how the controller rounds torque to the bus's per-mille steps")
+    p.add_argument("--boot-timeout", type=_positive_float, default=10.0)
+    p.add_argument("--log-dir", default=None, help="where recordings go (next issue)")
+    p.add_argument("--json", action="store_true", help="print one JSON summary object")
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
+    return v
+
+
+class _Stop(Exception):
+    pass
+
+
+def _on_signal(signum, _frame):
+    raise _Stop(signal.Signals(signum).name)
+
+
+def main(args: argparse.Namespace) -> int:
+    model = machine.load(args.model)
+    reference = references.get(args.reference)
+    names = [a for a in ("x", "y") if a in model.axes]
+    laws: list[AxisLaw] = []
+    for name in names:
+        axis = model.axis(name)
+        dob = args.dob or default_dob(axis)
+        if dob == "asym" and not axis.friction.asymmetric:
+            raise ServohilError(f"{model.source}: axes.{name}.friction: --dob asym needs "
+                                "fc_neg and fs_neg")
+        laws.append(AxisLaw(axis, Settings(dob=dob, exact_gain=args.dob_gain == "exact",
+                                           delay=1, quantize=args.quantize,
+                                           discretisation=args.dob_discretisation)))
+    n = round(args.duration / TS)
+    tf = AxisLaw.frame_times(n, 1)
+    pos, vel = reference.at(tf)
+    for name, law in zip(names, laws, strict=True):
+        col = ("x", "y").index(name)
+        law.plan(pos[:, col], vel[:, col])
+    bus = open_bus(args.bus)
+    port = MasterPort(bus, [model.axis(a).node_id for a in names])
+    old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    drives: list[master.Drive] = []
+    rec = None
+    enabled = False
+    interrupted = None
+    try:
+        master.boot(port, args.boot_timeout)
+        for name in names:
+            drives.append(master.inspect(port, model.axis(name).node_id, name))
+        for d, law in zip(drives, laws, strict=True):
+            law.quantum = d.torque_quantum if law.quantum else 0.0
+            master.configure(port, d, 1000 if args.clock == "realtime" else 0,
+                             HEARTBEAT_TIMEOUT_MS)
+        port.heartbeat_period = HEARTBEAT_PERIOD_S
+        master.start(port, [d.node_id for d in drives])
+        for d in drives:
+            enabled = True
+            master.enable(port, d.node_id)
+            laws[drives.index(d)].reset(0.0)
+        rec = cyclic.run(port, drives, laws, n, TS, args.clock == "realtime")
+    except _Stop as stop:
+        interrupted = str(stop)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        if enabled:
+            cyclic.zero_torque(port, drives)
+            problems = master.stop(port, [d.node_id for d in drives])
+            for p in problems:
+                print(f"servohil control: while stopping: {p}", file=sys.stderr)
+        port.heartbeat_period = None
+        bus.shutdown()
+    summary = _summary(args, model, reference, drives, laws, rec, port)
+    if interrupted:
+        summary["stop_reason"] = f"interrupted by {interrupted}"
+    print(json.dumps(summary, sort_keys=True) if args.json else _human(summary))
+    if rec is not None and rec.stop_reason:
+        print(f"servohil control: stopped: {rec.stop_reason}", file=sys.stderr)
+        return 1
+    return 130 if interrupted == "SIGINT" else 0
+
+
+def _summary(args, model, reference, drives, laws, rec, port: MasterPort) -> dict:
+    out: dict = {"drives": [d.as_dict() for d in drives]}
+    if rec is not None and rec.cycles:
+        t = np.arange(rec.cycles) * TS
+        ref = reference.at(t)[0]
+        axes = {}
+        for i, d in enumerate(drives):
+            col = ("x", "y").index(d.axis)
+            axes[d.axis] = AxisRun(t=t, ref=ref[:, col], cpr=d.counts_per_rev,
+                                   data={"counts": rec.counts[: rec.cycles, i].astype(float)})
+        out.update(Run.of(axes, {a: model.axis(a).screw_constant for a in axes}).summary())
+        out["timing"] = rec.timing(TS, args.clock == "realtime")
+        out["stop_reason"] = rec.stop_reason
+        out["late_tpdo"] = rec.late_tpdo
+        out["bridged_tpdo"] = int(rec.bridged[: rec.cycles].sum())
+    out["frames"] = {"sent": dict(port.sent), "received": dict(port.received),
+                     "ignored": dict(port.ignored), "bad": dict(port.bad)}
+    out["emcy"] = [[node, f"0x{code:04X}"] for _t, node, code in port.emcy]
+    out["settings"] = {"model": model.source, "reference": reference.name,
+                       "duration_s": args.duration, "clock": args.clock, "delay_cycles": 1,
+                       "quantize": args.quantize,
+                       "dob": {law.axis.name: law.settings.dob for law in laws},
+                       "dob_gain": args.dob_gain,
+                       "dob_discretisation": args.dob_discretisation, "bus": args.bus}
+    return out
+
+
+def _human(s: dict) -> str:
+    lines = [f"{s['settings']['reference']}, {s['settings']['clock']}, bus {s['settings']['bus']}"]
+    for name, a in s.get("axes", {}).items():
+        lines.append(f"  axis {name}: RMS error {a['rms_error_counts']:.2f} counts, "
+                     f"max {a['max_error_counts']:.1f} counts")
+    if "contour" in s:
+        lines.append(f"  contour error: RMS {s['contour']['rms_um']:.4f} um, "
+                     f"max {s['contour']['max_um']:.4f} um")
+    tm = s.get("timing")
+    if tm:
+        key = "period_error_us" if tm["clock"] == "realtime" else "period_us"
+        lines.append(f"  {tm['cycles']} cycles, {key} p50 {tm[key]['p50']:.1f} p99 "
+                     f"{tm[key]['p99']:.1f} max {tm[key]['max']:.1f}, compute p99 "
+                     f"{tm['compute_us']['p99']:.1f} us, missed {tm['missed_cycles']}, "
+                     f"{tm['speed_vs_realtime'] or 0:.1f}x real time")
+    if s.get("stop_reason"):
+        lines.append(f"  stopped: {s['stop_reason']}")
+    return "\n".join(lines)
+

@@ -1,0 +1,183 @@
+"""The CiA 402 master's set-up and tear-down of its drives, over SDO and NMT.
+
+Boot (CiA 301 7.3.2): NMT reset communication to all nodes, then wait for every
+drive's boot-up message.  Identity (0x1000 must be a CiA 402 drive, 0x6502 must offer
+cyclic synchronous torque) and scaling (0x608F encoder resolution, 0x6076 rated torque,
+0x6072 max torque) are read before anything is enabled.  Enable (CiA 402 6.3): fault
+reset if needed, then shutdown → switch on → enable operation, each checked in the
+statusword.  Stop: quick stop, disable voltage, NMT pre-operational.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+from servohil.controller.busio import MASTER_NODE_ID, MasterPort
+from servohil.errors import ServohilError
+from servohil.protocol import cia402, frames
+from servohil.protocol import objects as obj
+from servohil.protocol.od import DataType, OdValues, load_od
+from servohil.protocol.pdo import RPDO1, TPDO1, PdoLayout
+
+CIA402_PROFILE = 0x0192  # device type low word: device profile 402
+STATE_TIMEOUT_S = 1.0
+OD = load_od()
+
+
+@dataclass
+class Drive:
+    """What the master learned about one drive before enabling it."""
+
+    node_id: int
+    axis: str
+    device_type: int = 0
+    supported_modes: int = 0
+    identity: tuple[int, int, int, int] = (0, 0, 0, 0)
+    name: str = ""
+    counts_per_rev: int = 0
+    rated_mnm: int = 0
+    max_permille: int = 0
+    tpdo: PdoLayout | None = None
+    rpdo: PdoLayout | None = None
+
+    @property
+    def torque_quantum(self) -> float:
+        """One per-mille step of 0x6076 in N m (the same expression as the drive's)."""
+        return (self.rated_mnm / 1000.0) / 1000.0
+
+    def as_dict(self) -> dict:
+        return {"node_id": self.node_id, "axis": self.axis,
+                "device_type": f"0x{self.device_type:08X}",
+                "supported_modes": f"0x{self.supported_modes:08X}",
+                "identity": [f"0x{v:08X}" for v in self.identity], "name": self.name,
+                "counts_per_rev": self.counts_per_rev, "rated_torque_mNm": self.rated_mnm,
+                "max_torque_permille": self.max_permille}
+
+
+def boot(port: MasterPort, timeout: float = 10.0) -> None:
+    """Reset communication on all nodes and wait for every drive's boot-up."""
+    port.bootups.clear()
+    deadline = time.monotonic() + timeout
+    next_reset = 0.0
+    while not port.nodes <= port.bootups:
+        now = time.monotonic()
+        if now >= deadline:
+            missing = sorted(port.nodes - port.bootups)
+            raise ServohilError(f"no boot-up from node(s) {missing} within {timeout:g} s "
+                                "(is the emulator or the drive on this bus?)")
+        if now >= next_reset:
+            port.send(frames.encode_nmt(frames.NmtCommand.RESET_COMMUNICATION, 0))
+            next_reset = now + 1.0
+        port.recv(min(0.05, deadline - now), want=("heartbeat",))
+
+
+def _read_int(port: MasterPort, node: int, key: tuple[int, int]) -> int:
+    return int(port.read(node, key[0], key[1], OD[key].data_type))
+
+
+def _layout(port: MasterPort, node: int, channel) -> PdoLayout:
+    """The drive's current PDO layout, read over SDO."""
+    values = OdValues(OD, node)
+    values.set(channel.communication_index, 1,
+               _read_int(port, node, (channel.communication_index, 1)))
+    count = _read_int(port, node, (channel.mapping_index, 0))
+    values.set(channel.mapping_index, 0, count)
+    for sub in range(1, count + 1):
+        values.set(channel.mapping_index, sub, _read_int(port, node, (channel.mapping_index, sub)))
+    try:
+        return PdoLayout.from_values(values, channel)
+    except ValueError as exc:
+        raise ServohilError(f"node {node}: {exc}") from None
+
+
+def inspect(port: MasterPort, node: int, axis: str) -> Drive:
+    """Identity and scaling; refuses a drive that cannot do cyclic synchronous torque."""
+    d = Drive(node_id=node, axis=axis)
+    d.device_type = _read_int(port, node, (0x1000, 0))
+    if d.device_type & 0xFFFF != CIA402_PROFILE:
+        raise ServohilError(f"node {node}: device type 0x{d.device_type:08X} is not a CiA 402 "
+                            "drive (0x1000 low word must be 0x0192)")
+    d.supported_modes = _read_int(port, node, obj.SUPPORTED_DRIVE_MODES)
+    if not d.supported_modes & obj.CST_SUPPORTED_BIT:
+        raise ServohilError(f"node {node}: 0x6502 = 0x{d.supported_modes:08X} does not offer "
+                            "cyclic synchronous torque (bit 9)")
+    d.identity = tuple(_read_int(port, node, (0x1018, s)) for s in range(1, 5))  # type: ignore[assignment]
+    d.name = str(port.read(node, *obj.DEVICE_NAME, DataType.VISIBLE_STRING))
+    increments = _read_int(port, node, obj.ENCODER_INCREMENTS)
+    revolutions = _read_int(port, node, obj.MOTOR_REVOLUTIONS)
+    if increments <= 0 or revolutions != 1:
+        raise ServohilError(f"node {node}: encoder resolution 0x608F = {increments}/"
+                            f"{revolutions}; expected increments per 1 revolution")
+    d.counts_per_rev = increments
+    d.rated_mnm = _read_int(port, node, obj.RATED_TORQUE)
+    if d.rated_mnm <= 0:
+        raise ServohilError(f"node {node}: rated torque 0x6076 = {d.rated_mnm} mN m")
+    d.max_permille = _read_int(port, node, obj.MAX_TORQUE)
+    d.tpdo = _layout(port, node, TPDO1)
+    d.rpdo = _layout(port, node, RPDO1)
+    for layout, need in ((d.tpdo, (obj.STATUSWORD, obj.POSITION_ACTUAL)),
+                         (d.rpdo, (obj.CONTROLWORD, obj.TARGET_TORQUE))):
+        missing = [k for k in need if k not in layout.keys]
+        if missing or not layout.valid:
+            raise ServohilError(f"node {node}: {layout.channel.name} does not map "
+                                f"{[f'0x{k[0]:04X}' for k in missing]} or is not valid")
+    return d
+
+
+def configure(port: MasterPort, d: Drive, cycle_us: int, heartbeat_ms: int) -> None:
+    """Mode 10, synchronous PDOs, and the communication watchdogs (armed by us)."""
+    node = d.node_id
+    port.write(node, *obj.MODES_OF_OPERATION, DataType.INTEGER8, obj.MODE_CYCLIC_SYNCHRONOUS_TORQUE)
+    mode = _read_int(port, node, obj.MODES_OF_OPERATION_DISPLAY)
+    if mode != obj.MODE_CYCLIC_SYNCHRONOUS_TORQUE:
+        raise ServohilError(f"node {node}: modes of operation display 0x6061 = {mode}, not 10")
+    port.write(node, *obj.TARGET_TORQUE, DataType.INTEGER16, 0)
+    port.write(node, *obj.COMMUNICATION_CYCLE_PERIOD, DataType.UNSIGNED32, cycle_us)
+    port.write(node, *obj.ABORT_CONNECTION_OPTION, DataType.INTEGER16, 1)  # fault
+    port.write(node, *obj.CONSUMER_HEARTBEAT_TIME, DataType.UNSIGNED32,
+               obj.consumer_heartbeat_entry(MASTER_NODE_ID, heartbeat_ms))
+
+
+def state(port: MasterPort, node: int) -> cia402.State:
+    return cia402.state_from_statusword(_read_int(port, node, obj.STATUSWORD))
+
+
+def _command(port: MasterPort, node: int, controlword: int, want: cia402.State) -> None:
+    port.write(node, *obj.CONTROLWORD, DataType.UNSIGNED16, controlword)
+    deadline = time.monotonic() + STATE_TIMEOUT_S
+    while (now := state(port, node)) != want:
+        if time.monotonic() > deadline:
+            raise ServohilError(f"node {node}: controlword 0x{controlword:04X} left the drive "
+                                f"in {now.value}, expected {want.value}")
+        time.sleep(0.005)
+
+
+def enable(port: MasterPort, node: int) -> None:
+    """Walk the CiA 402 state machine to Operation Enabled (fault reset first if needed)."""
+    s = state(port, node)
+    if s in (cia402.State.FAULT, cia402.State.FAULT_REACTION_ACTIVE):
+        port.write(node, *obj.CONTROLWORD, DataType.UNSIGNED16, cia402.DISABLE_VOLTAGE)
+        _command(port, node, cia402.FAULT_RESET, cia402.State.SWITCH_ON_DISABLED)
+    _command(port, node, cia402.SHUTDOWN, cia402.State.READY_TO_SWITCH_ON)
+    _command(port, node, cia402.SWITCH_ON, cia402.State.SWITCHED_ON)
+    _command(port, node, cia402.ENABLE_OPERATION, cia402.State.OPERATION_ENABLED)
+
+
+def start(port: MasterPort, nodes) -> None:
+    for node in nodes:
+        port.send(frames.encode_nmt(frames.NmtCommand.START, node))
+
+
+def stop(port: MasterPort, nodes) -> list[str]:
+    """Quick stop, disable voltage, NMT pre-operational; returns problems met (best effort)."""
+    problems = []
+    for node in nodes:
+        for cw in (cia402.QUICK_STOP, cia402.DISABLE_VOLTAGE):
+            try:
+                port.write(node, *obj.CONTROLWORD, DataType.UNSIGNED16, cw)
+            except ServohilError as exc:
+                problems.append(str(exc))
+                break
+        port.send(frames.encode_nmt(frames.NmtCommand.ENTER_PRE_OPERATIONAL, node))
+    return problems

@@ -1,0 +1,63 @@
+"""Tracking and contour error of a run, the figures every command reports.
+
+Shared by the offline loop (`servohil simulate`) and the bus controller
+(`servohil control`), so both report the same numbers the same way.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from servohil.controller.contour import contour_error
+
+
+@dataclass
+class AxisRun:
+    t: np.ndarray
+    ref: np.ndarray  # rad
+    cpr: int
+    data: dict[str, np.ndarray] = field(default_factory=dict)
+
+    @property
+    def ref_counts(self) -> np.ndarray:
+        return self.ref * self.cpr / (2 * math.pi)
+
+    @property
+    def error_counts(self) -> np.ndarray:
+        """Tracking error r − θ_measured in encoder counts."""
+        return self.ref_counts - self.data["counts"]
+
+
+@dataclass
+class Run:
+    axes: dict[str, AxisRun]
+    contour_um: np.ndarray | None
+    contour_counts: np.ndarray | None
+
+    @classmethod
+    def of(cls, axes: dict[str, AxisRun], screw_constant: dict[str, float]) -> Run:
+        """Joins the axes: contour error in µm of table travel and in counts (of X)."""
+        if set(axes) != {"x", "y"}:
+            return cls(axes, None, None)
+        x, y = axes["x"], axes["y"]
+        to_m = [screw_constant[n] * 2 * math.pi / axes[n].cpr for n in ("x", "y")]
+        meas = np.column_stack([x.data["counts"] * to_m[0], y.data["counts"] * to_m[1]])
+        path = np.column_stack([x.ref * screw_constant["x"], y.ref * screw_constant["y"]])
+        d_m = contour_error(meas, path)
+        return cls(axes, d_m * 1e6, d_m / to_m[0])
+
+    def summary(self) -> dict:
+        out: dict = {"axes": {}}
+        for name, a in self.axes.items():
+            e = a.error_counts
+            out["axes"][name] = {"rms_error_counts": float(np.sqrt(np.mean(e**2))),
+                                 "max_error_counts": float(np.max(np.abs(e)))}
+        if self.contour_um is not None:
+            out["contour"] = {"rms_um": float(np.sqrt(np.mean(self.contour_um**2))),
+                              "max_um": float(np.max(self.contour_um)),
+                              "rms_counts": float(np.sqrt(np.mean(self.contour_counts**2))),
+                              "max_counts": float(np.max(self.contour_counts))}
+        return out
