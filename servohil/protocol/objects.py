@@ -46,3 +46,6 @@ def consumer_heartbeat_entry(node_id: int, time_ms: int) -> int:
 def split_consumer_heartbeat_entry(value: int) -> tuple[int, int]:
     """(node id, time in ms) of a 0x1016 value; time 0 or node 0 means unused."""
     return (value >> HEARTBEAT_CONSUMER_NODE_SHIFT) & 0x7F, value & 0xFFFF
+
+COMMUNICATION_TIMEOUT_PERIODS = (0x2100, 0)
+"""Manufacturer object: SYNC/RPDO watchdog in periods of 0x1006 (0 = off; default 20)."""

@@ -1,0 +1,85 @@
+"""`servohil emulate`: the drive emulator alone, two CiA 402 drives and their plants.
+
+SIGTERM and SIGINT stop it cleanly: torque 0, the summary printed, exit 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import signal
+import sys
+
+from servohil.errors import ServohilError
+from servohil.plant import machine
+from servohil.protocol.bus import DEFAULT_BUS_SPEC, open_bus
+
+from .clock import CLOCKS, make_clock
+from .process import Emulator
+
+
+def _positive(kind: type) -> object:
+    def parse(text: str) -> float | int:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"expected {'an integer' if kind is int else 'a number'}, got {text!r}"
+            ) from None
+        if not value > 0 or value != value or value == float("inf"):
+            raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
+        return value
+
+    return parse
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--bus", default=DEFAULT_BUS_SPEC,
+                        help="INTERFACE[:CHANNEL][,key=value...] (default: udp_multicast, "
+                             "host-local)")
+    parser.add_argument("--plant", default="plant",
+                        help="true plant description (TOML, or a shipped name)")
+    parser.add_argument("--clock", choices=tuple(CLOCKS), default="realtime",
+                        help="lockstep: one period of plant time per SYNC; realtime: the "
+                             "wall time between SYNCs (default)")
+    parser.add_argument("--period", type=_positive(float), default=0.001,
+                        help="lockstep plant step [s] while 0x1006 is 0 (default 0.001)")
+    parser.add_argument("--substeps", type=_positive(int), default=10,
+                        help="plant integration sub-steps per period (default 10)")
+    parser.add_argument("--json", action="store_true", help="print one JSON summary at exit")
+    parser.add_argument("--exit-after", type=_positive(float), default=None, metavar="S",
+                        help="stop after S seconds of wall time")
+    parser.add_argument("--idle-exit", type=_positive(float), default=None, metavar="S",
+                        help="stop when no frame arrived for S seconds")
+
+
+def main(args: argparse.Namespace) -> int:
+    if args.clock not in CLOCKS:
+        raise ServohilError(f"--clock {args.clock!r}: expected one of {', '.join(CLOCKS)}")
+    plant = machine.load(args.plant)
+    clock = make_clock(args.clock, args.period, args.substeps)
+    bus = open_bus(args.bus)
+    try:
+        emulator = Emulator(bus, plant, clock)
+        previous = {sig: signal.signal(sig, lambda *_: emulator.stop())
+                    for sig in (signal.SIGTERM, signal.SIGINT)}
+        gc.collect()
+        gc.freeze()  # start-up objects out of the collector's way: shorter pauses
+        try:
+            emulator.run(exit_after=args.exit_after, idle_exit=args.idle_exit)
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+    finally:
+        bus.shutdown()
+    summary = emulator.summary()
+    if args.json:
+        json.dump(summary, sys.stdout)
+        sys.stdout.write("\n")
+    else:
+        nodes = ", ".join(f"node {i}: {n['nmt']}, {n['cia402']}"
+                          for i, n in summary["nodes"].items())
+        print(f"emulate: {summary['syncs']} SYNCs, plant time {summary['plant_time_s']:.3f} s, "
+              f"{sum(summary['frames']['bad'].values())} bad frames; {nodes}")
+    return 0

@@ -1,0 +1,290 @@
+"""The emulator's bus loop: one thread, one bus, the drive nodes of one machine.
+
+Frames are routed by COB-ID to what the nodes consume (NMT 0x000, SYNC 0x080, RPDO1,
+SDO 0x600+id, the heartbeats of configured producers); the node's own frames that a
+multicast bus loops back are counted as echoes; everything else, and any frame a decoder
+refuses, is counted as bad by reason and dropped: no frame stops the loop.
+
+The loop blocks in `bus.recv(timeout)` until the next timer (heartbeat, watchdog) or at
+most MAX_WAIT_S, never polling with timeout 0. On SYNC it samples every node and sends the
+TPDOs first, then applies the RPDOs, so the SYNC -> TPDO turnaround stays short.
+
+In-process use (tests):
+
+    emulator = Emulator(can.Bus(interface="virtual", channel=ch), machine.load("plant"),
+                        make_clock("lockstep", 0.001, 10))
+    with running(emulator):          # run() on a thread; boot-up sent when it returns
+        ...                          # talk to it over another bus on channel `ch`
+    emulator.summary()
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Iterator
+from functools import partial
+
+import can
+import numpy as np
+
+from servohil.plant import dynamics
+from servohil.plant.machine import Machine
+from servohil.protocol.frames import (
+    NMT_COB_ID,
+    SYNC_COB_ID,
+    FrameError,
+    decode_heartbeat,
+    decode_nmt,
+    decode_sdo_request,
+    decode_sync,
+)
+
+from .clock import Clock
+from .drive import DriveNode, Ignored, Out
+from .events import EventLog
+
+MAX_WAIT_S = 0.005
+"""Longest single wait in recv (the loop re-checks stop requests and timers this often)."""
+TURNAROUND_BINS_US = 10_000
+
+FrameHook = Callable[[str, can.Message, float], None]
+"""on_frame(direction "rx"/"tx", message, monotonic time)"""
+
+
+class Emulator:
+    """The drive nodes of `machine` (one per axis, its node id) on `bus`."""
+
+    def __init__(self, bus: can.BusABC, machine: Machine, clock: Clock,
+                 t0: float | None = None) -> None:
+        self.bus = bus
+        self.clock = clock
+        self.t0 = time.monotonic() if t0 is None else t0
+        axes = sorted(machine.axes.values(), key=lambda a: a.node_id)
+        self.nodes: dict[int, DriveNode] = {
+            a.node_id: DriveNode(a, clock, EventLog(a.node_id, self.t0)) for a in axes
+        }
+        self._node_list = tuple(self.nodes.values())
+        for node in self._node_list:
+            node.on_cob_ids_changed = self._rebuild_routes
+            _warm_up(node)
+        self.received: Counter[str] = Counter()
+        self.sent: Counter[str] = Counter()
+        self.bad: Counter[str] = Counter()
+        self.syncs = 0
+        self.on_frame: FrameHook | None = None
+        self.started = threading.Event()
+        """Set once the boot-up messages are out (for tests that start `run` on a thread)."""
+        self._stop = threading.Event()
+        self._turnaround = np.zeros(TURNAROUND_BINS_US + 1, dtype=np.int64)
+        self._turnaround_max = 0.0
+        self._last_rx = self.t0
+        self._rebuild_routes()
+
+    # --- routing ---------------------------------------------------------------------
+
+    def _rebuild_routes(self) -> None:
+        routes: dict[int, tuple[str, Callable[[can.Message, float], None]]] = {
+            NMT_COB_ID: ("nmt", self._on_nmt),
+            SYNC_COB_ID: ("sync", self._on_sync),
+        }
+        consumers: dict[int, list[DriveNode]] = {}
+        produced: set[int] = set()
+        for node in self._node_list:
+            for cob_id, kind in node.consumed_cob_ids().items():
+                if kind == "heartbeat":
+                    consumers.setdefault(cob_id, []).append(node)
+                elif kind == "sdo":
+                    routes[cob_id] = (kind, partial(self._on_sdo, node))
+                else:
+                    routes[cob_id] = (kind, partial(self._on_rpdo, node))
+            produced |= node.produced_cob_ids()
+        for cob_id, nodes in consumers.items():
+            routes.setdefault(cob_id, ("heartbeat", partial(self._on_heartbeat, tuple(nodes))))
+        self._routes = routes
+        self._produced = frozenset(produced - routes.keys())
+
+    def handle(self, msg: can.Message, now: float) -> None:
+        """Take one received frame (never raises for a frame)."""
+        if self.on_frame is not None:
+            self.on_frame("rx", msg, now)
+        if msg.is_error_frame:
+            self.bad["error_frame"] += 1
+            return
+        if msg.is_remote_frame:
+            self.bad["remote_frame"] += 1
+            return
+        if msg.is_extended_id:
+            self.bad["extended_id"] += 1
+            return
+        route = self._routes.get(msg.arbitration_id)
+        if route is None:
+            if msg.arbitration_id in self._produced:
+                self.received["echo"] += 1
+            else:
+                self.bad["unknown_cob_id"] += 1
+                self._last_rx = now
+            return
+        kind, handler = route
+        self.received[kind] += 1
+        self._last_rx = now
+        try:
+            handler(msg, now)
+        except Ignored as ignored:
+            self.bad[ignored.reason] += 1
+            self._send(ignored.out, now)
+        except FrameError:
+            self.bad[f"{kind}_malformed"] += 1
+        except Exception as exc:  # a frame must never stop the emulator
+            self.bad["internal_error"] += 1
+            for node in self._node_list:
+                node.events.record(now, "internal_error", f"{type(exc).__name__}: {exc}")
+
+    def _on_nmt(self, msg: can.Message, now: float) -> None:
+        request = decode_nmt(msg)
+        for node in self._node_list:
+            self._send(node.handle_nmt(request, now), now)
+
+    def _on_sync(self, msg: can.Message, now: float) -> None:
+        decode_sync(msg)
+        self.syncs += 1
+        for node in self._node_list:
+            self._send(node.sync_sample(now), now)
+        took = time.monotonic() - now
+        self._turnaround[min(int(took * 1e6), TURNAROUND_BINS_US)] += 1
+        self._turnaround_max = max(self._turnaround_max, took)
+        for node in self._node_list:
+            self._send(node.sync_apply(now), now)
+
+    def _on_rpdo(self, node: DriveNode, msg: can.Message, now: float) -> None:
+        self._send(node.handle_rpdo(msg, now), now)
+
+    def _on_sdo(self, node: DriveNode, msg: can.Message, now: float) -> None:
+        _, payload = decode_sdo_request(msg)
+        self._send(node.handle_sdo(payload, now), now)
+
+    def _on_heartbeat(self, nodes: tuple[DriveNode, ...], msg: can.Message, now: float) -> None:
+        heartbeat = decode_heartbeat(msg)
+        for node in nodes:
+            self._send(node.handle_heartbeat(heartbeat, now), now)
+
+    def _send(self, out: Out, now: float) -> None:
+        for kind, msg in out:
+            try:
+                self.bus.send(msg)
+            except (can.CanError, OSError):
+                self.bad["send_failed"] += 1
+                continue
+            self.sent[kind] += 1
+            if self.on_frame is not None:
+                self.on_frame("tx", msg, now)
+
+    # --- the loop --------------------------------------------------------------------
+
+    def stop(self) -> None:
+        """Ask `run` to finish (thread- and signal-safe)."""
+        self._stop.set()
+
+    def boot(self, now: float) -> None:
+        """Every node sends its boot-up message and enters NMT pre-operational."""
+        for node in self._node_list:
+            self._send(node.boot(now), now)
+        self._last_rx = now
+
+    def run(self, exit_after: float | None = None, idle_exit: float | None = None) -> None:
+        """Boot the nodes and serve the bus until `stop`, `exit_after` seconds of wall time,
+        or `idle_exit` seconds without a frame; then zero the torques."""
+        start = time.monotonic()
+        self.boot(start)
+        self.started.set()
+        stop_at = start + exit_after if exit_after is not None else math.inf
+        failures = 0
+        now = start
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if now >= stop_at or (idle_exit is not None and now - self._last_rx >= idle_exit):
+                break
+            deadline = min([node.deadline() for node in self._node_list])
+            if deadline <= now:
+                self.poll(now)
+                continue
+            try:
+                msg = self.bus.recv(min(MAX_WAIT_S, deadline - now, stop_at - now))
+                failures = 0
+            except Exception:  # an undecodable datagram, a bus hiccup
+                self.bad["undecodable"] += 1
+                failures += 1
+                if failures > 3:
+                    time.sleep(MAX_WAIT_S)
+                continue
+            if msg is not None:
+                now = time.monotonic()
+                self.handle(msg, now)
+        now = time.monotonic()
+        for node in self._node_list:
+            self._send(node.shutdown(now), now)
+
+    def poll(self, now: float) -> None:
+        """Run the nodes' timers (heartbeats, watchdogs) as of `now`."""
+        for node in self._node_list:
+            self._send(node.poll(now), now)
+
+    # --- reporting -------------------------------------------------------------------
+
+    def turnaround_us(self) -> dict[str, float]:
+        """In-process SYNC receipt -> last TPDO handed to the bus, in µs."""
+        hist = self._turnaround
+        n = int(hist.sum())
+        if n == 0:
+            return {"n": 0}
+        cumulative = np.cumsum(hist)
+        centres = np.arange(hist.size) + 0.5
+
+        def quantile(q: float) -> float:
+            return float(np.searchsorted(cumulative, q * n))
+
+        return {
+            "n": n,
+            "mean": round(float((hist * centres).sum() / n), 1),
+            "p50": quantile(0.5),
+            "p99": quantile(0.99),
+            "max": round(self._turnaround_max * 1e6, 1),
+        }
+
+    def summary(self) -> dict:
+        return {
+            "frames": {
+                "received": dict(self.received),
+                "sent": dict(self.sent),
+                "bad": dict(self.bad),
+            },
+            "syncs": self.syncs,
+            "clock": self.clock.name,
+            "plant_time_s": max((n.plant_time for n in self._node_list), default=0.0),
+            "sync_turnaround_us": self.turnaround_us(),
+            "nodes": {str(i): node.summary() for i, node in self.nodes.items()},
+        }
+
+
+def _warm_up(node: DriveNode) -> None:
+    """Compile (or load from cache) the plant kernels before the first SYNC."""
+    scratch = np.zeros(3)
+    dynamics.advance(scratch, 0.0, 1e-3, 1, node.p, node.cog)
+    dynamics.encoder_counts(0.0, node.p)
+
+
+@contextlib.contextmanager
+def running(emulator: Emulator, **run_kwargs: float | None) -> Iterator[Emulator]:
+    """Run `emulator.run(**run_kwargs)` on a thread; stop and join it on exit."""
+    thread = threading.Thread(target=emulator.run, kwargs=run_kwargs, daemon=True,
+                              name="servohil-emulator")
+    thread.start()
+    emulator.started.wait(10.0)
+    try:
+        yield emulator
+    finally:
+        emulator.stop()
+        thread.join(10.0)
