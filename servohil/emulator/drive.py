@@ -16,9 +16,13 @@ At each SYNC (CiA 301 7.2.2.2 synchronous PDOs, transmission type 1..240), in th
 So the torque computed from the position latched at SYNC k acts from SYNC k+1, as in
 `servohil simulate --delay 1`, and a lockstep run reproduces it bit for bit.
 
-Communication watchdogs (armed only by the master, CiA 301 leaves them off by default):
-SYNC or RPDO1 missing for 0x2100 periods of 0x1006 while Operation Enabled, and the
-heartbeat consumer 0x1016 (CiA 301 7.2.8.3.2.2, armed by the producer's first heartbeat).
+Communication watchdogs (armed only by the master, CiA 301 leaves them off by default),
+with N = 0x2100 (0 = off) and T = 0x1006 (0 = off), while Operation Enabled:
+no SYNC for N·T of wall time; N SYNCs in a row without an RPDO1 between them (armed by
+the first RPDO1 since NMT start, so a master that controls by SDO only is not watched;
+counted in SYNCs so that it fires only while SYNC runs and a lost master is reported as
+SYNC loss); and in any state the heartbeat consumer 0x1016 (CiA 301 7.2.8.3.2.2, armed
+by the producer's first heartbeat, wall time).
 Each sends an EMCY (0x8100, 0x8250, 0x8130), sets 0x603F/0x1001 and reacts as the abort
 connection option code 0x6007 says (CiA 402 6.2.1: 0 none, 1 fault, 2 disable voltage,
 3 quick stop).  The emulator has no speed loop, so every quick stop or fault reaction is
@@ -165,7 +169,7 @@ class DriveNode:
         self._configure_consumer()
         self._configure_watchdog(now)
         self._sync_last = -math.inf
-        self._rpdo_last = -math.inf
+        self._syncs_without_rpdo = 0
         self._rpdo_seen = False
 
     def _read_layouts(self) -> None:
@@ -194,9 +198,10 @@ class DriveNode:
 
     def _configure_watchdog(self, now: float) -> None:
         cycle = self.values.get_int(*obj.COMMUNICATION_CYCLE_PERIOD)
-        periods = self.values.get_int(*obj.COMMUNICATION_TIMEOUT_PERIODS)
-        self._watch_s = cycle * 1e-6 * periods
+        self._watch_periods = self.values.get_int(*obj.COMMUNICATION_TIMEOUT_PERIODS)
+        self._watch_s = cycle * 1e-6 * self._watch_periods
         self._watch_since = now
+        self._syncs_without_rpdo = 0
 
     def consumed_cob_ids(self) -> dict[int, str]:
         """COB-ID -> frame class of what this node takes from the bus (besides NMT, SYNC)."""
@@ -358,7 +363,7 @@ class DriveNode:
         except PdoLengthError as exc:
             self._emcy(now, exc.emcy_code, self.values.get_int(*obj.ERROR_REGISTER))
             raise Ignored("rpdo_length", self._flush()) from None
-        self._rpdo_last = now
+        self._syncs_without_rpdo = 0
         self._rpdo_seen = True
         if self._comm_error == "rpdo":
             self._clear_comm_error(now)
@@ -405,7 +410,12 @@ class DriveNode:
         if self.nmt is None:
             return self._flush()
         fields, self._pending = self._pending, None
-        if fields is not None:
+        if fields is None:
+            if self._rpdo_watch_armed():
+                self._syncs_without_rpdo += 1
+                if self._syncs_without_rpdo >= self._watch_periods:
+                    self._timeout("rpdo", now)
+        else:
             for key, value in fields.items():
                 if key == obj.CONTROLWORD:
                     self._controlword(value, now)
@@ -483,6 +493,7 @@ class DriveNode:
         self.events.record(now, "cia402", f"{old.value} -> {new.value} ({number}, {why})")
         if new is State.OPERATION_ENABLED:
             self._watch_since = now
+            self._syncs_without_rpdo = 0
         if number == 15:  # fault reset: the errors are acknowledged
             self._comm_error = None
             self._clear_error(now)
@@ -562,19 +573,22 @@ class DriveNode:
                 self._clear_comm_error(now)
         return self._flush()
 
+    def _watchdog_armed(self) -> bool:
+        return (
+            self._watch_s > 0.0
+            and self.state is State.OPERATION_ENABLED
+            and self._comm_error is None
+            and self.nmt in (NmtState.PRE_OPERATIONAL, NmtState.OPERATIONAL)
+        )
+
+    def _rpdo_watch_armed(self) -> bool:
+        return self._rpdo_seen and self.nmt is NmtState.OPERATIONAL and self._watchdog_armed()
+
     def _watchdog_deadline(self) -> float:
-        """When the SYNC/RPDO watchdog fires (inf: not armed)."""
-        if (
-            self._watch_s <= 0.0
-            or self.state is not State.OPERATION_ENABLED
-            or self._comm_error is not None
-            or self.nmt not in (NmtState.PRE_OPERATIONAL, NmtState.OPERATIONAL)
-        ):
+        """When the SYNC watchdog fires (inf: not armed)."""
+        if not self._watchdog_armed():
             return math.inf
-        deadline = max(self._sync_last, self._watch_since) + self._watch_s
-        if self._rpdo_seen and self.nmt is NmtState.OPERATIONAL:
-            deadline = min(deadline, max(self._rpdo_last, self._watch_since) + self._watch_s)
-        return deadline
+        return max(self._sync_last, self._watch_since) + self._watch_s
 
     def deadline(self) -> float:
         """The next time `poll` has something to do (monotonic seconds; inf: nothing)."""
@@ -594,8 +608,7 @@ class DriveNode:
             self._hb_last = None  # re-armed by the next heartbeat (CiA 301 7.2.8.3.2.2)
             self._timeout("heartbeat", now)
         if now > self._watchdog_deadline():
-            sync_late = now > max(self._sync_last, self._watch_since) + self._watch_s
-            self._timeout("sync" if sync_late else "rpdo", now)
+            self._timeout("sync", now)
         return self._flush()
 
     def shutdown(self, now: float) -> Out:
