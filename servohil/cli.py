@@ -74,6 +74,21 @@ def _build_parser() -> argparse.ArgumentParser:
     _add_loop_options(sim)
     sim.add_argument("--json", action="store_true", help="print one JSON object")
 
+    from servohil.emulator import main as emulator_main
+
+    emulator_main.add_arguments(sub.add_parser(
+        "emulate", help="the drive emulator alone: two CiA 402 drives and their plants"))
+
+    from servohil import runner
+
+    runner.add_arguments(sub.add_parser(
+        "run", help="emulator + controller as two processes on a fresh bus"))
+
+    from servohil.controller import main as controller_main
+
+    controller_main.add_arguments(sub.add_parser(
+        "control", help="the controller alone: a CiA 402 master running PTC + DOB"))
+
     paper = sub.add_parser("paper", help="reproduce the seed's figures 4-7 and a table of errors")
     paper.add_argument("--out", default="paper", help="output directory")
     paper.add_argument("--duration", type=_positive_float, default=30.0, help="seconds per run")
@@ -138,7 +153,26 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"simulate": _cmd_simulate, "paper": _cmd_paper}
+def _cmd_emulate(args: argparse.Namespace) -> int:
+    from servohil.emulator import main as emulator_main
+
+    return emulator_main.main(args)
+
+
+def _cmd_control(args: argparse.Namespace) -> int:
+    from servohil.controller import main as controller_main
+
+    return controller_main.main(args)
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from servohil import runner
+
+    return runner.main(args)
+
+
+COMMANDS = {"simulate": _cmd_simulate, "paper": _cmd_paper, "emulate": _cmd_emulate,
+            "control": _cmd_control, "run": _cmd_run}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

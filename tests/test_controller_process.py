@@ -37,6 +37,7 @@ class GlueDrive:
         self.controlwords: list[int] = []
         self.torques: list[int] = []
         self.nmt: list[int] = []
+        self.writes: list[tuple[int, int, bytes]] = []
         self.position = 0
         self.torque = 0
         self.statusword = 0x0040
@@ -55,6 +56,7 @@ class GlueDrive:
             self.node.sdo[0x6041].raw = self.statusword
 
     def _on_write(self, index, subindex, od, data):
+        self.writes.append((index, subindex, bytes(data)))
         if index == 0x6040:
             self._controlword(struct.unpack("<H", data)[0])
         if index == 0x6060:
@@ -71,7 +73,7 @@ class GlueDrive:
         with self.lock:
             self.torque = torque
             self.torques.append(torque)
-            if cw != self.controlwords[-1]:
+            if not self.controlwords or cw != self.controlwords[-1]:
                 self._controlword(cw)
 
     def _on_sync(self, can_id, data, timestamp):
@@ -113,13 +115,15 @@ def test_controller_boots_enables_and_runs_against_canopen_local_nodes(glue_bus,
     for d in drives:
         # NMT reset communication, start, pre-operational at the end
         assert d.nmt[0] == 0x82 and 0x01 in d.nmt and d.nmt[-1] == 0x80
-        # the standard enable sequence, then quick stop and disable voltage
-        assert d.controlwords[:3] == [0x06, 0x07, 0x0F]
+        # the standard enable sequence (by RPDO at SYNCs), then quick stop and disable voltage
+        first = d.controlwords.index(0x06)
+        assert d.controlwords[first:first + 3] == [0x06, 0x07, 0x0F]
         assert d.controlwords[-2:] == [0x02, 0x00]
         assert len(d.torques) >= 200 and any(t != 0 for t in d.torques)
         assert d.torques[-1] == 0
         assert d.node.sdo[0x6060].raw == 10
-        assert d.node.sdo[0x1016][1].raw == (0x7F << 16) | 200  # heartbeat watchdog armed
+        hb = [int.from_bytes(v, "little") for i, sub, v in d.writes if (i, sub) == (0x1016, 1)]
+        assert hb == [(0x7F << 16) | 200, 0]  # heartbeat watchdog armed, disarmed at the end
 
 
 def test_controller_refuses_a_drive_without_cst(glue_bus):

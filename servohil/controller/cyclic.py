@@ -10,6 +10,11 @@ Clocks: ``realtime`` sends SYNC k at t0 + k·Ts (sleep, then spin the last few h
 the next SYNC as soon as every TPDO of the cycle is in and the RPDOs are out, so runs
 go faster than real time and the emulator's plant advances exactly one period per SYNC.
 
+Before the control cycles, the same SYNC schedule walks every drive to Operation
+Enabled through the controlword in RPDO1 (CiA 402 6.3: fault reset on a rising bit 7,
+shutdown, switch on, enable operation), with zero torque; SYNC therefore runs from the
+moment the drives are operational, as their SYNC watchdog expects.
+
 An isolated missing TPDO is bridged with the observer's own prediction (counted);
 ``max_missing`` in a row, a drive leaving Operation Enabled, or an EMCY ends the loop
 with a reason.
@@ -32,7 +37,7 @@ from servohil.controller.master import Drive
 from servohil.protocol import cia402, frames
 from servohil.protocol import objects as obj
 
-SPIN_S = 3e-4  # sleep until this long before a SYNC, then spin
+SPIN_S = 3e-4  # wait on the bus until this long before a SYNC, then spin
 LOCKSTEP_TPDO_TIMEOUT_S = 0.5
 
 
@@ -97,55 +102,116 @@ def _realtime_setup() -> None:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
 
 
-def _wait_until(t: float) -> None:
-    left = t - time.perf_counter()
-    if left > SPIN_S:
-        time.sleep(left - SPIN_S)
-    while time.perf_counter() < t:
-        pass
+_TOWARD_ENABLED = {
+    cia402.State.NOT_READY_TO_SWITCH_ON: cia402.DISABLE_VOLTAGE,  # wait for it
+    cia402.State.SWITCH_ON_DISABLED: cia402.SHUTDOWN,
+    cia402.State.READY_TO_SWITCH_ON: cia402.SWITCH_ON,
+    cia402.State.SWITCHED_ON: cia402.ENABLE_OPERATION,
+    cia402.State.OPERATION_ENABLED: cia402.ENABLE_OPERATION,
+    cia402.State.QUICK_STOP_ACTIVE: cia402.DISABLE_VOLTAGE,
+    cia402.State.FAULT_REACTION_ACTIVE: cia402.DISABLE_VOLTAGE,
+}
+
+
+def next_controlword(state: cia402.State, previous: int) -> int:
+    """The controlword that moves a drive one step toward Operation Enabled."""
+    if state == cia402.State.FAULT:  # fault reset acts on the rising edge of bit 7
+        return cia402.DISABLE_VOLTAGE if previous & cia402.FAULT_RESET else cia402.FAULT_RESET
+    return _TOWARD_ENABLED[state]
+
+
+class _Cycle:
+    """The SYNC schedule and the TPDO collection shared by the enable and control phases."""
+
+    def __init__(self, port: MasterPort, drives: list[Drive], ts: float, realtime: bool):
+        self.port, self.drives, self.ts, self.realtime = port, drives, ts, realtime
+        self.by_cob = {d.tpdo.cob_id: i for i, d in enumerate(drives)}
+        self.sync = frames.encode_sync()
+        self.t0 = time.perf_counter() + 2 * ts
+        self.slot = 0
+        self.wait = 0.9 * ts if realtime else LOCKSTEP_TPDO_TIMEOUT_S
+        self.late_tpdo = 0
+        self.missed_last = False
+
+    def sync_and_collect(self) -> tuple[float, float, dict[int, dict]]:
+        """(scheduled, sent) times of this cycle's SYNC and the TPDOs that answered it."""
+        scheduled = self.t0 + self.slot * self.ts
+        self.slot += 1
+        if self.realtime:
+            self._idle_until(scheduled)
+        elif self.missed_last:
+            self.late_tpdo += _drain_stale(self.port, self.by_cob)
+        t_sync = time.perf_counter()
+        self.port.send(self.sync)
+        got: dict[int, dict] = {}
+        end = t_sync + self.wait
+        while len(got) < len(self.drives):
+            left = end - time.perf_counter()
+            if left <= 0:
+                break
+            msg = self.port.recv(left)
+            if msg is None:
+                break
+            i = self.by_cob.get(msg.arbitration_id)
+            if i is None or i in got:
+                continue
+            try:
+                got[i] = self.drives[i].tpdo.decode(msg)
+            except frames.FrameError as exc:
+                self.port.bad[f"tpdo1: {exc}"] += 1
+        self.missed_last = len(got) < len(self.drives)
+        return scheduled, t_sync, got
+
+    def _idle_until(self, t: float) -> None:
+        """Book-keep frames while waiting (a TPDO now is a late answer), then spin to t."""
+        while (left := t - time.perf_counter() - SPIN_S) > 0:
+            msg = self.port.recv(left)
+            if msg is not None and msg.arbitration_id in self.by_cob:
+                self.late_tpdo += 1
+        while time.perf_counter() < t:
+            pass
+
+    def rpdo(self, i: int, controlword: int, permille: int) -> None:
+        self.port.send(self.drives[i].rpdo.encode({obj.CONTROLWORD: controlword,
+                                                   obj.TARGET_TORQUE: permille}))
+
+
+def _enable(cyc: _Cycle, timeout: float) -> str | None:
+    """Walk every drive to Operation Enabled through RPDO controlwords; a reason on failure."""
+    previous = [cia402.DISABLE_VOLTAGE] * len(cyc.drives)
+    states = [cia402.State.NOT_READY_TO_SWITCH_ON] * len(cyc.drives)
+    for _ in range(max(1, round(timeout / cyc.ts))):
+        _sched, _sent, got = cyc.sync_and_collect()
+        for i, fields in got.items():
+            states[i] = cia402.state_from_statusword(fields[obj.STATUSWORD])
+        if all(s == cia402.State.OPERATION_ENABLED for s in states):
+            return None
+        for i, s in enumerate(states):
+            previous[i] = next_controlword(s, previous[i])
+            cyc.rpdo(i, previous[i], 0)
+    stuck = {d.node_id: s.value for d, s in zip(cyc.drives, states, strict=True)
+             if s != cia402.State.OPERATION_ENABLED}
+    return f"drive(s) did not reach Operation Enabled within {timeout:g} s: {stuck}"
 
 
 def run(port: MasterPort, drives: list[Drive], laws: list[AxisLaw], n: int, ts: float,
-        realtime: bool, max_missing: int = 10) -> Record:
+        realtime: bool, max_missing: int = 10, enable_timeout: float = 2.0) -> Record:
     rec = Record(n=n, axes=tuple(d.axis for d in drives))
-    by_cob = {d.tpdo.cob_id: i for i, d in enumerate(drives)}
     quanta = [d.torque_quantum for d in drives]
     two_pi = 2.0 * math.pi
     missing_run = [0] * len(drives)
-    emcy_seen = len(port.emcy)
     if realtime:
         _realtime_setup()
     gc.collect()
     gc.freeze()
     gc.disable()
-    sync = frames.encode_sync()
-    t0 = time.perf_counter() + 2 * ts
-    deadline_after = 0.9 * ts if realtime else LOCKSTEP_TPDO_TIMEOUT_S
+    cyc = _Cycle(port, drives, ts, realtime)
     try:
-        for k in range(n):
-            scheduled = t0 + k * ts
-            if realtime:
-                _wait_until(scheduled)
-            rec.late_tpdo += _drain_stale(port, by_cob)
-            t_sync = time.perf_counter()
-            port.send(sync)
+        rec.stop_reason = _enable(cyc, enable_timeout)
+        emcy_seen = len(port.emcy)
+        for k in range(n if rec.stop_reason is None else 0):
+            scheduled, t_sync, got = cyc.sync_and_collect()
             rec.sync_time[k], rec.scheduled[k] = t_sync, scheduled
-            got: dict[int, dict] = {}
-            end = t_sync + deadline_after
-            while len(got) < len(drives):
-                left = end - time.perf_counter()
-                if left <= 0:
-                    break
-                msg = port.recv(left)
-                if msg is None:
-                    break
-                i = by_cob.get(msg.arbitration_id)
-                if i is None or i in got:
-                    continue
-                try:
-                    got[i] = drives[i].tpdo.decode(msg)
-                except frames.FrameError as exc:
-                    port.bad[f"tpdo1: {exc}"] += 1
             t_rx = time.perf_counter()
             for i, (d, law) in enumerate(zip(drives, laws, strict=True)):
                 fields = got.get(i)
@@ -161,10 +227,10 @@ def run(port: MasterPort, drives: list[Drive], laws: list[AxisLaw], n: int, ts: 
                     missing_run[i] = 0
                     sw = fields[obj.STATUSWORD]
                     rec.statusword[k, i] = sw
-                    if cia402.state_from_statusword(sw) != cia402.State.OPERATION_ENABLED:
+                    state = cia402.state_from_statusword(sw)
+                    if state != cia402.State.OPERATION_ENABLED:
                         rec.stop_reason = (f"node {d.node_id}: drive left Operation Enabled "
-                                           f"({cia402.state_from_statusword(sw).value}, "
-                                           f"statusword 0x{sw:04X})")
+                                           f"({state.value}, statusword 0x{sw:04X})")
                         break
                     counts = fields[obj.POSITION_ACTUAL]
                     rec.counts[k, i] = counts
@@ -173,8 +239,7 @@ def run(port: MasterPort, drives: list[Drive], laws: list[AxisLaw], n: int, ts: 
                 permille = round(torque / quanta[i])
                 rec.command_permille[k, i] = permille
                 rec.fhat[k, i] = law.out[1]
-                port.send(d.rpdo.encode({obj.CONTROLWORD: cia402.ENABLE_OPERATION,
-                                         obj.TARGET_TORQUE: permille}))
+                cyc.rpdo(i, cia402.ENABLE_OPERATION, permille)
             rec.compute_s[k] = time.perf_counter() - t_rx
             rec.cycles = k + 1
             if rec.stop_reason is None and len(port.emcy) > emcy_seen:
@@ -185,6 +250,7 @@ def run(port: MasterPort, drives: list[Drive], laws: list[AxisLaw], n: int, ts: 
     finally:
         gc.enable()
         gc.unfreeze()
+        rec.late_tpdo = cyc.late_tpdo
     return rec
 
 

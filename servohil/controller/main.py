@@ -99,10 +99,9 @@ def main(args: argparse.Namespace) -> int:
                              HEARTBEAT_TIMEOUT_MS)
         port.heartbeat_period = HEARTBEAT_PERIOD_S
         master.start(port, [d.node_id for d in drives])
-        for d in drives:
-            enabled = True
-            master.enable(port, d.node_id)
-            laws[drives.index(d)].reset(0.0)
+        enabled = True
+        for law in laws:
+            law.reset(0.0)
         rec = cyclic.run(port, drives, laws, n, TS, args.clock == "realtime")
     except _Stop as stop:
         interrupted = str(stop)
@@ -134,8 +133,10 @@ def _summary(args, model, reference, drives, laws, rec, port: MasterPort) -> dic
         axes = {}
         for i, d in enumerate(drives):
             col = ("x", "y").index(d.axis)
+            counts = rec.counts[: rec.cycles, i].astype(float)
+            counts[rec.bridged[: rec.cycles, i]] = np.nan  # no measurement that cycle
             axes[d.axis] = AxisRun(t=t, ref=ref[:, col], cpr=d.counts_per_rev,
-                                   data={"counts": rec.counts[: rec.cycles, i].astype(float)})
+                                   data={"counts": counts})
         out.update(Run.of(axes, {a: model.axis(a).screw_constant for a in axes}).summary())
         out["timing"] = rec.timing(TS, args.clock == "realtime")
         out["stop_reason"] = rec.stop_reason

@@ -3,9 +3,8 @@
 Boot (CiA 301 7.3.2): NMT reset communication to all nodes, then wait for every
 drive's boot-up message.  Identity (0x1000 must be a CiA 402 drive, 0x6502 must offer
 cyclic synchronous torque) and scaling (0x608F encoder resolution, 0x6076 rated torque,
-0x6072 max torque) are read before anything is enabled.  Enable (CiA 402 6.3): fault
-reset if needed, then shutdown → switch on → enable operation, each checked in the
-statusword.  Stop: quick stop, disable voltage, NMT pre-operational.
+0x6072 max torque) are read before anything is enabled; the enable sequence itself runs
+cyclically (`cyclic`).  Stop: quick stop, disable voltage, NMT pre-operational.
 """
 
 from __future__ import annotations
@@ -21,7 +20,6 @@ from servohil.protocol.od import DataType, OdValues, load_od
 from servohil.protocol.pdo import RPDO1, TPDO1, PdoLayout
 
 CIA402_PROFILE = 0x0192  # device type low word: device profile 402
-STATE_TIMEOUT_S = 1.0
 OD = load_od()
 
 
@@ -139,45 +137,26 @@ def configure(port: MasterPort, d: Drive, cycle_us: int, heartbeat_ms: int) -> N
                obj.consumer_heartbeat_entry(MASTER_NODE_ID, heartbeat_ms))
 
 
-def state(port: MasterPort, node: int) -> cia402.State:
-    return cia402.state_from_statusword(_read_int(port, node, obj.STATUSWORD))
-
-
-def _command(port: MasterPort, node: int, controlword: int, want: cia402.State) -> None:
-    port.write(node, *obj.CONTROLWORD, DataType.UNSIGNED16, controlword)
-    deadline = time.monotonic() + STATE_TIMEOUT_S
-    while (now := state(port, node)) != want:
-        if time.monotonic() > deadline:
-            raise ServohilError(f"node {node}: controlword 0x{controlword:04X} left the drive "
-                                f"in {now.value}, expected {want.value}")
-        time.sleep(0.005)
-
-
-def enable(port: MasterPort, node: int) -> None:
-    """Walk the CiA 402 state machine to Operation Enabled (fault reset first if needed)."""
-    s = state(port, node)
-    if s in (cia402.State.FAULT, cia402.State.FAULT_REACTION_ACTIVE):
-        port.write(node, *obj.CONTROLWORD, DataType.UNSIGNED16, cia402.DISABLE_VOLTAGE)
-        _command(port, node, cia402.FAULT_RESET, cia402.State.SWITCH_ON_DISABLED)
-    _command(port, node, cia402.SHUTDOWN, cia402.State.READY_TO_SWITCH_ON)
-    _command(port, node, cia402.SWITCH_ON, cia402.State.SWITCHED_ON)
-    _command(port, node, cia402.ENABLE_OPERATION, cia402.State.OPERATION_ENABLED)
-
-
 def start(port: MasterPort, nodes) -> None:
     for node in nodes:
         port.send(frames.encode_nmt(frames.NmtCommand.START, node))
 
 
 def stop(port: MasterPort, nodes) -> list[str]:
-    """Quick stop, disable voltage, NMT pre-operational; returns problems met (best effort)."""
+    """Quick stop, disable voltage, disarm our watchdogs, NMT pre-operational.
+
+    Best effort: returns the problems met instead of raising, so every drive gets the
+    whole sequence.  The watchdogs are disarmed last, once the drive is disabled, so that
+    the master may then stop its heartbeat without the drive calling it a failure.
+    """
     problems = []
     for node in nodes:
-        for cw in (cia402.QUICK_STOP, cia402.DISABLE_VOLTAGE):
-            try:
+        try:
+            for cw in (cia402.QUICK_STOP, cia402.DISABLE_VOLTAGE):
                 port.write(node, *obj.CONTROLWORD, DataType.UNSIGNED16, cw)
-            except ServohilError as exc:
-                problems.append(str(exc))
-                break
+            port.write(node, *obj.CONSUMER_HEARTBEAT_TIME, DataType.UNSIGNED32, 0)
+            port.write(node, *obj.COMMUNICATION_CYCLE_PERIOD, DataType.UNSIGNED32, 0)
+        except ServohilError as exc:
+            problems.append(str(exc))
         port.send(frames.encode_nmt(frames.NmtCommand.ENTER_PRE_OPERATIONAL, node))
     return problems

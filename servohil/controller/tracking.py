@@ -27,7 +27,7 @@ class AxisRun:
 
     @property
     def error_counts(self) -> np.ndarray:
-        """Tracking error r − θ_measured in encoder counts."""
+        """Tracking error r − θ_measured in encoder counts (NaN where nothing was measured)."""
         return self.ref_counts - self.data["counts"]
 
 
@@ -46,18 +46,26 @@ class Run:
         to_m = [screw_constant[n] * 2 * math.pi / axes[n].cpr for n in ("x", "y")]
         meas = np.column_stack([x.data["counts"] * to_m[0], y.data["counts"] * to_m[1]])
         path = np.column_stack([x.ref * screw_constant["x"], y.ref * screw_constant["y"]])
-        d_m = contour_error(meas, path)
+        d_m = np.full(meas.shape[0], np.nan)
+        measured = np.isfinite(meas).all(axis=1)
+        d_m[measured] = contour_error(meas[measured], path)
         return cls(axes, d_m * 1e6, d_m / to_m[0])
 
     def summary(self) -> dict:
+        """RMS and max errors over the cycles that have a measurement."""
         out: dict = {"axes": {}}
         for name, a in self.axes.items():
-            e = a.error_counts
+            e = _measured(a.error_counts)
             out["axes"][name] = {"rms_error_counts": float(np.sqrt(np.mean(e**2))),
                                  "max_error_counts": float(np.max(np.abs(e)))}
         if self.contour_um is not None:
-            out["contour"] = {"rms_um": float(np.sqrt(np.mean(self.contour_um**2))),
-                              "max_um": float(np.max(self.contour_um)),
-                              "rms_counts": float(np.sqrt(np.mean(self.contour_counts**2))),
-                              "max_counts": float(np.max(self.contour_counts))}
+            um, counts = _measured(self.contour_um), _measured(self.contour_counts)
+            out["contour"] = {"rms_um": float(np.sqrt(np.mean(um**2))),
+                              "max_um": float(np.max(um)),
+                              "rms_counts": float(np.sqrt(np.mean(counts**2))),
+                              "max_counts": float(np.max(counts))}
         return out
+
+
+def _measured(a: np.ndarray) -> np.ndarray:
+    return a[np.isfinite(a)]

@@ -1,0 +1,149 @@
+"""`servohil run`: the emulator and the controller as two OS processes on a fresh bus.
+
+Each run gets its own interface-local multicast group and port (so concurrent runs never
+hear each other), starts `servohil emulate`, then `servohil control`, waits for the
+controller, stops the emulator with SIGTERM, and joins both JSON summaries: the
+controller's figures (the same fields as `simulate`, plus timing) and the frame counts of
+both sides, with the frames one side sent that the other never received.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import secrets
+import signal
+import subprocess
+import sys
+import time
+
+from servohil.errors import ServohilError
+from servohil.protocol.bus import multicast_spec
+
+EMULATOR_STOP_TIMEOUT_S = 10.0
+# frames the controller sends and the emulator consumes, and the other way round
+CONTROLLER_TO_EMULATOR = ("sync", "rpdo1", "nmt", "sdo_rx", "heartbeat")
+EMULATOR_TO_CONTROLLER = ("tpdo1", "sdo_tx", "emcy")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--bus", default=None,
+                   help="bus spec (default: udp_multicast on a fresh host-local group/port)")
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default="realtime")
+    p.add_argument("--plant", default="plant", help="the emulator's true plant (TOML or name)")
+    p.add_argument("--model", default="model", help="the controller's model (TOML or name)")
+    p.add_argument("--reference", default="paper1",
+                   help="paper1, paper2, circle, or a CSV file of t, x, y [rad]")
+    p.add_argument("--duration", type=float, default=30.0, help="seconds")
+    p.add_argument("--dob", choices=("none", "sym", "asym"), default=None)
+    p.add_argument("--dob-gain", choices=("poly", "exact"), default="poly")
+    p.add_argument("--dob-discretisation", choices=("seed", "exact"), default="exact")
+    p.add_argument("--quantize", choices=("round", "shaped"), default="shaped")
+    p.add_argument("--log-dir", default=None, help="where the run's recordings go")
+    p.add_argument("--json", action="store_true", help="print one JSON summary object")
+
+
+def _check_inputs(args: argparse.Namespace) -> None:
+    """Fail fast, in this process, on what the children would reject."""
+    from servohil.controller import references
+    from servohil.plant import machine
+
+    if not args.duration > 0:
+        raise ServohilError(f"--duration must be > 0, got {args.duration}")
+    machine.load(args.plant)
+    machine.load(args.model)
+    references.get(args.reference)
+
+
+# the emulator's names for the classes it counts, in busio.cob_class terms
+_EMULATOR_RECEIVED = {"rpdo": "rpdo1", "sdo": "sdo_rx"}
+_EMULATOR_SENT = {"tpdo": "tpdo1", "sdo": "sdo_tx", "bootup": "heartbeat"}
+
+
+def _rename(counts: dict, names: dict) -> dict:
+    out: dict = {}
+    for k, v in counts.items():
+        out[names.get(k, k)] = out.get(names.get(k, k), 0) + v
+    return out
+
+
+def _lost(sender: dict, receiver: dict, classes) -> dict:
+    return {c: max(sender.get(c, 0) - receiver.get(c, 0), 0) for c in classes
+            if sender.get(c, 0)}
+
+
+def main(args: argparse.Namespace) -> int:
+    _check_inputs(args)
+    run_id = time.strftime("%Y%m%d-%H%M%S-") + secrets.token_hex(3)
+    spec = args.bus or multicast_spec(run_id)
+    py = [sys.executable, "-m", "servohil"]
+    emulator_cmd = [*py, "emulate", "--bus", spec, "--plant", args.plant, "--clock", args.clock,
+                    "--json"]
+    controller_cmd = [*py, "control", "--bus", spec, "--model", args.model, "--reference",
+                      args.reference, "--duration", repr(args.duration), "--clock", args.clock,
+                      "--dob-gain", args.dob_gain, "--dob-discretisation",
+                      args.dob_discretisation, "--quantize", args.quantize, "--json"]
+    if args.dob:
+        controller_cmd += ["--dob", args.dob]
+    if args.log_dir:
+        controller_cmd += ["--log-dir", args.log_dir]
+    emulator = subprocess.Popen(emulator_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True)
+    controller = None
+    try:
+        controller = subprocess.Popen(controller_cmd, stdout=subprocess.PIPE,
+                                      stderr=subprocess.PIPE, text=True)
+        try:
+            c_out, c_err = controller.communicate()
+        except KeyboardInterrupt:
+            controller.send_signal(signal.SIGINT)
+            c_out, c_err = controller.communicate()
+        emulator.send_signal(signal.SIGTERM)
+        try:
+            e_out, e_err = emulator.communicate(timeout=EMULATOR_STOP_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            emulator.kill()
+            e_out, e_err = emulator.communicate()
+            raise ServohilError("the emulator did not stop within "
+                                f"{EMULATOR_STOP_TIMEOUT_S:g} s of SIGTERM; killed") from None
+    finally:
+        for p in (controller, emulator):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait()
+    if controller.returncode not in (0, 1) or not c_out.strip():
+        tail = (c_err.strip().splitlines() or ["no output"])[-1]
+        emu_tail = (e_err.strip().splitlines() or [""])[-1]
+        raise ServohilError(f"controller failed (exit {controller.returncode}): {tail}"
+                            + (f"; emulator: {emu_tail}" if emu_tail else ""))
+    summary = json.loads(c_out)
+    try:
+        emu = json.loads(e_out) if e_out.strip() else {}
+    except json.JSONDecodeError:
+        emu = {}
+    cf = summary.get("frames", {})
+    ef = dict(emu.get("frames", {}))
+    ef["received"] = _rename(ef.get("received", {}), _EMULATOR_RECEIVED)
+    ef["sent"] = _rename(ef.get("sent", {}), _EMULATOR_SENT)
+    summary["frames"] = {
+        "controller": cf, "emulator": ef,
+        "lost": {"controller_to_emulator": _lost(cf.get("sent", {}), ef.get("received", {}),
+                                                 CONTROLLER_TO_EMULATOR),
+                 "emulator_to_controller": _lost(ef.get("sent", {}), cf.get("received", {}),
+                                                 EMULATOR_TO_CONTROLLER)}}
+    summary["run_id"] = run_id
+    summary["bus"] = spec
+    summary["emulator"] = {k: v for k, v in emu.items() if k != "frames"}
+    if args.json:
+        print(json.dumps(summary, sort_keys=True))
+    else:
+        from servohil.controller.main import _human
+
+        print(_human(summary))
+        lost = summary["frames"]["lost"]
+        print(f"  frames lost: controller->emulator {lost['controller_to_emulator']}, "
+              f"emulator->controller {lost['emulator_to_controller']}")
+    if controller.returncode:
+        print(f"servohil run: controller stopped early: {summary.get('stop_reason')}",
+              file=sys.stderr)
+    return controller.returncode
