@@ -121,16 +121,21 @@ def test_abort_connection_option_code(option, state, torque):
     assert script.read(1, *obj.ERROR_CODE) == 0
 
 
-def test_nothing_armed_no_fault():
+def unarmed_enabled():
+    """Node 1 enabled with torque 200 by a master that set up no watchdog."""
     emu, bus = make_emulator()
     script = Script(emu, bus)
     script.enable(1)
     script.send(rpdo(1, 0x0F, 200))
     script.sync()
+    return script, emu.nodes[1]
+
+
+def test_nothing_armed_no_fault():
+    script, node = unarmed_enabled()
     sent = silence(script, 1.0, step=5e-3)
     assert emcys(sent) == []
-    assert emu.nodes[1].state is State.OPERATION_ENABLED
-    assert emu.nodes[1].torque_permille == 200
+    assert node.state is State.OPERATION_ENABLED and node.torque_permille == 200
 
 
 def test_0x1006_without_0x2100_periods_is_off():
@@ -162,13 +167,9 @@ def test_fault_reset_only_by_the_standard_sequence():
 
 
 def test_nmt_stop_while_enabled_reacts_as_0x6007():
-    emu, bus = make_emulator()
-    script = Script(emu, bus)
-    script.enable(1)
-    script.send(rpdo(1, 0x0F, 200))
-    script.sync()
+    script, node = unarmed_enabled()
     script.nmt(NmtCommand.STOP, 1)
-    assert emu.nodes[1].state is State.FAULT and emu.nodes[1].torque_permille == 0
+    assert node.state is State.FAULT and node.torque_permille == 0
 
 
 def test_watchdog_in_the_running_loop_on_a_virtual_bus():

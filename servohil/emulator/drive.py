@@ -61,13 +61,14 @@ from servohil.protocol.frames import (
     encode_sdo_response,
     message,
 )
-from servohil.protocol.od import ObjectDictionary, OdValues, Value, load_od
+from servohil.protocol.od import Key, ObjectDictionary, OdValues, Value, load_od
 from servohil.protocol.pdo import RPDO1, TPDO1, PdoLayout, PdoLengthError, channel_of
 from servohil.protocol.sdo import SdoServer
 from servohil.protocol.sdo_abort import AbortCode, SdoAbort
 
 from .clock import MAX_REALTIME_STEP_S, Clock
 from .events import EventLog
+from .pdo_codec import PdoCodec
 
 Out = list[tuple[str, can.Message]]
 """Frames for the process to send: (frame class for the counters, message)."""
@@ -110,6 +111,14 @@ def clamp_i32(value: int) -> int:
     return max(-_I32, min(_I32 - 1, value))
 
 
+class DriveValues(OdValues):
+    """OdValues with `put`, the SYNC path's store for values already in range by type
+    (computed by the drive itself or unpacked from a PDO), skipping the range check."""
+
+    def put(self, key: Key, value: int) -> None:
+        self._values[key] = value
+
+
 class DriveNode:
     """A CiA 402 drive in cyclic synchronous torque mode with one plant axis behind it."""
 
@@ -124,7 +133,7 @@ class DriveNode:
         self.node_id = axis.node_id
         self.clock = clock
         self.events = events if events is not None else EventLog(axis.node_id, 0.0)
-        self.values = OdValues(od if od is not None else load_od(), self.node_id)
+        self.values = DriveValues(od if od is not None else load_od(), self.node_id)
         self.p, self.cog = axis.kernel_params()
         self.cpr = axis.encoder_counts
         self.plant = np.zeros(3)
@@ -139,6 +148,9 @@ class DriveNode:
         """Called when the COB-IDs the node consumes change (RPDO remap, 0x1016)."""
         self.rpdo_layout: PdoLayout | None = None
         self.tpdo_layout: PdoLayout | None = None
+        self._rpdo_codec: PdoCodec | None = None
+        self._tpdo_codec: PdoCodec | None = None
+        self._statusword_of: tuple[State, bool] | None = None
         self._out: Out = []
         self._now = 0.0
         self._plant_wall: float | None = None  # wall time the plant is integrated up to
@@ -161,7 +173,8 @@ class DriveNode:
         v.set(*obj.MAX_TORQUE, min(0xFFFF, math.floor(a.max_torque / a.rated_torque * 1000)))
         v.set(*obj.ENCODER_INCREMENTS, a.encoder_counts)
         v.set(*obj.MOTOR_REVOLUTIONS, 1)
-        v.set(*obj.STATUSWORD, statusword(self.state))
+        self._statusword_of = None
+        self._update_statusword()
 
     def _init_communication(self, now: float) -> None:
         self._read_layouts()
@@ -178,10 +191,11 @@ class DriveNode:
                 layout: PdoLayout | None = PdoLayout.from_values(self.values, channel)
             except ValueError:
                 layout = None
+            codec = PdoCodec(layout) if layout is not None and layout.valid else None
             if channel is RPDO1:
-                self.rpdo_layout = layout
+                self.rpdo_layout, self._rpdo_codec = layout, codec
             else:
-                self.tpdo_layout = layout
+                self.tpdo_layout, self._tpdo_codec = layout, codec
 
     def _configure_heartbeat(self, now: float) -> None:
         ms = self.values.get_int(*obj.PRODUCER_HEARTBEAT_TIME)
@@ -355,11 +369,11 @@ class DriveNode:
         """Store RPDO1 for the next SYNC (synchronous RPDO, CiA 301 7.2.2.2)."""
         if self.nmt is not NmtState.OPERATIONAL:
             raise Ignored("rpdo_not_operational")
-        layout = self.rpdo_layout
-        if layout is None or not layout.valid:
+        codec = self._rpdo_codec
+        if codec is None:
             raise Ignored("rpdo_disabled")
         try:
-            self._pending = layout.decode(msg)
+            self._pending = codec.decode(msg)
         except PdoLengthError as exc:
             self._emcy(now, exc.emcy_code, self.values.get_int(*obj.ERROR_REGISTER))
             raise Ignored("rpdo_length", self._flush()) from None
@@ -383,17 +397,16 @@ class DriveNode:
             self._advance_to(now)
         theta = self.plant[0]
         v = self.values
-        v.set(*obj.POSITION_ACTUAL, wrap_i32(dynamics.encoder_counts(theta, self.p)))
-        v.set(*obj.VELOCITY_ACTUAL, clamp_i32(round(self.plant[1] * self.cpr / TWO_PI)))
-        layout = self.tpdo_layout
-        if self.nmt is NmtState.OPERATIONAL and layout is not None and layout.valid:
-            self._transmit_tpdo(layout)
+        v.put(obj.POSITION_ACTUAL, wrap_i32(dynamics.encoder_counts(theta, self.p)))
+        v.put(obj.VELOCITY_ACTUAL, clamp_i32(round(self.plant[1] * self.cpr / TWO_PI)))
+        codec = self._tpdo_codec
+        if self.nmt is NmtState.OPERATIONAL and codec is not None:
+            self._transmit_tpdo(codec)
         return self._flush()
 
-    def _transmit_tpdo(self, layout: PdoLayout) -> None:
+    def _transmit_tpdo(self, codec: PdoCodec) -> None:
         kind = self.values.get_int(TPDO1.communication_index, 2)
-        get = self.values.get
-        msg = layout.encode({key: get(*key) for key in layout.keys})  # type: ignore[misc]
+        msg = codec.encode(self.values)
         if kind == 0:  # synchronous acyclic: on SYNC when the data changed
             if msg.data == self._tpdo_last:
                 return
@@ -421,10 +434,10 @@ class DriveNode:
                     self._controlword(value, now)
                 elif key == obj.MODES_OF_OPERATION:
                     if value in ACCEPTED_MODES:
-                        self.values.set(*key, value)
-                        self.values.set(*obj.MODES_OF_OPERATION_DISPLAY, value)
+                        self.values.put(key, value)
+                        self.values.put(obj.MODES_OF_OPERATION_DISPLAY, value)
                 else:
-                    self.values.set(*key, value)
+                    self.values.put(key, value)
         self._apply_torque(now)
         return self._flush()
 
@@ -465,21 +478,24 @@ class DriveNode:
             self._advance_to(now)  # the old torque acted until now
         self.torque_permille = permille
         self.torque_nm = torque
-        self.values.set(*obj.TORQUE_ACTUAL, permille)
+        self.values.put(obj.TORQUE_ACTUAL, permille)
         self._update_statusword()
 
     def _update_statusword(self) -> None:
+        """0x6041 from the state; bit 11 (internal limit) while 0x6071 is clamped."""
         limited = (
             self.state is State.OPERATION_ENABLED
             and abs(self.values.get_int(*obj.TARGET_TORQUE)) > self.values.get_int(*obj.MAX_TORQUE)
         )
-        self.values.set(*obj.STATUSWORD, statusword(self.state, internal_limit=limited))
+        if (self.state, limited) != self._statusword_of:
+            self._statusword_of = (self.state, limited)
+            self.values.put(obj.STATUSWORD, statusword(self.state, internal_limit=limited))
 
     # --- CiA 402 state machine -------------------------------------------------------
 
     def _controlword(self, controlword: int, now: float) -> None:
         previous, self._cw_previous = self._cw_previous, controlword
-        self.values.set(*obj.CONTROLWORD, controlword)
+        self.values.put(obj.CONTROLWORD, controlword)
         self._command(controlword, previous, now, "controlword")
 
     def _command(self, controlword: int, previous: int, now: float, why: str) -> None:

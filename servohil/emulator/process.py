@@ -151,8 +151,10 @@ class Emulator:
     def _on_sync(self, msg: can.Message, now: float) -> None:
         decode_sync(msg)
         self.syncs += 1
+        out: Out = []
         for node in self._node_list:
-            self._send(node.sync_sample(now), now)
+            out += node.sync_sample(now)
+        self._send(out, now)  # all TPDOs together: one wake-up of the master, not one per node
         took = time.monotonic() - now
         self._turnaround[min(int(took * 1e6), TURNAROUND_BINS_US)] += 1
         self._turnaround_max = max(self._turnaround_max, took)
