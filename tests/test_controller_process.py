@@ -11,6 +11,7 @@ import argparse
 import itertools
 import struct
 import threading
+import time
 
 import canopen
 import pytest
@@ -92,6 +93,12 @@ def glue_bus():
     network.disconnect()
 
 
+def _wait_for(condition, seconds: float = 5.0) -> None:
+    end = time.monotonic() + seconds
+    while not condition() and time.monotonic() < end:
+        time.sleep(0.01)
+
+
 def _args(channel: str, *extra: str) -> argparse.Namespace:
     p = argparse.ArgumentParser()
     controller_main.add_arguments(p)
@@ -112,6 +119,8 @@ def test_controller_boots_enables_and_runs_against_canopen_local_nodes(glue_bus,
     assert summary["bridged_tpdo"] == 0
     assert [d["device_type"] for d in summary["drives"]] == ["0x00020192"] * 2
     assert {d["counts_per_rev"] for d in summary["drives"]} == {250000}
+    for d in drives:  # the glue hears the last frames on canopen's own thread
+        _wait_for(lambda d=d: d.nmt and d.nmt[-1] == 0x80)
     for d in drives:
         # NMT reset communication, start, pre-operational at the end
         assert d.nmt[0] == 0x82 and 0x01 in d.nmt and d.nmt[-1] == 0x80
