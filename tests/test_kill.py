@@ -1,0 +1,93 @@
+"""SIGKILL the controller mid-run: the drives' watchdogs (armed by the master) fault them.
+
+Realtime arms the SYNC watchdog (0x1006 = 1000 µs, 0x2100 periods) and the heartbeat
+consumer (0x1016, 200 ms); lockstep has no SYNC period, so only the heartbeat watchdog
+can catch the loss.  A test process on the same bus listens, timestamps the last SYNC
+and the EMCY frames, and prints the delay it measured.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from servohil.protocol.bus import multicast_spec, open_bus
+
+_runs = itertools.count()
+HEARTBEAT_TIMEOUT_S = 0.2
+SYNC_TIMEOUT_S = 20 * 1e-3  # 0x2100 default periods x 0x1006
+
+
+def _start(*args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "servohil", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+@pytest.mark.parametrize("clock, emcy_code, timeout_s", [
+    ("realtime", 0x8100, SYNC_TIMEOUT_S),
+    ("lockstep", 0x8130, HEARTBEAT_TIMEOUT_S),
+])
+def test_sigkill_controller_faults_the_drives(clock, emcy_code, timeout_s):
+    spec = multicast_spec(f"test-kill-{os.getpid()}-{next(_runs)}")
+    listener = open_bus(spec)
+    emulator = _start("emulate", "--bus", spec, "--clock", clock, "--json")
+    controller = None
+    try:
+        time.sleep(0.5)
+        controller = _start("control", "--bus", spec, "--clock", clock, "--duration", "60",
+                            "--json")
+        enabled_tpdos = 0
+        last_sync = None
+        end = time.monotonic() + 60
+        while enabled_tpdos < 400 and time.monotonic() < end:
+            msg = listener.recv(timeout=1.0)
+            if msg is None:
+                continue
+            if msg.arbitration_id == 0x080:
+                last_sync = msg.timestamp
+            statusword = int.from_bytes(msg.data[:2], "little")
+            if msg.arbitration_id in (0x181, 0x182) and statusword & 0x6F == 0x27:
+                enabled_tpdos += 1  # Operation Enabled
+        assert enabled_tpdos >= 400, "the run never got going"
+        controller.send_signal(signal.SIGKILL)
+        controller.wait()
+        emcy: dict[int, tuple[float, int]] = {}
+        end = time.monotonic() + max(3.0, 10 * timeout_s)
+        while time.monotonic() < end and len(emcy) < 2:
+            msg = listener.recv(timeout=0.5)
+            if msg is None:
+                continue
+            if msg.arbitration_id == 0x080:
+                last_sync = msg.timestamp
+            elif msg.arbitration_id in (0x081, 0x082) and msg.arbitration_id & 0x7F not in emcy:
+                emcy[msg.arbitration_id & 0x7F] = (msg.timestamp,
+                                                   int.from_bytes(msg.data[:2], "little"))
+        emulator.send_signal(signal.SIGTERM)
+        out, err = emulator.communicate(timeout=30)
+    finally:
+        for p in (controller, emulator):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait()
+        listener.shutdown()
+    assert emulator.returncode == 0, err
+    assert set(emcy) == {1, 2}, f"no EMCY from both drives: {emcy}"
+    summary = json.loads(out)
+    for node, (t_emcy, code) in emcy.items():
+        assert code == emcy_code
+        delay = t_emcy - last_sync if last_sync is not None else float("nan")
+        print(f"{clock}: node {node} EMCY 0x{code:04X} {delay * 1e3:.1f} ms after the last "
+              f"SYNC (configured {timeout_s * 1e3:.0f} ms)")
+        # the watchdog fired, not something else much later (generous: a shared machine)
+        assert delay < timeout_s + 1.0
+        n = summary["nodes"][str(node)]
+        assert n["cia402"] == "Fault"
+        assert n["final_torque_permille"] == 0
+        assert any(e[1] == "fault" for e in n["events"])
