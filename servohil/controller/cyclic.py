@@ -16,8 +16,8 @@ shutdown, switch on, enable operation), with zero torque; SYNC therefore runs fr
 moment the drives are operational, as their SYNC watchdog expects.
 
 An isolated missing TPDO is bridged with the observer's own prediction (counted);
-``max_missing`` in a row, a drive leaving Operation Enabled, or an EMCY ends the loop
-with a reason.
+``max_missing`` in a row, a drive leaving Operation Enabled, or an EMCY other than the
+informational ones (error reset, PDO length) ends the loop with a reason.
 """
 
 from __future__ import annotations
@@ -39,6 +39,9 @@ from servohil.protocol import objects as obj
 
 SPIN_S = 3e-4  # wait on the bus until this long before a SYNC, then spin
 LOCKSTEP_TPDO_TIMEOUT_S = 0.5
+# EMCYs after which the drive goes on: error reset, and "PDO not processed" (the drive
+# dropped one malformed PDO, CiA 301 7.2.7.1); any other EMCY ends the run
+NOT_FATAL_EMCY = frozenset({0x0000, 0x8210, 0x8220})
 
 
 @dataclass
@@ -242,9 +245,11 @@ def run(port: MasterPort, drives: list[Drive], laws: list[AxisLaw], n: int, ts: 
                 cyc.rpdo(i, cia402.ENABLE_OPERATION, permille)
             rec.compute_s[k] = time.perf_counter() - t_rx
             rec.cycles = k + 1
-            if rec.stop_reason is None and len(port.emcy) > emcy_seen:
+            while rec.stop_reason is None and len(port.emcy) > emcy_seen:
                 _t, node, code = port.emcy[emcy_seen]
-                rec.stop_reason = f"node {node}: EMCY 0x{code:04X}"
+                emcy_seen += 1
+                if code not in NOT_FATAL_EMCY:
+                    rec.stop_reason = f"node {node}: EMCY 0x{code:04X}"
             if rec.stop_reason:
                 break
     finally:
