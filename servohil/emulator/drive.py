@@ -3,7 +3,8 @@
 No I/O: the process hands in decoded requests with their receipt time (time.monotonic)
 and sends what the node returns, a list of (frame class, can.Message).
 
-At each SYNC (CiA 301 7.2.2.2 synchronous PDOs, transmission type 1..240), in this order:
+At each SYNC (CiA 301 synchronous PDOs, transmission type 1..240 in 0x1400/0x1800 sub 2),
+in this order:
 
 1. `sync_sample`: advance the plant by dt with the torque applied since the previous SYNC
    (nothing on the first SYNC); dt is one cycle in lockstep, the wall time in realtime
@@ -16,17 +17,23 @@ At each SYNC (CiA 301 7.2.2.2 synchronous PDOs, transmission type 1..240), in th
 So the torque computed from the position latched at SYNC k acts from SYNC k+1, as in
 `servohil simulate --delay 1`, and a lockstep run reproduces it bit for bit.
 
-Communication watchdogs (armed only by the master, CiA 301 leaves them off by default),
+Communication watchdogs, armed only by the master (CiA 301 leaves them off by default),
 with N = 0x2100 (0 = off) and T = 0x1006 (0 = off), while Operation Enabled:
-no SYNC for N·T of wall time; N SYNCs in a row without an RPDO1 between them (armed by
-the first RPDO1 since NMT start, so a master that controls by SDO only is not watched;
-counted in SYNCs so that it fires only while SYNC runs and a lost master is reported as
-SYNC loss); and in any state the heartbeat consumer 0x1016 (CiA 301 7.2.8.3.2.2, armed
-by the producer's first heartbeat, wall time).
+
+- SYNC: none for N·T of wall time;
+- RPDO1: N SYNCs in a row without an RPDO1 between them (armed by the first RPDO1 since
+  NMT start, so a master that controls by SDO only is not watched; counted in SYNCs so
+  that it fires only while SYNC runs and a lost master is reported as SYNC loss);
+- heartbeat, in any state: the consumer 0x1016 (CiA 301 heartbeat protocol; armed by
+  the producer's first heartbeat; wall time).
+
 Each sends an EMCY (0x8100, 0x8250, 0x8130), sets 0x603F/0x1001 and reacts as the abort
-connection option code 0x6007 says (CiA 402 6.2.1: 0 none, 1 fault, 2 disable voltage,
-3 quick stop).  The emulator has no speed loop, so every quick stop or fault reaction is
-"torque off at once" and completes immediately (transitions 11+12, 13+14).
+connection option code says (CiA 402-2 object 0x6007: 0 none, 1 fault, 2 disable
+voltage, 3 quick stop).  The emulator has no speed loop, so every quick stop or fault
+reaction is "torque off at once" and completes immediately (transitions 11+12, 13+14).
+
+In NMT stopped the plant still advances at SYNC (time passes for the machine) but no
+PDO, SDO or EMCY is exchanged.
 """
 
 from __future__ import annotations
@@ -163,7 +170,7 @@ class DriveNode:
         self.sdo = SdoServer(self.values, self.node_id, self._on_write)
         self._init_communication(0.0)
 
-    # --- set-up -----------------------------------------------------------------------
+    # --- set-up ---------------------------------------------------------------------------
 
     def _apply_scaling(self) -> None:
         """0x6076, 0x6072, 0x608F from the plant axis (the drive's motor data)."""
@@ -240,10 +247,10 @@ class DriveNode:
         out, self._out = self._out, []
         return out
 
-    # --- NMT (CiA 301 7.3.2) ------------------------------------------------------------
+    # --- NMT (CiA 301 NMT state machine) --------------------------------------------------
 
     def boot(self, now: float) -> Out:
-        """Boot-up message, then NMT pre-operational (CiA 301 7.3.2.1)."""
+        """Boot-up message, then NMT pre-operational (CiA 301: Initialisation ends so)."""
         self._boot(now)
         return self._flush()
 
@@ -321,7 +328,7 @@ class DriveNode:
         self._cob_ids_changed()
         self._boot(now)
 
-    # --- SDO -------------------------------------------------------------------------
+    # --- SDO ------------------------------------------------------------------------------
 
     def handle_sdo(self, payload: bytes, now: float) -> Out:
         if self.nmt not in (NmtState.PRE_OPERATIONAL, NmtState.OPERATIONAL):
@@ -363,10 +370,10 @@ class DriveNode:
         if self.on_cob_ids_changed is not None:
             self.on_cob_ids_changed()
 
-    # --- PDO and SYNC ------------------------------------------------------------------
+    # --- PDO and SYNC ---------------------------------------------------------------------
 
     def handle_rpdo(self, msg: can.Message, now: float) -> Out:
-        """Store RPDO1 for the next SYNC (synchronous RPDO, CiA 301 7.2.2.2)."""
+        """Keep RPDO1 for the next SYNC (CiA 301: a synchronous RPDO acts at the next SYNC)."""
         if self.nmt is not NmtState.OPERATIONAL:
             raise Ignored("rpdo_not_operational")
         codec = self._rpdo_codec
@@ -459,7 +466,7 @@ class DriveNode:
             self.plant_time += dt
         self._plant_wall = now
 
-    # --- torque ----------------------------------------------------------------------
+    # --- torque ---------------------------------------------------------------------------
 
     def torque_command(self) -> int:
         """Per mille of rated torque to apply now: clamp(0x6071, ±0x6072) in OE + cst."""
@@ -491,7 +498,7 @@ class DriveNode:
             self._statusword_of = (self.state, limited)
             self.values.put(obj.STATUSWORD, statusword(self.state, internal_limit=limited))
 
-    # --- CiA 402 state machine -------------------------------------------------------
+    # --- CiA 402 state machine ------------------------------------------------------------
 
     def _controlword(self, controlword: int, now: float) -> None:
         previous, self._cw_previous = self._cw_previous, controlword
@@ -530,8 +537,9 @@ class DriveNode:
         self._enter(fault_reaction_done(self.state), 14, now, "fault reaction done")
 
     def _abort_connection(self, now: float, why: str) -> None:
-        """React to a lost connection as 0x6007 says (CiA 402 6.2.1), in Operation Enabled
-        for NMT stop/reset communication, in any state for a timeout."""
+        """React to a lost connection as 0x6007 says (CiA 402-2: on heartbeat loss, NMT
+        stopped, reset communication): for NMT stop/reset communication only while the
+        power is on, for a timeout in any state."""
         option = self.values.get_int(*obj.ABORT_CONNECTION_OPTION)
         if why in ("nmt stopped", "reset communication") and self.state not in (
             State.OPERATION_ENABLED,
@@ -546,7 +554,7 @@ class DriveNode:
         elif option == 3:
             self._command(QUICK_STOP, self._cw_previous, now, why)
 
-    # --- errors and EMCY (CiA 301 7.2.7) ---------------------------------------------
+    # --- errors and EMCY (CiA 301 EMCY protocol, error register 0x1001) -------------------
 
     def _emcy(self, now: float, code: int, register: int) -> None:
         if self.nmt in (None, NmtState.STOPPED):
@@ -578,7 +586,7 @@ class DriveNode:
         self._raise_error(now, TIMEOUT_CODES[cause])
         self._abort_connection(now, f"{cause} timeout")
 
-    # --- heartbeat and timers ----------------------------------------------------------
+    # --- heartbeat and timers -------------------------------------------------------------
 
     def handle_heartbeat(self, heartbeat: Heartbeat, now: float) -> Out:
         if heartbeat.node_id == self.heartbeat_producer:
@@ -620,10 +628,10 @@ class DriveNode:
         if now >= self._hb_next:
             self._out.append(("heartbeat", encode_heartbeat(self.node_id, self.nmt)))
             self._hb_next = max(self._hb_next + self._hb_period, now)
-        if self._hb_last is not None and now > self._hb_last + self._hb_timeout:
-            self._hb_last = None  # re-armed by the next heartbeat (CiA 301 7.2.8.3.2.2)
+        if self._hb_last is not None and now >= self._hb_last + self._hb_timeout:
+            self._hb_last = None  # re-armed by the next heartbeat (CiA 301 heartbeat consumer)
             self._timeout("heartbeat", now)
-        if now > self._watchdog_deadline():
+        if now >= self._watchdog_deadline():
             self._timeout("sync", now)
         return self._flush()
 
@@ -634,7 +642,7 @@ class DriveNode:
         self._apply_torque(now)
         return self._flush()
 
-    # --- reporting -------------------------------------------------------------------
+    # --- reporting ------------------------------------------------------------------------
 
     def summary(self) -> dict:
         return {
