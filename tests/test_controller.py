@@ -9,7 +9,7 @@ from scipy.linalg import solve_discrete_are
 from servohil.controller import dob, references
 from servohil.controller.law import AxisLaw, Settings, _quantize, default_dob
 from servohil.controller.lq import NominalModel, lq_gain
-from servohil.plant import friction, machine
+from servohil.plant import friction
 from servohil.simulation import run_axis
 
 

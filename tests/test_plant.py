@@ -1,5 +1,6 @@
 """Physics of one ball-screw axis: LuGre friction (eq. (2)-(5)), rigid dynamics, encoder."""
 
+import itertools
 import math
 
 import numpy as np
@@ -97,7 +98,7 @@ def test_integration_converges_second_order(pv, amplitude, offset):
     torques = amplitude * np.sin(2 * np.pi * t) + offset
     ref = dynamics.simulate_open_loop([0, 0, 0], torques, 1e-3, 2048, p, cog)
     errs = [_max_error(n, torques, ref, p, cog) for n in (10, 20, 40, 80)]
-    ratios = [a / b for a, b in zip(errs, errs[1:], strict=False)]
+    ratios = [a / b for a, b in itertools.pairwise(errs)]
     assert all(3.3 < r < 5.0 for r in ratios), (errs, ratios)
 
 
