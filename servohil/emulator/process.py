@@ -211,7 +211,10 @@ class Emulator:
                 break
             deadline = min([node.deadline() for node in self._node_list])
             if deadline <= now:
-                self.poll(now)
+                # frames that arrived while this process was not running are older than the
+                # deadline: take them first, so a stall here is not blamed on the master
+                self._drain()
+                self.poll(time.monotonic())
                 continue
             try:
                 msg = self.bus.recv(min(MAX_WAIT_S, deadline - now, stop_at - now))
@@ -228,6 +231,18 @@ class Emulator:
         now = time.monotonic()
         for node in self._node_list:
             self._send(node.shutdown(now), now)
+
+    def _drain(self, limit: int = 1000) -> None:
+        """Handle what is already waiting in the socket, without blocking."""
+        for _ in range(limit):
+            try:
+                msg = self.bus.recv(0.0)
+            except Exception:
+                self.bad["undecodable"] += 1
+                continue
+            if msg is None:
+                return
+            self.handle(msg, time.monotonic())
 
     def poll(self, now: float) -> None:
         """Run the nodes' timers (heartbeats, watchdogs) as of `now`."""
