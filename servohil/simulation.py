@@ -35,7 +35,7 @@ def _closed_loop(n, state, pp, cog, nsub, ts, xhat, pend, qerr, out, rec,
     q = 2.0 * math.pi / cpr
     applied = np.zeros(delay + 1)
     for k in range(n):
-        counts = dynamics.encoder_counts(state[0], pp)
+        counts = dynamics.read_encoder(state, pp, cog)
         cmd = law_step(counts * q, k, xhat, pend, qerr, out, u0, x0, flq, r, tmax, delay,
                        quantum, shaped, mode, gain_kind, disc_kind, fric, amd, bmd, bmgd1,
                        bmgd2, dts, poly, grid, table, ad_table, bd_table)
@@ -101,7 +101,8 @@ def prepare_axis(plant: Axis, model: Axis, settings: Settings, t: np.ndarray, re
     ref = ref_of(t)[0][:, column]
     pp, cog = plant.kernel_params()
     law.reset(0.0)
-    return _AxisJob(law, np.zeros(3), pp, cog, nsub, settings.ts, ref, t, plant.encoder_counts)
+    return _AxisJob(law, dynamics.initial_state(), pp, cog, nsub, settings.ts, ref, t,
+                    plant.encoder_counts)
 
 
 def run_axis(plant: Axis, model: Axis, settings: Settings, t: np.ndarray, ref_of,

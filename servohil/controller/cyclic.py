@@ -5,8 +5,8 @@ at this SYNC); the control law computes the torque for cycle k + 1 (delay 1: the
 applies an RPDO at the next SYNC); RPDO1 carries controlword and target torque in
 per-mille of the drive's 0x6076.
 
-Clocks: ``realtime`` sends SYNC k at t0 + k·Ts (sleep, then spin the last few hundred
-µs; GC frozen and disabled in the loop; SCHED_FIFO where permitted); ``lockstep`` sends
+Clocks: ``realtime`` sends SYNC k at t0 + k·Ts (wait on the bus, then spin the last few
+hundred µs; GC disabled in the loop; SCHED_FIFO where permitted); ``lockstep`` sends
 the next SYNC as soon as every TPDO of the cycle is in and the RPDOs are out, so runs
 go faster than real time and the emulator's plant advances exactly one period per SYNC.
 
@@ -198,16 +198,17 @@ def _enable(cyc: _Cycle, timeout: float) -> str | None:
 
 
 def run(port: MasterPort, drives: list[Drive], laws: list[AxisLaw], n: int, ts: float,
-        realtime: bool, max_missing: int = 10, enable_timeout: float = 2.0) -> Record:
+        realtime: bool, max_missing: int = 10, enable_timeout: float = 2.0,
+        log=None) -> Record:
+    """The enable phase and ``n`` control cycles.  ``log`` (a recorder with ``put`` and
+    ``kick``) gets one small tuple per cycle and a kick once the cycle's RPDOs are out."""
     rec = Record(n=n, axes=tuple(d.axis for d in drives))
     quanta = [d.torque_quantum for d in drives]
     two_pi = 2.0 * math.pi
     missing_run = [0] * len(drives)
     if realtime:
         _realtime_setup()
-    gc.collect()
-    gc.freeze()
-    gc.disable()
+    gc.disable()  # the caller has collected and frozen the heap before arming any watchdog
     cyc = _Cycle(port, drives, ts, realtime)
     try:
         rec.stop_reason = _enable(cyc, enable_timeout)
@@ -216,6 +217,7 @@ def run(port: MasterPort, drives: list[Drive], laws: list[AxisLaw], n: int, ts: 
             scheduled, t_sync, got = cyc.sync_and_collect()
             rec.sync_time[k], rec.scheduled[k] = t_sync, scheduled
             t_rx = time.perf_counter()
+            logged = []
             for i, (d, law) in enumerate(zip(drives, laws, strict=True)):
                 fields = got.get(i)
                 if fields is None:
@@ -243,8 +245,15 @@ def run(port: MasterPort, drives: list[Drive], laws: list[AxisLaw], n: int, ts: 
                 rec.command_permille[k, i] = permille
                 rec.fhat[k, i] = law.out[1]
                 cyc.rpdo(i, cia402.ENABLE_OPERATION, permille)
+                if log is not None:
+                    logged.append((int(rec.counts[k, i]), fields is not None, permille,
+                                   *law.out.tolist(), int(rec.statusword[k, i])))
             rec.compute_s[k] = time.perf_counter() - t_rx
             rec.cycles = k + 1
+            if log is not None and rec.stop_reason is None:
+                log.put(("cycle", k, port.syncs, t_sync, scheduled, rec.compute_s[k],
+                         tuple(logged)))
+                log.kick()
             while rec.stop_reason is None and len(port.emcy) > emcy_seen:
                 _t, node, code = port.emcy[emcy_seen]
                 emcy_seen += 1
@@ -254,7 +263,6 @@ def run(port: MasterPort, drives: list[Drive], laws: list[AxisLaw], n: int, ts: 
                 break
     finally:
         gc.enable()
-        gc.unfreeze()
         rec.late_tpdo = cyc.late_tpdo
     return rec
 

@@ -9,6 +9,7 @@ short (a drive faulted or went silent); 2 for bad input or a drive that cannot b
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import signal
 import sys
@@ -82,6 +83,10 @@ def main(args: argparse.Namespace) -> int:
     for name, law in zip(names, laws, strict=True):
         col = ("x", "y").index(name)
         law.plan(pos[:, col], vel[:, col])
+    # a full collection can take longer than the drives' heartbeat timeout: do it now, before
+    # any watchdog is armed, and keep what is built out of later collections
+    gc.collect()
+    gc.freeze()
     bus = open_bus(args.bus)
     port = MasterPort(bus, [model.axis(a).node_id for a in names])
     old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}

@@ -42,7 +42,6 @@ import math
 from collections.abc import Callable
 
 import can
-import numpy as np
 
 from servohil.plant import dynamics
 from servohil.plant.machine import Axis
@@ -143,7 +142,7 @@ class DriveNode:
         self.values = DriveValues(od if od is not None else load_od(), self.node_id)
         self.p, self.cog = axis.kernel_params()
         self.cpr = axis.encoder_counts
-        self.plant = np.zeros(3)
+        self.plant = dynamics.initial_state()
         """[θ rad, ω rad/s, z m]: starts at rest at 0, survives NMT resets."""
         self.plant_time = 0.0
         self.nmt: NmtState | None = None
@@ -402,9 +401,8 @@ class DriveNode:
             self._plant_wall = now  # first SYNC: the interval starts here
         else:
             self._advance_to(now)
-        theta = self.plant[0]
         v = self.values
-        v.put(obj.POSITION_ACTUAL, wrap_i32(dynamics.encoder_counts(theta, self.p)))
+        v.put(obj.POSITION_ACTUAL, wrap_i32(dynamics.read_encoder(self.plant, self.p, self.cog)))
         v.put(obj.VELOCITY_ACTUAL, clamp_i32(round(self.plant[1] * self.cpr / TWO_PI)))
         codec = self._tpdo_codec
         if self.nmt is NmtState.OPERATIONAL and codec is not None:

@@ -288,9 +288,9 @@ class Emulator:
 
 def _warm_up(node: DriveNode) -> None:
     """Compile (or load from cache) the plant kernels before the first SYNC."""
-    scratch = np.zeros(3)
+    scratch = dynamics.initial_state()
     dynamics.advance(scratch, 0.0, 1e-3, 1, node.p, node.cog)
-    dynamics.encoder_counts(0.0, node.p)
+    dynamics.read_encoder(scratch, node.p, node.cog)
 
 
 @contextlib.contextmanager

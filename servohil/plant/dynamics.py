@@ -1,17 +1,25 @@
-"""Rigid motor + ball-screw + table dynamics with LuGre friction, integrated in sub-steps.
+"""Motor + ball-screw + table dynamics with LuGre friction, integrated in sub-steps.
 
-Motion (seed eq. (1) with the friction force of eq. (2) acting through the screw):
+Rigid axis (seed eq. (1) with the friction force of eq. (2) acting through the screw):
 
-    Jt dω/dt = gain·T + T_ext(θ) − R·F,   Jt = J + R²M,   v = R ω,
+    Jt dω/dt = gain·T(t − d) + T_ext(θ) − s(x)·R·F,   Jt = J + R²M,   v = R ω,
 
-state ``[θ rad, ω rad/s, z m]``.  One sub-step of length h is the exponential
-midpoint rule: explicit midpoint (RK2) for θ and ω, and the bristle state advanced
-with the exact exponential solution of eq. (3) at the midpoint velocity
+state ``[θ rad, ω rad/s, z m, ...]`` (see STATE_SIZE).  One sub-step of length h is the
+exponential midpoint rule: explicit midpoint (RK2) for θ and ω, and the bristle state
+advanced with the exact exponential solution of eq. (3) at the midpoint velocity
 (`friction.relax`).  The bristle state is stiff (σ0|v|/g up to ~1.6e3 1/s at
 2 rad/s); the exponential update removes that limit, and the remaining stiffest mode
 is pre-sliding (≈77 Hz, damping rate R²σ1/Jt ≈ 820 1/s), which the default 100 µs
 sub-step resolves with |hλ| ≈ 0.05.  Second order: tests/test_plant.py shows the
 error falling ~4× per halving of h.
+
+Extra effects (servohil.plant.effects) enter as: a torque gain and a transport delay d
+of the command (the command history is kept in the state), load and cogging torques,
+a friction scale s(x) along the table's travel (it scales g(v), i.e. the Coulomb and
+static levels), an added table mass (in Jt), an encoder reading error, and a two-mass
+model (compliance: spring and damper between motor and table; backlash: a dead band in
+that coupling), where the friction acts on the table side and the encoder reads the
+motor.  These are our additions; the seed's plant is rigid.
 """
 
 from __future__ import annotations
@@ -22,56 +30,199 @@ import numpy as np
 from numba import njit
 
 from servohil.plant.friction import bristle_rate_coefficient, relax
-from servohil.plant.params import CPR, GAIN, JT, LOAD, S0, S1, S2, R
+from servohil.plant.params import (
+    BACKLASH,
+    CPR,
+    DAMPING,
+    DELAY,
+    GAIN,
+    JT,
+    LOAD,
+    LOAD_SHARE,
+    S0,
+    S1,
+    S2,
+    STIFFNESS,
+    SUBSTEP_RATE,
+    TAB_COGGING,
+    TAB_ENCODER,
+    TAB_POSITION_FRICTION,
+    TWO_MASS,
+    R,
+)
 
 TWO_PI = 2.0 * math.pi
+# state layout
+TH, OM, Z, TH_L, OM_L, TIME, HEAD = 0, 1, 2, 3, 4, 5, 6
+HISTORY = 64  # commands remembered for the transport delay (start time, torque) pairs
+HIST0 = 7
+STATE_SIZE = HIST0 + 2 * HISTORY
+
+
+def initial_state(theta: float = 0.0) -> np.ndarray:
+    """At rest at θ, bristles relaxed, no command yet."""
+    s = np.zeros(STATE_SIZE)
+    s[TH] = s[TH_L] = theta
+    s[HIST0::2] = -np.inf  # no command has started yet
+    return s
 
 
 @njit(cache=True)
-def external_torque(theta: float, p, cog) -> float:
-    """Torque of the extra effects that act on the motor shaft [N m]: load + cogging."""
-    t = p[LOAD]
-    for i in range(cog.shape[0]):
-        t += cog[i, 0] * math.sin(cog[i, 1] * theta + cog[i, 2])
+def external_torque(theta: float, p, tab) -> float:
+    """Load + cogging torque at the motor [N m] (rigid axis; see `_motor_torque`)."""
+    return p[LOAD] + _cogging(theta, tab)
+
+
+@njit(cache=True)
+def _cogging(theta, tab):
+    t = 0.0
+    for i in range(tab.shape[0]):
+        if tab[i, 0] == TAB_COGGING:
+            t += tab[i, 1] * math.sin(tab[i, 2] * theta + tab[i, 3])
     return t
 
 
 @njit(cache=True)
-def _rates(theta, omega, z, torque, p, cog):
-    """(dω/dt, F, a): acceleration, friction force and bristle decay rate σ0|v|/g."""
-    v = p[R] * omega
-    a = bristle_rate_coefficient(v, p)
-    f = p[S0] * z + p[S1] * (v - a * z) + p[S2] * v
-    return (p[GAIN] * torque + external_torque(theta, p, cog) - p[R] * f) / p[JT], f, a
+def friction_scale(theta_load: float, p, tab) -> float:
+    """s(x): piecewise linear in table position x = R·θ, held beyond the end points."""
+    x = p[R] * theta_load
+    prev_x = 0.0
+    prev_s = 1.0
+    found = False
+    for i in range(tab.shape[0]):
+        if tab[i, 0] != TAB_POSITION_FRICTION:
+            continue
+        xi, si = tab[i, 1], tab[i, 2]
+        if not found:
+            if x <= xi:
+                return si
+            found = True
+        elif x <= xi:
+            return prev_s + (si - prev_s) * (x - prev_x) / (xi - prev_x)
+        prev_x, prev_s = xi, si
+    return prev_s
+
+
+@njit(cache=True)
+def _friction(omega_load, z, scale, p):
+    """(F, a): LuGre force of eq. (2) with g scaled by s(x), and the decay rate σ0|v|/(s·g)."""
+    v = p[R] * omega_load
+    a = bristle_rate_coefficient(v, p) / scale
+    return p[S0] * z + p[S1] * (v - a * z) + p[S2] * v, a
+
+
+@njit(cache=True)
+def _rates(theta, omega, z, torque, p, tab):
+    """(dω/dt, F, a) of the rigid axis."""
+    scale = friction_scale(theta, p, tab)
+    f, a = _friction(omega, z, scale, p)
+    return (p[GAIN] * torque + external_torque(theta, p, tab) - p[R] * f) / p[JT], f, a
 
 
 @njit(cache=True)
 def accel(theta: float, omega: float, z: float, torque: float, p, cog):
-    """(dω/dt, F): angular acceleration and friction force at a state."""
+    """(dω/dt, F): angular acceleration and friction force at a state (rigid axis)."""
     acc, f, _a = _rates(theta, omega, z, torque, p, cog)
     return acc, f
 
 
 @njit(cache=True)
-def advance(state, torque: float, dt: float, nsub: int, p, cog) -> None:
-    """Advance ``state`` = [θ, ω, z] in place by dt under constant commanded torque."""
-    h = dt / nsub
-    th = state[0]
-    om = state[1]
-    z = state[2]
+def coupling_torque(dtheta: float, domega: float, p) -> float:
+    """Spring and damper between motor and table, with the backlash dead band."""
+    half = 0.5 * p[BACKLASH]
+    if dtheta > half:
+        return p[STIFFNESS] * (dtheta - half) + p[DAMPING] * domega
+    if dtheta < -half:
+        return p[STIFFNESS] * (dtheta + half) + p[DAMPING] * domega
+    return 0.0
+
+
+@njit(cache=True)
+def _two_mass_rates(thm, omm, thl, oml, z, torque, p, tab):
+    """(motor accel, load accel, F, a) of the two-mass axis."""
+    jl = p[LOAD_SHARE] * p[JT]
+    jm = p[JT] - jl
+    tc = coupling_torque(thm - thl, omm - oml, p)
+    f, a = _friction(oml, z, friction_scale(thl, p, tab), p)
+    acc_m = (p[GAIN] * torque + _cogging(thm, tab) - tc) / jm
+    acc_l = (tc + p[LOAD] - p[R] * f) / jl
+    return acc_m, acc_l, f, a
+
+
+@njit(cache=True)
+def _command_at(state, tau):
+    """The command acting at plant time τ: the newest one started at or before τ."""
+    best_t = -np.inf
+    best_u = 0.0
+    for i in range(HISTORY):
+        t_i = state[HIST0 + 2 * i]
+        if best_t < t_i <= tau:
+            best_t = t_i
+            best_u = state[HIST0 + 2 * i + 1]
+    return best_u if best_t > -np.inf else 0.0
+
+
+@njit(cache=True)
+def _push_command(state, torque):
+    head = int(state[HEAD]) % HISTORY
+    state[HIST0 + 2 * head] = state[TIME]
+    state[HIST0 + 2 * head + 1] = torque
+    state[HEAD] = head + 1
+
+
+@njit(cache=True)
+def advance(state, torque: float, dt: float, nsub: int, p, tab) -> None:
+    """Advance ``state`` in place by dt with a new command held from now on."""
+    _push_command(state, torque)
+    delay = p[DELAY]
+    n = max(nsub, math.ceil(dt * p[SUBSTEP_RATE]))
+    h = dt / n
+    t0 = state[TIME]
     r = p[R]
-    for _ in range(nsub):
-        acc0, _f, a0 = _rates(th, om, z, torque, p, cog)
-        om_m = om + 0.5 * h * acc0
-        th_m = th + 0.5 * h * om
-        z_m = relax(z, r * om, a0, 0.5 * h)
-        acc_m, _f, a_m = _rates(th_m, om_m, z_m, torque, p, cog)
-        th = th + h * om_m
-        om = om + h * acc_m
-        z = relax(z, r * om_m, a_m, h)
-    state[0] = th
-    state[1] = om
-    state[2] = z
+    if p[TWO_MASS] == 0.0:
+        th, om, z = state[TH], state[OM], state[Z]
+        u = torque
+        for i in range(n):
+            if delay > 0.0:
+                u = _command_at(state, t0 + (i + 0.5) * h - delay)
+            acc0, _f, a0 = _rates(th, om, z, u, p, tab)
+            om_m = om + 0.5 * h * acc0
+            th_m = th + 0.5 * h * om
+            z_m = relax(z, r * om, a0, 0.5 * h)
+            acc_m, _f, a_m = _rates(th_m, om_m, z_m, u, p, tab)
+            th = th + h * om_m
+            om = om + h * acc_m
+            z = relax(z, r * om_m, a_m, h)
+        state[TH] = state[TH_L] = th
+        state[OM] = state[OM_L] = om
+        state[Z] = z
+    else:
+        thm, omm, thl, oml, z = state[TH], state[OM], state[TH_L], state[OM_L], state[Z]
+        u = torque
+        for i in range(n):
+            if delay > 0.0:
+                u = _command_at(state, t0 + (i + 0.5) * h - delay)
+            am0, al0, _f, a0 = _two_mass_rates(thm, omm, thl, oml, z, u, p, tab)
+            omm_m = omm + 0.5 * h * am0
+            oml_m = oml + 0.5 * h * al0
+            thm_m = thm + 0.5 * h * omm
+            thl_m = thl + 0.5 * h * oml
+            z_m = relax(z, r * oml, a0, 0.5 * h)
+            am, al, _f, a_m = _two_mass_rates(thm_m, omm_m, thl_m, oml_m, z_m, u, p, tab)
+            thm = thm + h * omm_m
+            thl = thl + h * oml_m
+            omm = omm + h * am
+            oml = oml + h * al
+            z = relax(z, r * oml_m, a_m, h)
+        state[TH], state[OM], state[TH_L], state[OM_L], state[Z] = thm, omm, thl, oml, z
+    state[TIME] = t0 + dt
+
+
+@njit(cache=True)
+def friction_force(state, p, tab) -> float:
+    """The friction force F [N] at a state (ground truth)."""
+    f, _a = _friction(state[OM_L], state[Z], friction_scale(state[TH_L], p, tab), p)
+    return f
 
 
 @njit(cache=True)
@@ -80,11 +231,24 @@ def encoder_counts(theta: float, p) -> int:
     return math.floor(theta * p[CPR] / TWO_PI)
 
 
-def simulate_open_loop(state0, torques, dt: float, nsub: int, p, cog) -> np.ndarray:
-    """States after each period for a torque sequence (for tests and the convergence study)."""
-    state = np.array(state0, dtype=np.float64)
+@njit(cache=True)
+def read_encoder(state, p, tab) -> int:
+    """What the motor encoder reports: its angle plus the cyclic reading error, quantised."""
+    theta = state[TH]
+    for i in range(tab.shape[0]):
+        if tab[i, 0] == TAB_ENCODER:
+            theta += tab[i, 1] * math.sin(tab[i, 2] * state[TH] + tab[i, 3])
+    return encoder_counts(theta, p)
+
+
+def simulate_open_loop(state0, torques, dt: float, nsub: int, p, tab) -> np.ndarray:
+    """[θ, ω, z] after each period for a torque sequence (tests, convergence study)."""
+    state = initial_state()
+    state[: len(state0)] = state0
+    if len(state0) >= 2:
+        state[TH_L], state[OM_L] = state[TH], state[OM]
     out = np.empty((len(torques), 3))
     for k, t in enumerate(torques):
-        advance(state, float(t), dt, nsub, p, cog)
-        out[k] = state
+        advance(state, float(t), dt, nsub, p, tab)
+        out[k] = state[:3]
     return out

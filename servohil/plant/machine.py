@@ -21,7 +21,7 @@ import numpy as np
 
 from servohil.errors import ServohilError
 from servohil.plant import params as P
-from servohil.plant.effects import EFFECTS, Effect, Param, Terms
+from servohil.plant.effects import CATALOGUE, EFFECTS, Effect, Param, Terms
 
 AXIS_NAMES = ("x", "y")
 SHIPPED = ("plant", "model", "model_sym")
@@ -76,8 +76,8 @@ class Axis:
 
     @property
     def total_inertia(self) -> float:
-        """Jt = J + R²M [N m s²] (the seed's misprinted "J + R²" mended)."""
-        return self.inertia + self.screw_constant**2 * self.table_mass
+        """Jt = J + R²M [N m s²] (the seed's misprinted "J + R²" mended), payload included."""
+        return self.inertia + self.screw_constant**2 * (self.table_mass + self.terms().added_mass)
 
     def terms(self) -> Terms:
         terms = Terms()
@@ -86,12 +86,13 @@ class Axis:
         return terms
 
     def kernel_params(self, friction: Friction | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """(p, cog) for the numba kernels; ``friction`` overrides the axis' own."""
+        """(p, tab) for the numba kernels; ``friction`` overrides the axis' own."""
         f = friction or self.friction
         terms = self.terms()
+        r = self.screw_constant
         p = np.zeros(P.N_PARAMS)
-        p[P.R] = self.screw_constant
-        p[P.JT] = self.total_inertia
+        p[P.R] = r
+        p[P.JT] = self.inertia + r * r * (self.table_mass + terms.added_mass)
         p[P.S0], p[P.S1], p[P.S2] = f.sigma0, f.sigma1, f.sigma2
         p[P.FCP], p[P.FSP], p[P.VS] = f.fc_pos, f.fs_pos, f.vs
         p[P.FCN] = f.fc_pos if f.fc_neg is None else f.fc_neg
@@ -99,7 +100,29 @@ class Axis:
         p[P.GAIN] = terms.torque_gain
         p[P.LOAD] = terms.load_torque
         p[P.CPR] = self.encoder_counts
-        return p, terms.cogging_array()
+        p[P.DELAY] = terms.delay
+        if terms.compliance is not None or terms.backlash > 0:
+            _two_mass(p, terms, r * r * self.table_mass)
+        return p, terms.table()
+
+
+def _two_mass(p: np.ndarray, terms: Terms, table_inertia: float) -> None:
+    """Coupling parameters and the sub-step rate its stiffest mode needs (|hλ| ≤ 0.25)."""
+    from servohil.plant.effects.backlash import CONTACT_DAMPING_RATIO, CONTACT_STIFFNESS
+
+    jt = p[P.JT]
+    if terms.compliance is not None:
+        k, c, share = terms.compliance
+    else:
+        share = min(max(table_inertia / jt, 1e-3), 0.999)
+        k = CONTACT_STIFFNESS
+        j_red = share * (1 - share) * jt
+        c = 2 * CONTACT_DAMPING_RATIO * math.sqrt(k * j_red)
+    j_red = share * (1 - share) * jt
+    p[P.TWO_MASS] = 1.0
+    p[P.STIFFNESS], p[P.DAMPING], p[P.LOAD_SHARE] = k, c, share
+    p[P.BACKLASH] = terms.backlash
+    p[P.SUBSTEP_RATE] = (math.sqrt(k / j_red) + c / j_red) / 0.25
 
 
 @dataclass(frozen=True)
@@ -184,6 +207,10 @@ def _effect(source: str, prefix: str, table: Any) -> Effect:
     if "type" not in table:
         raise DescriptionError(source, f"{prefix}.type", "missing")
     kind = table["type"]
+    if kind in CATALOGUE and CATALOGUE[kind].in_friction:
+        keys = ", ".join(p.name for p in CATALOGUE[kind].params)
+        raise DescriptionError(source, f"{prefix}.type", f"{kind} is part of the LuGre law: "
+                               f"set {keys} in [axes.<name>.friction]")
     if kind not in EFFECTS:
         raise DescriptionError(source, f"{prefix}.type",
                                f"unknown effect {kind!r} (known: {', '.join(sorted(EFFECTS))})")
@@ -223,7 +250,15 @@ def _axis(source: str, name: str, table: dict[str, Any]) -> Axis:
                                "expected an array of tables [[...effects]]")
     effects = tuple(_effect(source, f"{prefix}.effects[{i}]", e)
                     for i, e in enumerate(effects_raw))
-    return Axis(name=name, friction=friction, effects=effects, **vals)
+    axis = Axis(name=name, friction=friction, effects=effects, **vals)
+    try:
+        terms = axis.terms()
+    except ValueError as exc:
+        raise DescriptionError(source, f"{prefix}.effects", str(exc)) from None
+    if axis.table_mass + terms.added_mass < 0:
+        raise DescriptionError(source, f"{prefix}.effects", "inertia: added_mass makes the "
+                               f"table mass negative ({axis.table_mass + terms.added_mass} kg)")
+    return axis
 
 
 def parse(text: str, source: str = "<string>") -> Machine:

@@ -2,8 +2,8 @@
 
 One flat ``float64`` vector per axis keeps the kernels free of Python objects; the
 machine description (``machine.py``) and the effects (``effects/``) fill it in.
-Harmonic terms (cogging) live in a separate ``(k, 3)`` array of
-``[amplitude N m, harmonic cycles/rev, phase rad]``.
+Terms with a variable number of entries live in one ``(k, 4)`` table of rows
+``[kind, a, b, c]`` (``TAB_*`` below).
 """
 
 R = 0  # ball-screw constant lead / 2 pi [m/rad]
@@ -19,4 +19,15 @@ VS = 9  # Stribeck velocity [m/s]
 GAIN = 10  # torque gain: applied torque = GAIN * commanded torque
 LOAD = 11  # constant load torque at the motor [N m]
 CPR = 12  # encoder counts per motor revolution
-N_PARAMS = 13
+DELAY = 13  # transport delay of the torque command beyond the bus cycle [s]
+TWO_MASS = 14  # 1: motor and table coupled through a spring (compliance, backlash)
+STIFFNESS = 15  # coupling stiffness at the motor [N m/rad]
+DAMPING = 16  # coupling damping at the motor [N m s/rad]
+LOAD_SHARE = 17  # fraction of JT on the load (table) side of the coupling
+BACKLASH = 18  # dead band of the coupling [rad at the motor]
+SUBSTEP_RATE = 19  # sub-steps per second the stiffest mode needs (0: no constraint)
+N_PARAMS = 20
+
+TAB_COGGING = 0  # [kind, amplitude N m, harmonic /rev, phase rad] torque on the motor
+TAB_POSITION_FRICTION = 1  # [kind, table position m, friction scale, 0] (sorted by position)
+TAB_ENCODER = 2  # [kind, amplitude rad, harmonic /rev, phase rad] reading error

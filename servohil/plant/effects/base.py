@@ -14,6 +14,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from servohil.plant.params import TAB_COGGING, TAB_ENCODER, TAB_POSITION_FRICTION
+
 
 @dataclass(frozen=True)
 class Param:
@@ -49,22 +51,37 @@ class Param:
 
 @dataclass
 class Terms:
-    """What the plant kernel integrates, beyond rigid body and LuGre friction."""
+    """What the plant kernel integrates, beyond the rigid body and LuGre friction."""
 
     torque_gain: float = 1.0
     load_torque: float = 0.0
+    added_mass: float = 0.0
+    delay: float = 0.0
+    backlash: float = 0.0
+    compliance: tuple[float, float, float] | None = None  # stiffness, damping, load share
     cogging: list[tuple[float, float, float]] = field(default_factory=list)
+    position_friction: list[tuple[float, float]] = field(default_factory=list)
+    encoder_error: list[tuple[float, float, float]] = field(default_factory=list)
 
-    def cogging_array(self) -> np.ndarray:
-        return np.array(self.cogging, dtype=np.float64).reshape(-1, 3)
+    def table(self) -> np.ndarray:
+        """The (k, 4) table of rows [kind, a, b, c] the kernels read (params.TAB_*)."""
+        rows = [(TAB_COGGING, *c) for c in self.cogging]
+        rows += [(TAB_POSITION_FRICTION, x, s, 0.0) for x, s in sorted(self.position_friction)]
+        rows += [(TAB_ENCODER, *e) for e in self.encoder_error]
+        return np.array(rows, dtype=np.float64).reshape(-1, 4)
 
 
 class Effect:
-    """Base class: subclasses set `type`, `doc`, `params` and implement `contribute`."""
+    """Base class: subclasses set `type`, `doc`, `params` and implement `contribute`.
+
+    Effects with ``in_friction`` set are LuGre parameters rather than extra terms: their
+    TOML form is keys of ``[axes.<name>.friction]`` (see `FrictionEffect`).
+    """
 
     type: ClassVar[str]
     doc: ClassVar[str]
     params: ClassVar[tuple[Param, ...]]
+    in_friction: ClassVar[bool] = False
 
     def __init__(self, values: dict[str, Any]) -> None:
         self.values = values
@@ -81,3 +98,18 @@ class Effect:
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.values})"
+
+
+class FrictionEffect(Effect):
+    """A catalogue entry that is part of the LuGre law itself (its keys live in [friction])."""
+
+    in_friction = True
+
+    def contribute(self, terms: Terms) -> None:  # acts through the friction parameters
+        pass
+
+    def apply(self, friction):
+        """The friction parameters with this effect's values set."""
+        from dataclasses import replace
+
+        return replace(friction, **self.values)

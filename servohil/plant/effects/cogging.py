@@ -8,6 +8,15 @@ three lists of equal length.
 from servohil.plant.effects.base import Effect, Param, Terms
 
 
+def harmonics_check(values: dict) -> tuple[str, str] | None:
+    """amplitude, harmonic and phase lists must have equal lengths."""
+    n = len(values["amplitude"])
+    for key in ("harmonic", "phase"):
+        if len(values[key]) != n:
+            return key, f"has {len(values[key])} entries, amplitude has {n}"
+    return None
+
+
 class Cogging(Effect):
     type = "cogging"
     doc = "torque ripple periodic in motor angle"
@@ -18,11 +27,7 @@ class Cogging(Effect):
     )
 
     def check(self) -> tuple[str, str] | None:
-        n = len(self.values["amplitude"])
-        for key in ("harmonic", "phase"):
-            if len(self.values[key]) != n:
-                return key, f"has {len(self.values[key])} entries, amplitude has {n}"
-        return None
+        return harmonics_check(self.values)
 
     def contribute(self, terms: Terms) -> None:
         v = self.values
