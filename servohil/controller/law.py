@@ -164,6 +164,11 @@ class AxisLaw:
                 self.settings.delay, self.quantum, self.settings.quantize == "shaped",
                 *self.dob.arrays())
 
+    def warm_up(self) -> None:
+        """Compile (or load from numba's cache) the kernel now, not in the first cycle."""
+        law_step(0.0, 0, self.xhat.copy(), self.pend.copy(), self.qerr.copy(), self.out.copy(),
+                 *self.kernel_args())
+
     def step(self, theta: float, k: int) -> float:
         """Torque for cycle k + delay from the angle measured at cycle k."""
         return law_step(theta, k, self.xhat, self.pend, self.qerr, self.out,

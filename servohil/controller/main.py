@@ -83,6 +83,7 @@ def main(args: argparse.Namespace) -> int:
     for name, law in zip(names, laws, strict=True):
         col = ("x", "y").index(name)
         law.plan(pos[:, col], vel[:, col])
+        law.warm_up()
     # a full collection can take longer than the drives' heartbeat timeout: do it now, before
     # any watchdog is armed, and keep what is built out of later collections
     gc.collect()
