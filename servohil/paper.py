@@ -114,9 +114,10 @@ def reproduce(out: str, duration: float = 30.0) -> dict:
         for delay in DELAYS:
             row = {"dob": dob, "delay": delay}
             for q in QUANT:
-                c = _run(plant, model, "circle", dob, delay, q, duration).summary()["contour"]
-                row[f"rms_um_{q}"] = c["rms_um"]
-                row[f"max_um_{q}"] = c["max_um"]
+                summary = _run(plant, model, "circle", dob, delay, q, duration).summary()
+                row[f"rms_um_{q}"] = summary["contour"]["rms_um"]
+                row[f"max_um_{q}"] = summary["contour"]["max_um"]
+                row[f"rms_counts_x_{q}"] = summary["axes"]["x"]["rms_error_counts"]
             circle.append(row)
     gain_fit = gain_figure(model, out_dir / "fig4_5_observer_gain.png")
     tracking_figure(figure_runs["paper1"], "paper1", 6, out_dir / "fig6_paper1.png")
@@ -145,11 +146,15 @@ def markdown(table: dict) -> str:
                      f"{r['rms_counts_none']:.2f} | {r['max_counts_none']:.1f} | "
                      f"{r['rms_counts_shaped']:.2f} | {r['max_counts_shaped']:.1f} | "
                      f"{r['rms_counts_seed_dob']:.2f} |")
-    lines += ["", "Circle, contour error [µm of table travel]:", "",
-              "| DOB | delay | RMS continuous | max continuous | RMS bus | max bus |",
-              "|---|---|---:|---:|---:|---:|"]
+    lines += ["", "Circle, contour error [µm of table travel] and X tracking error [counts] "
+              "(a table that never moves sits on the circle's start point: its contour error "
+              "is small while its tracking error is the circle's size):", "",
+              "| DOB | delay | RMS continuous | max continuous | RMS bus | max bus "
+              "| X RMS continuous | X RMS bus |",
+              "|---|---|---:|---:|---:|---:|---:|---:|"]
     for r in table["circle_contour"]:
         lines.append(f"| {r['dob']} | {r['delay']} | {r['rms_um_none']:.4f} | "
                      f"{r['max_um_none']:.4f} | {r['rms_um_shaped']:.4f} | "
-                     f"{r['max_um_shaped']:.4f} |")
+                     f"{r['max_um_shaped']:.4f} | {r['rms_counts_x_none']:.1f} | "
+                     f"{r['rms_counts_x_shaped']:.1f} |")
     return "\n".join(lines)
