@@ -89,6 +89,12 @@ def _build_parser() -> argparse.ArgumentParser:
     controller_main.add_arguments(sub.add_parser(
         "control", help="the controller alone: a CiA 402 master running PTC + DOB"))
 
+    rec = sub.add_parser("recover", help="rewrite an unfinished recording (killed process) "
+                         "as a finished MCAP")
+    rec.add_argument("log", help="a run directory or an .mcap file")
+    rec.add_argument("--out", default=None, help="write here instead of in place (one file)")
+    rec.add_argument("--json", action="store_true", help="print one JSON object")
+
     paper = sub.add_parser("paper", help="reproduce the seed's figures 4-7 and a table of errors")
     paper.add_argument("--out", default="paper", help="output directory")
     paper.add_argument("--duration", type=_positive_float, default=30.0, help="seconds per run")
@@ -171,8 +177,20 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return runner.main(args)
 
 
+def _cmd_recover(args: argparse.Namespace) -> int:
+    from servohil.telemetry.recover import recover
+
+    files = recover(args.log, args.out)
+    if args.json:
+        print(json.dumps({"files": files}, sort_keys=True))
+    for f in files if not args.json else ():
+        state = "was finished" if f["was_finished"] else f"cut: {f['cut']}"
+        print(f"{f['file']}: {f['messages']} messages, {f['metadata']} metadata ({state})")
+    return 0
+
+
 COMMANDS = {"simulate": _cmd_simulate, "paper": _cmd_paper, "emulate": _cmd_emulate,
-            "control": _cmd_control, "run": _cmd_run}
+            "control": _cmd_control, "run": _cmd_run, "recover": _cmd_recover}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import secrets
+import os
 import signal
 import subprocess
 import sys
@@ -19,6 +19,7 @@ import time
 
 from servohil.errors import ServohilError
 from servohil.protocol.bus import multicast_spec
+from servohil.telemetry.common import CONTROLLER_FILE, EMULATOR_FILE, new_run_id, run_directory
 
 EMULATOR_STOP_TIMEOUT_S = 10.0
 # frames the controller sends and the emulator consumes, and the other way round
@@ -39,7 +40,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dob-gain", choices=("poly", "exact"), default="poly")
     p.add_argument("--dob-discretisation", choices=("seed", "exact"), default="exact")
     p.add_argument("--quantize", choices=("round", "shaped"), default="shaped")
-    p.add_argument("--log-dir", default=None, help="where the run's recordings go")
+    p.add_argument("--log-dir", default=None,
+                   help="where the run's recordings go (default: logs/<run-id>/)")
+    p.add_argument("--no-record", action="store_true", help="write no recordings")
     p.add_argument("--json", action="store_true", help="print one JSON summary object")
 
 
@@ -74,19 +77,24 @@ def _lost(sender: dict, receiver: dict, classes) -> dict:
 
 def main(args: argparse.Namespace) -> int:
     _check_inputs(args)
-    run_id = time.strftime("%Y%m%d-%H%M%S-") + secrets.token_hex(3)
+    run_id = new_run_id()
     spec = args.bus or multicast_spec(run_id)
+    log_args: list[str] = ["--no-record"]
+    log_dir = None
+    if not args.no_record:
+        log_dir = os.path.abspath(run_directory(args.log_dir, run_id))
+        log_args = ["--log-dir", log_dir, "--run-id", run_id, "--run-start-ns",
+                    str(time.time_ns())]
     py = [sys.executable, "-m", "servohil"]
     emulator_cmd = [*py, "emulate", "--bus", spec, "--plant", args.plant, "--clock", args.clock,
-                    "--json"]
+                    "--json", *log_args]
     controller_cmd = [*py, "control", "--bus", spec, "--model", args.model, "--reference",
                       args.reference, "--duration", repr(args.duration), "--clock", args.clock,
                       "--dob-gain", args.dob_gain, "--dob-discretisation",
                       args.dob_discretisation, "--quantize", args.quantize, "--json"]
     if args.dob:
         controller_cmd += ["--dob", args.dob]
-    if args.log_dir:
-        controller_cmd += ["--log-dir", args.log_dir]
+    controller_cmd += log_args
     emulator = subprocess.Popen(emulator_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                 text=True)
     controller = None
@@ -132,6 +140,7 @@ def main(args: argparse.Namespace) -> int:
                  "emulator_to_controller": _lost(ef.get("sent", {}), cf.get("received", {}),
                                                  EMULATOR_TO_CONTROLLER)}}
     summary["run_id"] = run_id
+    summary["log_dir"] = log_dir
     summary["bus"] = spec
     summary["emulator"] = {k: v for k, v in emu.items() if k != "frames"}
     if args.json:
@@ -143,6 +152,8 @@ def main(args: argparse.Namespace) -> int:
         lost = summary["frames"]["lost"]
         print(f"  frames lost: controller->emulator {lost['controller_to_emulator']}, "
               f"emulator->controller {lost['emulator_to_controller']}")
+        if log_dir:
+            print(f"  recorded to {log_dir}/ ({CONTROLLER_FILE}, {EMULATOR_FILE})")
     if controller.returncode:
         print(f"servohil run: controller stopped early: {summary.get('stop_reason')}",
               file=sys.stderr)

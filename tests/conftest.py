@@ -18,3 +18,20 @@ def model():
 @pytest.fixture(scope="session")
 def model_sym():
     return machine.load("model_sym")
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _log_root(tmp_path_factory):
+    """Recordings of commands run by tests go under a temporary directory, not ./logs."""
+    import os
+
+    from servohil.telemetry.common import LOG_ROOT_ENV
+
+    root = tmp_path_factory.mktemp("logs")
+    old = os.environ.get(LOG_ROOT_ENV)
+    os.environ[LOG_ROOT_ENV] = str(root)
+    yield root
+    if old is None:
+        os.environ.pop(LOG_ROOT_ENV, None)
+    else:
+        os.environ[LOG_ROOT_ENV] = old

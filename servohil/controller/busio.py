@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import time
 from collections import Counter, deque
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 
 import can
 
@@ -54,6 +54,9 @@ class MasterPort:
         self.bootups: set[int] = set()
         self.heartbeat_period: float | None = None  # set to produce the master's heartbeat
         self._next_beat = 0.0
+        self.syncs = 0  # SYNCs sent: the lockstep time base of the recording
+        self.on_frame: Callable[[tuple], None] | None = None
+        """Raw-frame hook, given ("tx"|"rx", perf_counter, syncs, message) per frame."""
 
     def beat(self) -> None:
         """Send the master's heartbeat (0x77F, operational) when it is due."""
@@ -66,7 +69,12 @@ class MasterPort:
 
     def send(self, msg: can.Message) -> None:
         self.bus.send(msg)
-        self.sent[cob_class(msg.arbitration_id)] += 1
+        cob = msg.arbitration_id
+        if cob == frames.SYNC_COB_ID:
+            self.syncs += 1
+        self.sent[cob_class(cob)] += 1
+        if self.on_frame is not None:
+            self.on_frame(("tx", time.perf_counter(), self.syncs, msg))
 
     def recv(self, timeout: float, want: tuple[str, ...] = ("tpdo1",)) -> can.Message | None:
         """Next consumed frame of a class in ``want``, or None when ``timeout`` passes.
@@ -89,6 +97,8 @@ class MasterPort:
 
     def _consume(self, msg: can.Message) -> str | None:
         """The class of a frame we consume (after book-keeping it), else None."""
+        if self.on_frame is not None:
+            self.on_frame(("rx", time.perf_counter(), self.syncs, msg))
         if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
             self.bad["error/remote/extended frame"] += 1
             return None

@@ -21,14 +21,26 @@ def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray
     return np.linalg.norm(p - (a + s[:, None] * ab), axis=1)
 
 
+class ContourPath:
+    """A reference path with its k-d tree built once, for distances in batches."""
+
+    def __init__(self, path: np.ndarray) -> None:
+        self.path = np.asarray(path, dtype=float)
+        self.tree = cKDTree(self.path) if self.path.shape[0] > 1 else None
+
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        """Distance of each row of ``points`` (n, 2) to the polyline, same units."""
+        path = self.path
+        if self.tree is None:
+            return np.linalg.norm(points - path[0], axis=1)
+        _, idx = self.tree.query(points)
+        lo = np.clip(idx - 1, 0, path.shape[0] - 2)
+        hi = np.clip(idx, 0, path.shape[0] - 2)
+        d1 = _segment_distance(points, path[lo], path[lo + 1])
+        d2 = _segment_distance(points, path[hi], path[hi + 1])
+        return np.minimum(d1, d2)
+
+
 def contour_error(points: np.ndarray, path: np.ndarray) -> np.ndarray:
     """Distance of each row of ``points`` (n, 2) to the polyline ``path`` (m, 2), same units."""
-    path = np.asarray(path, dtype=float)
-    if path.shape[0] == 1:
-        return np.linalg.norm(points - path[0], axis=1)
-    _, idx = cKDTree(path).query(points)
-    lo = np.clip(idx - 1, 0, path.shape[0] - 2)
-    hi = np.clip(idx, 0, path.shape[0] - 2)
-    d1 = _segment_distance(points, path[lo], path[lo + 1])
-    d2 = _segment_distance(points, path[hi], path[hi + 1])
-    return np.minimum(d1, d2)
+    return ContourPath(path).distance(points)

@@ -250,7 +250,7 @@ def run(port: MasterPort, drives: list[Drive], laws: list[AxisLaw], n: int, ts: 
                                    *law.out.tolist(), int(rec.statusword[k, i])))
             rec.compute_s[k] = time.perf_counter() - t_rx
             rec.cycles = k + 1
-            if log is not None and rec.stop_reason is None:
+            if log is not None and len(logged) == len(drives):
                 log.put(("cycle", k, port.syncs, t_sync, scheduled, rec.compute_s[k],
                          tuple(logged)))
                 log.kick()

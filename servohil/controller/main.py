@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import gc
 import json
+import os
 import signal
 import sys
 
@@ -41,8 +42,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quantize", choices=("round", "shaped"), default="shaped",
                    help="how the controller rounds torque to the bus's per-mille steps")
     p.add_argument("--boot-timeout", type=_positive_float, default=10.0)
-    p.add_argument("--log-dir", default=None, help="where recordings go (next issue)")
+    add_log_arguments(p)
     p.add_argument("--json", action="store_true", help="print one JSON summary object")
+
+
+def add_log_arguments(p: argparse.ArgumentParser) -> None:
+    """--log-dir, --run-id, --run-start-ns, --no-record (shared with `servohil emulate`)."""
+    p.add_argument("--log-dir", default=None,
+                   help="directory for the recording (default: logs/<run-id>/)")
+    p.add_argument("--run-id", default=None, help="run id (default: date-time-random)")
+    p.add_argument("--run-start-ns", type=int, default=None,
+                   help="lockstep timeline origin, ns since the epoch (default: now)")
+    p.add_argument("--no-record", action="store_true", help="write no recording")
 
 
 def _positive_float(text: str) -> float:
@@ -88,17 +99,25 @@ def main(args: argparse.Namespace) -> int:
     # any watchdog is armed, and keep what is built out of later collections
     gc.collect()
     gc.freeze()
+    log = _open_log(args, model, names, reference, n)
     bus = open_bus(args.bus)
     port = MasterPort(bus, [model.axis(a).node_id for a in names])
+    if log is not None:
+        log.echoes_of(port.nodes)
+        port.on_frame = log.put
+        log.event(0, "start", " ".join(sys.argv[1:]))
     old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     drives: list[master.Drive] = []
     rec = None
     enabled = False
     interrupted = None
+    failure: ServohilError | None = None
     try:
         master.boot(port, args.boot_timeout)
         for name in names:
             drives.append(master.inspect(port, model.axis(name).node_id, name))
+        if log is not None:
+            log.drives(drives, port.nodes)
         for d, law in zip(drives, laws, strict=True):
             law.quantum = d.torque_quantum if law.quantum else 0.0
             master.configure(port, d, 1000 if args.clock == "realtime" else 0,
@@ -108,9 +127,12 @@ def main(args: argparse.Namespace) -> int:
         enabled = True
         for law in laws:
             law.reset(0.0)
-        rec = cyclic.run(port, drives, laws, n, TS, args.clock == "realtime")
+        rec = cyclic.run(port, drives, laws, n, TS, args.clock == "realtime", log=log)
     except _Stop as stop:
         interrupted = str(stop)
+    except ServohilError as exc:
+        failure = exc
+        raise
     finally:
         for s, h in old.items():
             signal.signal(s, h)
@@ -121,14 +143,36 @@ def main(args: argparse.Namespace) -> int:
                 print(f"servohil control: while stopping: {p}", file=sys.stderr)
         port.heartbeat_period = None
         bus.shutdown()
+        if log is not None and failure is not None:
+            log.event(0, "stop", f"error: {failure}", port.syncs)
+            log.close({"error": str(failure)})
     summary = _summary(args, model, reference, drives, laws, rec, port)
     if interrupted:
         summary["stop_reason"] = f"interrupted by {interrupted}"
+    if log is not None:
+        log.event(0, "stop", summary.get("stop_reason") or "end", port.syncs)
+        summary["recording"] = log.close(summary)
     print(json.dumps(summary, sort_keys=True) if args.json else _human(summary))
     if rec is not None and rec.stop_reason:
         print(f"servohil control: stopped: {rec.stop_reason}", file=sys.stderr)
         return 1
     return 130 if interrupted == "SIGINT" else 0
+
+
+def _open_log(args, model, names, reference, n):
+    """The controller's recorder, or None with --no-record."""
+    if args.no_record:
+        return None
+    from servohil.telemetry import common
+    from servohil.telemetry.controller_log import ControllerLog
+
+    run_id = args.run_id or common.new_run_id()
+    directory = common.run_directory(args.log_dir, run_id)
+    cols = [("x", "y").index(a) for a in names]
+    ref = reference.at(np.arange(n) * TS)[0][:, cols]
+    tb = common.TimeBase(args.clock == "lockstep", TS, args.run_start_ns)
+    return ControllerLog(os.path.join(directory, common.CONTROLLER_FILE), run_id, args, model,
+                         names, ref, tb)
 
 
 def _summary(args, model, reference, drives, laws, rec, port: MasterPort) -> dict:

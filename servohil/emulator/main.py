@@ -52,6 +52,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="stop after S seconds of wall time")
     parser.add_argument("--idle-exit", type=_positive(float), default=None, metavar="S",
                         help="stop when no frame arrived for S seconds")
+    from servohil.controller.main import add_log_arguments
+
+    add_log_arguments(parser)
+
+
+def _open_log(args: argparse.Namespace, plant):
+    """The emulator's recorder, or None with --no-record."""
+    if args.no_record:
+        return None
+    import os
+    import time
+
+    from servohil.telemetry import common
+    from servohil.telemetry.emulator_log import EmulatorLog
+
+    run_id = args.run_id or common.new_run_id()
+    directory = common.run_directory(args.log_dir, run_id)
+    tb = common.TimeBase(args.clock == "lockstep", args.period, args.run_start_ns,
+                         clock=time.monotonic)
+    return EmulatorLog(os.path.join(directory, common.EMULATOR_FILE), run_id, args, plant, tb)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -59,9 +79,12 @@ def main(args: argparse.Namespace) -> int:
         raise ServohilError(f"--clock {args.clock!r}: expected one of {', '.join(CLOCKS)}")
     plant = machine.load(args.plant)
     clock = make_clock(args.clock, args.period, args.substeps)
+    log = _open_log(args, plant)
     bus = open_bus(args.bus)
     try:
         emulator = Emulator(bus, plant, clock)
+        if log is not None:
+            log.attach(emulator)
         previous = {sig: signal.signal(sig, lambda *_: emulator.stop())
                     for sig in (signal.SIGTERM, signal.SIGINT)}
         gc.collect()
@@ -73,7 +96,11 @@ def main(args: argparse.Namespace) -> int:
                 signal.signal(sig, handler)
     finally:
         bus.shutdown()
+        if log is not None and sys.exc_info()[0] is not None:
+            log.close(None)
     summary = emulator.summary()
+    if log is not None:
+        summary["recording"] = log.close(summary)
     if args.json:
         json.dump(summary, sys.stdout)
         sys.stdout.write("\n")

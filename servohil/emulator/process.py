@@ -76,6 +76,8 @@ class Emulator:
         self.bad: Counter[str] = Counter()
         self.syncs = 0
         self.on_frame: FrameHook | None = None
+        self.on_sync: Callable[[float], None] | None = None
+        """Called with the SYNC's receipt time once every node has sampled and applied."""
         self.started = threading.Event()
         """Set once the boot-up messages are out (for tests that start `run` on a thread)."""
         self._stop = threading.Event()
@@ -160,6 +162,8 @@ class Emulator:
         self._turnaround_max = max(self._turnaround_max, took)
         for node in self._node_list:
             self._send(node.sync_apply(now), now)
+        if self.on_sync is not None:
+            self.on_sync(now)
 
     def _on_rpdo(self, node: DriveNode, msg: can.Message, now: float) -> None:
         self._send(node.handle_rpdo(msg, now), now)

@@ -1,0 +1,107 @@
+"""What both processes' recordings share: run directory, time base, frames, metadata.
+
+Time: ``log_time`` is wall-clock ns since the Unix epoch at which a sample was taken.
+In lockstep the run has no wall-clock timeline of its own, so a sample's time is the
+run's start plus the simulated time: start + (index of the latest SYNC) × period, the
+same in both processes, so their logs line up and repeat run after run.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import secrets
+import sys
+import time
+from importlib import metadata as importlib_metadata
+
+import can
+
+from servohil.telemetry import schemas
+
+LOG_ROOT_ENV = "SERVOHIL_LOG_ROOT"
+"""Where `logs/` is (default: ./logs); tests point it at a temporary directory."""
+CONTROLLER_FILE = "controller.mcap"
+EMULATOR_FILE = "emulator.mcap"
+_PACKAGES = ("servohil", "numpy", "scipy", "numba", "python-can", "mcap", "rerun-sdk")
+
+
+def new_run_id() -> str:
+    return time.strftime("%Y%m%d-%H%M%S-") + secrets.token_hex(3)
+
+
+def run_directory(log_dir: str | None, run_id: str) -> str:
+    """``log_dir``, or logs/<run-id>/ under $SERVOHIL_LOG_ROOT (default ./logs); created."""
+    path = log_dir or os.path.join(os.environ.get(LOG_ROOT_ENV, "logs"), run_id)
+    os.makedirs(path, exist_ok=True)
+    return path
+
+
+class TimeBase:
+    """Turns (monotonic time, SYNCs seen) into a log_time in ns since the Unix epoch."""
+
+    def __init__(self, lockstep: bool, period_s: float, start_ns: int | None = None,
+                 clock=time.perf_counter) -> None:
+        self.lockstep = lockstep
+        self.period_ns = round(period_s * 1e9)
+        self.start_ns = time.time_ns() if start_ns is None else start_ns
+        self.offset_ns = time.time_ns() - round(clock() * 1e9)  # wall - monotonic
+
+    def at(self, t_mono: float, syncs: int) -> int:
+        if self.lockstep:
+            return self.start_ns + max(syncs - 1, 0) * self.period_ns
+        return self.offset_ns + round(t_mono * 1e9)
+
+
+def frame_payload(msg: can.Message) -> bytes:
+    """A python-can message in the CanFrame schema (the fields of can_msgs/Frame)."""
+    return schemas.CAN_FRAME.struct.pack(msg.arbitration_id, msg.is_remote_frame,
+                                         msg.is_extended_id, msg.is_error_frame, msg.dlc,
+                                         bytes(msg.data[:8]))
+
+
+def bus_time_ns(msg: can.Message, fallback: int) -> int:
+    """The bus's own timestamp of a frame (python-can, seconds since the epoch) in ns."""
+    ts = msg.timestamp
+    return round(ts * 1e9) if ts and ts > 1e9 else fallback
+
+
+def versions() -> dict[str, str]:
+    out = {"python": platform.python_version(), "platform": platform.platform()}
+    for name in _PACKAGES:
+        try:
+            out[name] = importlib_metadata.version(name)
+        except importlib_metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def run_metadata(process: str, run_id: str, args, time_base: TimeBase) -> dict:
+    """The "run" metadata record: who wrote this file, how it was started, its clock."""
+    settings = {k: v for k, v in vars(args).items() if k != "func"}
+    return {"run_id": run_id, "process": process, "command_line": sys.argv,
+            "settings": settings, "clock": "lockstep" if time_base.lockstep else "realtime",
+            "period_ns": time_base.period_ns, "start_ns": time_base.start_ns,
+            "versions": versions(), "pid": os.getpid()}
+
+
+def machine_metadata(machine) -> dict:
+    """The machine description used, as its source and its TOML text."""
+    return {"source": machine.source, "toml": machine.text,
+            "axes": {n: {"node_id": a.node_id, "encoder_counts": a.encoder_counts,
+                         "rated_torque": a.rated_torque, "screw_constant": a.screw_constant,
+                         "effects": [e.type for e in a.effects]}
+                     for n, a in machine.axes.items()}}
+
+
+def open_recorder(path: str, process: str, translate, run_id: str, args, machine,
+                  time_base: TimeBase):
+    """A Recorder with the run and machine metadata and the two frame channels
+    registered; returns (recorder, tx channel id, rx channel id)."""
+    from servohil.telemetry.writer import Recorder
+
+    rec = Recorder(path, f"servohil {process}", translate)
+    rec.metadata("run", run_metadata(process, run_id, args, time_base))
+    rec.metadata("machine", machine_metadata(machine))
+    return rec, rec.channel("/can/tx", schemas.CAN_FRAME), rec.channel("/can/rx",
+                                                                        schemas.CAN_FRAME)

@@ -1,0 +1,207 @@
+"""controller.mcap: what the master sent and heard, and every cycle of its loop.
+
+Channels (schemas in `schemas`):
+
+- ``/can/tx``, ``/can/rx`` (CanFrame): every frame sent; every frame received except
+  the echoes of our own (on a multicast bus every process hears itself; frames with
+  the COB-IDs this master produces are counted as echoes, not logged);
+- ``/controller/axis/<x|y>`` (AxisCycle): reference, position, observer estimates,
+  torque command, tracking error, statusword, per cycle;
+- ``/controller/contour`` (ContourCycle): contour error per cycle (two axes);
+- ``/controller/timing`` (LoopTiming): SYNC period error, period, compute time;
+- ``/controller/events`` (Event): start, drive identity, NMT commands and states,
+  CiA 402 states (from the statusword), EMCY, stop and its reason;
+- metadata ``run``, ``machine`` (the model), ``summary`` (the figures printed).
+
+The loop hands over tuples (`frame`, `cycle`); the translation into messages, derived
+events and the contour error (batched against the reference path's k-d tree) all run
+on the writer thread.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from servohil.controller.busio import MASTER_NODE_ID
+from servohil.controller.contour import ContourPath
+from servohil.protocol import cia402, frames
+from servohil.protocol import objects as obj
+from servohil.telemetry import schemas
+from servohil.telemetry.common import TimeBase, bus_time_ns, frame_payload, open_recorder
+
+TWO_PI = 2.0 * math.pi
+CONTOUR_BATCH = 100
+NMT_NAMES = {0x00: "boot-up", 0x04: "stopped", 0x05: "operational", 0x7F: "pre-operational"}
+
+
+class ControllerLog:
+    """The recorder of `servohil control`; hooks: `frame`, `cycle`, `event`."""
+
+    def __init__(self, path: str, run_id: str, args, model, names: list[str],
+                 reference_rad: np.ndarray, time_base: TimeBase) -> None:
+        self.tb = time_base
+        self.names = names
+        self.ref = reference_rad  # (n, len(names)) rad, the reference at k * Ts
+        self.model = model
+        self.rec, self.c_tx, self.c_rx = open_recorder(path, "controller", self._translate,
+                                                       run_id, args, model, time_base)
+        ch = self.rec.channel
+        self.c_axis = [ch(f"/controller/axis/{n}", schemas.AXIS_CYCLE) for n in names]
+        self.c_timing = ch("/controller/timing", schemas.LOOP_TIMING)
+        self.c_event = ch("/controller/events", schemas.EVENT)
+        self.c_contour = None
+        self.contour = None
+        if set(names) == {"x", "y"}:
+            self.c_contour = ch("/controller/contour", schemas.CONTOUR)
+            rs = [model.axis(n).screw_constant for n in names]
+            self.contour = ContourPath(np.column_stack([reference_rad[:, i] * rs[i]
+                                                        for i in range(len(names))]))
+        self._pending: list[tuple[int, int, float, float]] = []
+        self.cpr = [model.axis(n).encoder_counts for n in names]
+        self.quantum = [0.0] * len(names)
+        self.tpdo: dict[int, tuple[int, object]] = {}  # cob -> (node, layout)
+        self.echo_ids: frozenset[int] = frozenset()
+        self.echoes = 0
+        self._sw: dict[int, cia402.State] = {}
+        self._nmt: dict[int, int] = {}
+        self._last_sync: float | None = None
+        self.put = self.rec.put
+        self.kick = self.rec.kick
+        self.rec.start()
+
+    # --- set-up from the main thread ----------------------------------------------------
+
+    def drives(self, drives, node_ids) -> None:
+        """After inspection: scaling and PDO layouts (for derived events and torque)."""
+        self.quantum = [d.torque_quantum for d in drives]
+        self.cpr = [d.counts_per_rev or c for d, c in zip(drives, self.cpr, strict=True)]
+        self.tpdo = {d.tpdo.cob_id: (d.node_id, d.tpdo) for d in drives if d.tpdo is not None}
+        for d in drives:
+            self.event(d.node_id, "drive", d.as_dict())
+
+    def echoes_of(self, node_ids) -> None:
+        """COB-IDs this master produces: on a multicast bus their receptions are echoes."""
+        ids = {frames.NMT_COB_ID, frames.SYNC_COB_ID, frames.HEARTBEAT_BASE + MASTER_NODE_ID}
+        for n in node_ids:
+            ids |= {0x200 + n, 0x600 + n}
+        self.echo_ids = frozenset(ids)
+
+    def event(self, node: int, name: str, detail="", syncs: int = 0) -> None:
+        self.put(("event", time.perf_counter(), syncs, node, name, str(detail)))
+
+    def close(self, summary: dict | None) -> dict:
+        """Finish the file; the recording's own counts (messages, drops, echoes)."""
+        self.rec.put(("end",))
+        return {**self.rec.close(summary), "echoes_not_logged": self.echoes}
+
+    # --- the writer thread --------------------------------------------------------------
+
+    def _translate(self, item: tuple):
+        kind = item[0]
+        if kind == "tx" or kind == "rx":
+            return self._frame(item)
+        if kind == "cycle":
+            return self._cycle(item)
+        if kind == "event":
+            _, t, syncs, node, name, detail = item
+            return [(self.c_event, self.tb.at(t, syncs), 0,
+                     schemas.EVENT.encode(node, name, detail))]
+        if kind == "end":
+            return self._contour_batch()
+        return ()
+
+    def _frame(self, item: tuple):
+        direction, t, syncs, msg = item
+        lt = self.tb.at(t, syncs)
+        if direction == "rx" and msg.arbitration_id in self.echo_ids:
+            self.echoes += 1
+            return ()
+        out = [(self.c_tx if direction == "tx" else self.c_rx, lt,
+                bus_time_ns(msg, lt) if not self.tb.lockstep else lt, frame_payload(msg))]
+        ev = self._frame_event(direction, msg)
+        if ev is not None:
+            out.append((self.c_event, lt, lt, schemas.EVENT.encode(*ev)))
+        return out
+
+    def _frame_event(self, direction: str, msg):
+        """An event derived from a frame: NMT command, NMT state, CiA 402 state, EMCY."""
+        cob = msg.arbitration_id
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            return None
+        try:
+            if direction == "tx":
+                if cob == frames.NMT_COB_ID:
+                    req = frames.decode_nmt(msg)
+                    return (req.node_id, "nmt_command", req.command.name.lower())
+                return None
+            if cob in self.tpdo:
+                node, layout = self.tpdo[cob]
+                state = cia402.state_from_statusword(layout.decode(msg)[obj.STATUSWORD])
+                if self._sw.get(node) != state:
+                    old = self._sw.get(node)
+                    self._sw[node] = state
+                    return (node, "cia402", f"{old.value if old else '?'} -> {state.value}")
+            elif cob & 0x780 == frames.HEARTBEAT_BASE and cob != frames.HEARTBEAT_BASE:
+                hb = frames.decode_heartbeat(msg)
+                state = int(hb.state)
+                if self._nmt.get(hb.node_id) != state:
+                    old = self._nmt.get(hb.node_id)
+                    self._nmt[hb.node_id] = state
+                    return (hb.node_id, "nmt", f"{NMT_NAMES.get(old, '?')} -> "
+                            f"{NMT_NAMES.get(state, hex(state))}")
+            elif cob & 0x780 == 0x080 and cob != frames.SYNC_COB_ID:
+                code = int.from_bytes(bytes(msg.data[:2]), "little")
+                return (cob & 0x7F, "emcy", f"0x{code:04X}")
+        except (frames.FrameError, KeyError, ValueError, TypeError):
+            return None
+        return None
+
+    def _cycle(self, item: tuple):
+        _, k, syncs, t_sync, scheduled, compute_s, axes = item
+        lt = self.tb.at(t_sync, syncs)
+        out = []
+        bridged = False
+        meas = []
+        for i, a in enumerate(axes):
+            counts, measured, permille, command, fhat, th, om, z, sw = a
+            cpr = self.cpr[i]
+            ref = self.ref[k, i] if k < len(self.ref) else math.nan
+            ref_counts = ref * cpr / TWO_PI
+            if measured:
+                pos = counts * TWO_PI / cpr
+                err = ref_counts - counts
+            else:
+                pos = err = math.nan
+                bridged = True
+            meas.append(counts if measured else math.nan)
+            out.append((self.c_axis[i], lt, lt, schemas.AXIS_CYCLE.struct.pack(
+                k, syncs - 1, ref, ref_counts, counts if measured else 0, pos, bool(measured),
+                om, th, command, permille, permille * self.quantum[i], fhat, z, err, sw)))
+        perr = math.nan if self.tb.lockstep else (t_sync - scheduled) * 1e6
+        period = (t_sync - self._last_sync) * 1e6 if self._last_sync is not None else math.nan
+        self._last_sync = t_sync
+        out.append((self.c_timing, lt, lt, schemas.LOOP_TIMING.struct.pack(
+            k, syncs - 1, perr, period, compute_s * 1e6, bridged)))
+        if self.contour is not None:
+            self._pending.append((k, lt, meas[0], meas[1]))
+            if len(self._pending) >= CONTOUR_BATCH:
+                out += self._contour_batch()
+        return out
+
+    def _contour_batch(self):
+        if not self._pending or self.contour is None:
+            return []
+        rows, self._pending = self._pending, []
+        to_m = [self.model.axis(n).screw_constant * TWO_PI / self.cpr[i]
+                for i, n in enumerate(self.names)]
+        pts = np.array([(r[2] * to_m[0], r[3] * to_m[1]) for r in rows], dtype=float)
+        d = np.full(len(rows), np.nan)
+        ok = np.isfinite(pts).all(axis=1)
+        if ok.any():
+            d[ok] = self.contour.distance(pts[ok])
+        pack = schemas.CONTOUR.struct.pack
+        return [(self.c_contour, r[1], r[1], pack(r[0], dm * 1e6, dm / to_m[0]))
+                for r, dm in zip(rows, d.tolist(), strict=True)]

@@ -1,0 +1,306 @@
+"""Read a recording into numpy arrays, one structured array per channel.
+
+Finished and unfinished files alike: the top-level records come from mcap's
+`StreamReader` (the engine of its `NonSeekingReader`, which needs no summary or
+footer) with chunks handed over raw; a numba kernel walks each decompressed chunk's
+records, and every fixed-layout channel is gathered into a numpy structured array in
+one step.  A file cut short (SIGKILL) yields every whole chunk before the cut and is
+marked ``truncated``.  `make_reader` is not used: on an unfinished file it looks for a
+footer and fails with a misleading record-length error.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+from dataclasses import dataclass, field
+
+import numpy as np
+import zstandard
+from mcap.records import Channel as McapChannel
+from mcap.records import Chunk, Footer, Message, Metadata
+from mcap.records import Header as McapHeader
+from mcap.records import Schema as McapSchema
+from mcap.stream_reader import StreamReader
+from numba import njit
+
+from servohil.errors import ServohilError
+from servohil.telemetry.schemas import MsgSchema, parse
+
+MAGIC = b"\x89MCAP0\r\n"
+OP_SCHEMA, OP_CHANNEL, OP_MESSAGE = 0x03, 0x04, 0x05
+
+
+class LogError(ServohilError):
+    """A file that is not a readable recording (one line, for the command line)."""
+
+
+@dataclass
+class ChannelData:
+    topic: str
+    schema: MsgSchema
+    log_time: np.ndarray  # int64 ns since the Unix epoch
+    publish_time: np.ndarray
+    data: np.ndarray | list[dict]  # structured array (fixed layout) or dicts
+    sequence: np.ndarray | None = None  # the writer's message index in the file
+
+    def __len__(self) -> int:
+        return len(self.log_time)
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        if isinstance(self.data, np.ndarray):
+            return self.data[name]
+        return np.array([d[name] for d in self.data])
+
+    @property
+    def t(self) -> np.ndarray:
+        """Seconds since the first message of the log."""
+        return self.log_time.astype(np.float64) * 1e-9
+
+
+@dataclass
+class Log:
+    path: str
+    channels: dict[str, ChannelData]
+    metadata: dict[str, dict[str, str]]
+    finished: bool  # the footer was reached: a clean stop
+    truncated: bool  # the file ends inside a record: what was whole is here
+    library: str = ""
+    problems: list[str] = field(default_factory=list)
+
+    def __getitem__(self, topic: str) -> ChannelData:
+        return self.channels[topic]
+
+    def __contains__(self, topic: str) -> bool:
+        return topic in self.channels
+
+    def meta(self, name: str, key: str, default=None):
+        """A metadata value, JSON-decoded when it is JSON."""
+        value = self.metadata.get(name, {}).get(key)
+        if value is None:
+            return default
+        try:
+            return json.loads(value)
+        except ValueError:
+            return value
+
+    @property
+    def start_ns(self) -> int:
+        firsts = [int(c.log_time[0]) for c in self.channels.values() if len(c)]
+        return min(firsts) if firsts else 0
+
+
+@njit(cache=True)
+def _walk(buf):
+    """(opcode, body offset, body length) of every whole record in ``buf``."""
+    n = buf.size
+    cap = n // 9 + 1
+    ops = np.empty(cap, np.uint8)
+    offs = np.empty(cap, np.int64)
+    lens = np.empty(cap, np.int64)
+    pos = 0
+    k = 0
+    while pos + 9 <= n:
+        length = 0
+        for i in range(8):
+            length |= np.int64(buf[pos + 1 + i]) << (8 * i)
+        if length < 0 or pos + 9 + length > n:
+            break
+        ops[k] = buf[pos]
+        offs[k] = pos + 9
+        lens[k] = length
+        k += 1
+        pos += 9 + length
+    return ops[:k], offs[:k], lens[:k]
+
+
+def _u(buf: np.ndarray, offs: np.ndarray, width: int, dtype: str) -> np.ndarray:
+    return buf[offs[:, None] + np.arange(width)].copy().view(dtype).ravel()
+
+
+class _Collector:
+    def __init__(self) -> None:
+        self.schemas: dict[int, McapSchema] = {}
+        self.channels: dict[int, McapChannel] = {}
+        self.parts: dict[int, list[tuple[np.ndarray, np.ndarray, np.ndarray | list]]] = {}
+        self.parsed: dict[int, MsgSchema] = {}
+        self.problems: list[str] = []
+
+    def schema(self, s: McapSchema) -> None:
+        self.schemas[s.id] = s
+
+    def channel(self, c: McapChannel) -> None:
+        self.channels[c.id] = c
+
+    def _msg_schema(self, cid: int) -> MsgSchema | None:
+        if cid in self.parsed:
+            return self.parsed[cid]
+        ch = self.channels.get(cid)
+        sch = self.schemas.get(ch.schema_id) if ch is not None else None
+        result = None
+        if sch is not None and sch.encoding == "ros1msg":
+            try:
+                result = parse(sch.name, sch.data.decode())
+            except ValueError as exc:
+                self.problems.append(f"{ch.topic}: {exc}")
+        elif ch is not None:
+            self.problems.append(f"{ch.topic}: schema encoding not read here")
+        self.parsed[cid] = result
+        return result
+
+    def chunk_records(self, buf: np.ndarray) -> None:
+        ops, offs, lens = _walk(buf)
+        raw = buf.tobytes() if (ops != OP_MESSAGE).any() else b""
+        for op, off, ln in zip(ops[ops != OP_MESSAGE], offs[ops != OP_MESSAGE],
+                               lens[ops != OP_MESSAGE], strict=True):
+            body = raw[off:off + ln]
+            if op == OP_SCHEMA:
+                sid, = struct.unpack_from("<H", body, 0)
+                name, p = _str(body, 2)
+                enc, p = _str(body, p)
+                (n,) = struct.unpack_from("<I", body, p)
+                self.schema(McapSchema(id=sid, name=name, encoding=enc,
+                                       data=body[p + 4:p + 4 + n]))
+            elif op == OP_CHANNEL:
+                cid, sid = struct.unpack_from("<HH", body, 0)
+                topic, p = _str(body, 4)
+                enc, p = _str(body, p)
+                self.channel(McapChannel(id=cid, schema_id=sid, topic=topic,
+                                         message_encoding=enc, metadata={}))
+        m = ops == OP_MESSAGE
+        if not m.any():
+            return
+        offs, lens = offs[m], lens[m]
+        cids = _u(buf, offs, 2, "<u2")
+        seq = _u(buf, offs + 2, 4, "<u4")
+        log_t = _u(buf, offs + 6, 8, "<i8")
+        pub_t = _u(buf, offs + 14, 8, "<i8")
+        for cid in np.unique(cids):
+            sel = cids == cid
+            schema = self._msg_schema(int(cid))
+            if schema is None:
+                continue
+            o, ln = offs[sel] + 22, lens[sel] - 22
+            if schema.dtype is not None and (ln == schema.dtype.itemsize).all():
+                rows = buf[o[:, None] + np.arange(schema.dtype.itemsize)]
+                data: np.ndarray | list = rows.copy().view(schema.dtype).ravel()
+            else:
+                data = [schema.decode(bytes(buf[a:a + b])) for a, b in zip(o, ln, strict=True)]
+            self.parts.setdefault(int(cid), []).append((log_t[sel], pub_t[sel], data, seq[sel]))
+
+    def message(self, msg: Message) -> None:
+        schema = self._msg_schema(msg.channel_id)
+        if schema is None:
+            return
+        if schema.dtype is not None and len(msg.data) == schema.dtype.itemsize:
+            data: np.ndarray | list = np.frombuffer(msg.data, schema.dtype).copy()
+        else:
+            data = [schema.decode(msg.data)]
+        self.parts.setdefault(msg.channel_id, []).append(
+            (np.array([msg.log_time], np.int64), np.array([msg.publish_time], np.int64), data,
+             np.array([msg.sequence], np.uint32)))
+
+    def result(self) -> dict[str, ChannelData]:
+        out = {}
+        for cid, ch in self.channels.items():
+            schema = self._msg_schema(cid)
+            if schema is None:
+                continue
+            parts = self.parts.get(cid, [])
+            lt = np.concatenate([p[0] for p in parts]) if parts else np.zeros(0, np.int64)
+            pt = np.concatenate([p[1] for p in parts]) if parts else np.zeros(0, np.int64)
+            sq = np.concatenate([p[3] for p in parts]) if parts else np.zeros(0, np.uint32)
+            if schema.dtype is not None and all(isinstance(p[2], np.ndarray) for p in parts):
+                data: np.ndarray | list = (np.concatenate([p[2] for p in parts]) if parts
+                                           else np.zeros(0, schema.dtype))
+            else:
+                data = [row for p in parts for row in _rows(p[2])]
+            order = np.argsort(lt, kind="stable")
+            if (np.diff(order) != 1).any():
+                lt, pt, sq = lt[order], pt[order], sq[order]
+                data = data[order] if isinstance(data, np.ndarray) else [data[i] for i in order]
+            out[ch.topic] = ChannelData(ch.topic, schema, lt, pt, data, sq)
+        return out
+
+
+def _rows(data) -> list[dict]:
+    if isinstance(data, np.ndarray):
+        return [{n: data[n][i].tolist() for n in data.dtype.names} for i in range(len(data))]
+    return data
+
+
+def _str(body: bytes, p: int) -> tuple[str, int]:
+    (n,) = struct.unpack_from("<I", body, p)
+    return body[p + 4:p + 4 + n].decode(errors="replace"), p + 4 + n
+
+
+def read(path: str | os.PathLike) -> Log:
+    """The recording at ``path``; LogError when it is empty, missing or not MCAP."""
+    path = os.fspath(path)
+    try:
+        size = os.path.getsize(path)
+    except OSError as exc:
+        raise LogError(f"{path}: {exc.strerror}") from None
+    if os.path.isdir(path):
+        raise LogError(f"{path}: is a directory, expected an .mcap file")
+    if size == 0:
+        raise LogError(f"{path}: empty file, not an MCAP recording")
+    with open(path, "rb") as f:
+        if f.read(len(MAGIC)) != MAGIC:
+            raise LogError(f"{path}: not an MCAP file (no MCAP magic at its start)")
+        f.seek(0)
+        col = _Collector()
+        metadata: dict[str, dict[str, str]] = {}
+        finished = truncated = False
+        library = ""
+        dctx = zstandard.ZstdDecompressor()
+        try:
+            for rec in StreamReader(f, emit_chunks=True, record_size_limit=None).records:
+                if isinstance(rec, Chunk):
+                    col.chunk_records(_decompress(dctx, rec))
+                elif isinstance(rec, McapSchema):
+                    col.schema(rec)
+                elif isinstance(rec, McapChannel):
+                    col.channel(rec)
+                elif isinstance(rec, Message):
+                    col.message(rec)
+                elif isinstance(rec, Metadata):
+                    metadata[rec.name] = dict(rec.metadata)
+                elif isinstance(rec, McapHeader):
+                    library = rec.library
+                elif isinstance(rec, Footer):
+                    finished = True
+        except Exception as exc:  # the cut of an unfinished file, in any record
+            truncated = True
+            col.problems.append(f"stopped at byte {f.tell()} of {size}: "
+                                f"{type(exc).__name__}")
+    return Log(path, col.result(), metadata, finished, truncated and not finished, library,
+               col.problems)
+
+
+def _decompress(dctx: zstandard.ZstdDecompressor, chunk: Chunk) -> np.ndarray:
+    if chunk.compression == "zstd":
+        data = dctx.decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+    elif chunk.compression == "":
+        data = chunk.data
+    else:
+        import lz4.frame
+
+        data = lz4.frame.decompress(chunk.data)
+    if len(data) != chunk.uncompressed_size:
+        raise ValueError("chunk shorter than its header says")
+    return np.frombuffer(data, np.uint8)
+
+
+def run_files(path: str | os.PathLike) -> list[str]:
+    """The .mcap files a LOG argument names: a run directory's, or the file itself."""
+    path = os.fspath(path)
+    if os.path.isdir(path):
+        files = sorted(os.path.join(path, f) for f in os.listdir(path) if f.endswith(".mcap"))
+        if not files:
+            raise LogError(f"{path}: no .mcap files in this directory")
+        return files
+    if not os.path.exists(path):
+        raise LogError(f"{path}: no such file or directory")
+    return [path]

@@ -1,0 +1,271 @@
+"""Recordings of a run: every channel with a schema, the signals agree with the summary,
+the frames of the two files match one for one, lockstep logs repeat, crash safety."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_ros1.decoder import DecoderFactory
+
+from servohil.protocol.bus import multicast_spec, open_bus
+from servohil.telemetry import reader
+
+_runs = itertools.count()
+
+CONTROLLER_CHANNELS = {
+    "/can/tx": "servohil/CanFrame", "/can/rx": "servohil/CanFrame",
+    "/controller/axis/x": "servohil/AxisCycle", "/controller/axis/y": "servohil/AxisCycle",
+    "/controller/contour": "servohil/ContourCycle",
+    "/controller/timing": "servohil/LoopTiming", "/controller/events": "servohil/Event"}
+EMULATOR_CHANNELS = {
+    "/can/tx": "servohil/CanFrame", "/can/rx": "servohil/CanFrame",
+    "/emulator/truth/x": "servohil/AxisTruth", "/emulator/truth/y": "servohil/AxisTruth",
+    "/emulator/effects/x": "servohil/EffectTorques_x", "/emulator/events": "servohil/Event"}
+
+
+def servohil(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "servohil", *args], capture_output=True,
+                          text=True, timeout=timeout)
+
+
+EFFECTS = """
+[[axes.x.effects]]
+type = "load_torque"
+torque = 0.002
+
+[[axes.x.effects]]
+type = "cogging"
+amplitude = [0.003]
+harmonic = [6.0]
+phase = [0.0]
+"""
+
+
+def _plant_with_effects(directory) -> str:
+    """The shipped plant with a load and a cogging torque on X (ground truth per effect)."""
+    from importlib import resources
+
+    text = (resources.files("servohil") / "machines" / "plant.toml").read_text()
+    path = directory / "plant_effects.toml"
+    path.write_text(text + EFFECTS)
+    return str(path)
+
+
+def _lockstep_run(log_dir, duration="2") -> dict:
+    r = servohil("run", "--clock", "lockstep", "--reference", "circle", "--duration", duration,
+                 "--plant", _plant_with_effects(log_dir), "--log-dir", str(log_dir), "--json")
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    d = tmp_path_factory.mktemp("run")
+    return d, _lockstep_run(d)
+
+
+def test_run_prints_where_it_wrote(run):
+    d, summary = run
+    assert summary["log_dir"] == str(d)
+    assert summary["recording"]["dropped"] == 0
+
+
+@pytest.mark.parametrize("name, channels", [("controller.mcap", CONTROLLER_CHANNELS),
+                                            ("emulator.mcap", EMULATOR_CHANNELS)])
+def test_every_channel_has_a_schema_foxglove_decodes(run, name, channels):
+    """mcap's own reader sees the channels; the ROS 1 decoder (Foxglove's) decodes them."""
+    d, _ = run
+    with open(d / name, "rb") as f:
+        r = make_reader(f, decoder_factories=[DecoderFactory()])
+        summary = r.get_summary()
+        topics = {c.topic: summary.schemas[c.schema_id] for c in summary.channels.values()}
+        for topic, schema_name in channels.items():
+            assert topic in topics, topic
+            s = topics[topic]
+            assert (s.name, s.encoding) == (schema_name, "ros1msg") and s.data
+            assert summary.statistics.channel_message_counts[
+                next(c.id for c in summary.channels.values() if c.topic == topic)] > 0
+        seen = {}
+        for _schema, channel, _msg, decoded in r.iter_decoded_messages():
+            seen.setdefault(channel.topic, decoded)
+        assert set(channels) <= set(seen)
+        metadata = {m.name for m in r.iter_metadata()}
+    assert {"run", "machine", "summary", "recording"} <= metadata
+    log = reader.read(d / name)
+    assert log.finished and not log.truncated
+    for topic in channels:  # our reader and the ROS 1 decoder agree on the first message
+        first = seen[topic]
+        row = log[topic].data[0]
+        for field in log[topic].schema.fields:
+            ours = row[field.name]
+            theirs = getattr(first, field.name)
+            if field.name == "data":
+                assert list(ours) == list(theirs)
+            elif isinstance(theirs, float) and np.isnan(theirs):
+                assert np.isnan(ours)
+            else:
+                assert ours == theirs, (topic, field.name)
+
+
+def test_signals_in_the_log_agree_with_the_printed_summary(run):
+    d, summary = run
+    log = reader.read(d / "controller.mcap")
+    assert log.meta("summary", "axes") == summary["axes"]
+    for axis in ("x", "y"):
+        a = log[f"/controller/axis/{axis}"]
+        assert len(a) == summary["timing"]["cycles"]
+        assert (a["cycle"] == np.arange(len(a))).all()
+        e = a["error_counts"][a["measured"]]
+        assert float(np.sqrt(np.mean(e**2))) == summary["axes"][axis]["rms_error_counts"]
+        assert float(np.max(np.abs(e))) == summary["axes"][axis]["max_error_counts"]
+        assert np.allclose(a["reference_counts"] - a["position_counts"], a["error_counts"])
+    c = log["/controller/contour"]["contour_um"]
+    assert float(np.sqrt(np.mean(c**2))) == pytest.approx(summary["contour"]["rms_um"], rel=1e-12)
+    # the emulator's truth: the encoder reading it sent is what the controller logged
+    emu = reader.read(d / "emulator.mcap")
+    truth, x = emu["/emulator/truth/x"], log["/controller/axis/x"]
+    s0 = int(x["sync_index"][0])
+    assert (truth["position_counts"][s0:s0 + len(x)] == x["position_counts"]).all()
+    assert (truth.log_time[s0:s0 + len(x)] == x.log_time).all()  # one lockstep timeline
+
+
+def _frames(ch) -> list[tuple[int, bytes]]:
+    return [(int(i), bytes(d[:n])) for i, n, d in zip(ch["id"], ch["dlc"], ch["data"],
+                                                       strict=True)]
+
+
+def test_frames_match_one_for_one_between_the_two_logs(run):
+    """Every frame the controller sent, the emulator logged as received, in order, and
+    the other way round except the emulator's first boot-ups, sent before the controller
+    was on the bus."""
+    d, summary = run
+    ctl, emu = reader.read(d / "controller.mcap"), reader.read(d / "emulator.mcap")
+    sent, heard = _frames(ctl["/can/tx"]), _frames(emu["/can/rx"])
+    assert sent == heard
+    esent, cheard = _frames(emu["/can/tx"]), _frames(ctl["/can/rx"])
+    extra = len(esent) - len(cheard)
+    assert esent[extra:] == cheard
+    boot_ups = {(0x701, b"\x00"), (0x702, b"\x00")}
+    assert set(esent[:extra]) <= boot_ups, esent[:extra]
+    print(f"controller->emulator {len(sent)} frames, all received; emulator->controller "
+          f"{len(esent)} frames, {len(cheard)} received, {extra} not: the boot-ups sent "
+          "before the controller opened the bus")
+    assert summary["frames"]["controller"]["sent"]["sync"] == sum(
+        1 for i, _ in sent if i == 0x080)
+
+
+def test_lockstep_logs_repeat(run, tmp_path):
+    """Same inputs, same log content; only wall-clock timings and heartbeats (sent on a
+    wall-clock period, as CiA 301 wants) differ."""
+    d, _ = run
+    _lockstep_run(tmp_path)
+    for name, topics in (("controller.mcap", ["/controller/axis/x", "/controller/axis/y",
+                                              "/controller/contour"]),
+                         ("emulator.mcap", ["/emulator/truth/x", "/emulator/truth/y",
+                                            "/emulator/effects/x"])):
+        a, b = reader.read(d / name), reader.read(tmp_path / name)
+        for topic in topics:
+            assert a[topic].data.tobytes() == b[topic].data.tobytes(), topic
+        for topic in ("/can/tx", "/can/rx"):
+            fa = [f for f in _frames(a[topic]) if f[0] & 0x780 != 0x700]
+            fb = [f for f in _frames(b[topic]) if f[0] & 0x780 != 0x700]
+            assert fa == fb, (name, topic)
+        start = a.meta("run", "start_ns")
+        cyc = a[topics[0]]
+        assert cyc.log_time[0] >= start
+        assert (np.diff(cyc.log_time) % 1_000_000 == 0).all()  # simulated ms steps
+
+
+def _start(*args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "servohil", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def _wait_enabled(listener, cycles: int) -> None:
+    seen, end = 0, time.monotonic() + 90
+    while seen < cycles and time.monotonic() < end:
+        msg = listener.recv(timeout=1.0)
+        if msg is not None and msg.arbitration_id == 0x181 and msg.data[0] & 0x6F == 0x27:
+            seen += 1
+    assert seen >= cycles, "the run never got going"
+
+
+def _pair(tmp_path, clock="realtime"):
+    spec = multicast_spec(f"test-rec-{os.getpid()}-{next(_runs)}")
+    listener = open_bus(spec)
+    emulator = _start("emulate", "--bus", spec, "--clock", clock, "--log-dir",
+                      str(tmp_path), "--json")
+    time.sleep(0.5)
+    controller = _start("control", "--bus", spec, "--clock", clock, "--duration", "60",
+                        "--log-dir", str(tmp_path), "--json")
+    return listener, emulator, controller
+
+
+def _end(listener, *procs):
+    for p in procs:
+        if p.poll() is None:
+            p.kill()
+        p.communicate()
+    listener.shutdown()
+
+
+def test_sigkill_leaves_a_log_readable_to_within_a_second(tmp_path):
+    listener, emulator, controller = _pair(tmp_path)
+    try:
+        _wait_enabled(listener, 3000)
+        killed_at = time.time_ns()
+        controller.send_signal(signal.SIGKILL)
+        controller.wait()
+        emulator.send_signal(signal.SIGTERM)
+        emulator.communicate(timeout=30)
+    finally:
+        _end(listener, controller, emulator)
+    path = tmp_path / "controller.mcap"
+    with open(path, "rb") as f, pytest.raises(Exception):  # noqa: B017 - mcap's own fails
+        make_reader(f).get_summary()
+    log = reader.read(path)
+    assert not log.finished
+    cycles = log["/controller/axis/x"]
+    lost_s = (killed_at - int(cycles.log_time[-1])) * 1e-9
+    print(f"SIGKILL: {len(cycles)} cycles readable, the last {lost_s:.3f} s before the kill "
+          "lost")
+    assert len(cycles) >= 2000 and lost_s <= 1.0
+    assert reader.read(tmp_path / "emulator.mcap").finished  # SIGTERM: finished
+    r = servohil("recover", str(path), "--json")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["files"][0]["was_finished"] is False
+    assert (tmp_path / "controller.mcap.unfinished").exists()
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+        assert summary.statistics.message_count == sum(len(c) for c in log.channels.values())
+    fixed = reader.read(path)
+    assert fixed.finished and len(fixed["/controller/axis/x"]) == len(cycles)
+
+
+def test_sigint_finalises_the_log(tmp_path):
+    listener, emulator, controller = _pair(tmp_path, "lockstep")
+    try:
+        _wait_enabled(listener, 500)
+        controller.send_signal(signal.SIGINT)
+        out, err = controller.communicate(timeout=60)
+        assert controller.returncode == 130, err
+        emulator.send_signal(signal.SIGTERM)
+        emulator.communicate(timeout=30)
+    finally:
+        _end(listener, controller, emulator)
+    log = reader.read(tmp_path / "controller.mcap")
+    assert log.finished
+    assert log.meta("summary", "stop_reason") == "interrupted by SIGINT"
+    events = log["/controller/events"].data
+    assert events[-1]["name"] == "stop" and "SIGINT" in events[-1]["detail"]
+    assert json.loads(out)["recording"]["dropped"] == 0
