@@ -17,14 +17,19 @@ def harmonics_check(values: dict) -> tuple[str, str] | None:
     return None
 
 
-class Cogging(Effect):
-    type = "cogging"
-    doc = "torque ripple periodic in motor angle"
-    params = (
-        Param("amplitude", "N m", "amplitude of each harmonic", is_list=True),
+def harmonic_params(amplitude_unit: str) -> tuple[Param, Param, Param]:
+    """The three lists of a series periodic in motor angle: amplitude, harmonic, phase."""
+    return (
+        Param("amplitude", amplitude_unit, "amplitude of each harmonic", is_list=True),
         Param("harmonic", "cycles/rev", "order of each harmonic", is_list=True, check="positive"),
         Param("phase", "rad", "phase of each harmonic", is_list=True),
     )
+
+
+class Cogging(Effect):
+    type = "cogging"
+    doc = "torque ripple periodic in motor angle"
+    params = harmonic_params("N m")
 
     def check(self) -> tuple[str, str] | None:
         return harmonics_check(self.values)

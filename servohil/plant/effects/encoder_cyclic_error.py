@@ -6,18 +6,14 @@ motion is not affected, only what the controller sees.  TOML: ``amplitude`` [rad
 ``harmonic`` [cycles per revolution], ``phase`` [rad], lists of equal length.
 """
 
-from servohil.plant.effects.base import Effect, Param, Terms
-from servohil.plant.effects.cogging import harmonics_check
+from servohil.plant.effects.base import Effect, Terms
+from servohil.plant.effects.cogging import harmonic_params, harmonics_check
 
 
 class EncoderCyclicError(Effect):
     type = "encoder_cyclic_error"
     doc = "encoder reading error periodic in motor angle"
-    params = (
-        Param("amplitude", "rad", "amplitude of each harmonic", is_list=True),
-        Param("harmonic", "cycles/rev", "order of each harmonic", is_list=True, check="positive"),
-        Param("phase", "rad", "phase of each harmonic", is_list=True),
-    )
+    params = harmonic_params("rad")
 
     def check(self) -> tuple[str, str] | None:
         return harmonics_check(self.values)
