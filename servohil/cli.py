@@ -95,6 +95,33 @@ def _build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--out", default=None, help="write here instead of in place (one file)")
     rec.add_argument("--json", action="store_true", help="print one JSON object")
 
+    rp = sub.add_parser("replay", help="a recorded run: to rerun, back onto a bus, or through "
+                        "a model")
+    rp.add_argument("log", help="a run directory or an .mcap file")
+    rp.add_argument("--rerun", action="store_true", help="show it in a rerun viewer we spawn")
+    rp.add_argument("--rerun-save", default=None, metavar="FILE.rrd", help="write an .rrd")
+    rp.add_argument("--rerun-connect", default=None, metavar="URL",
+                    help="send to a running viewer (rerun+http://HOST:PORT/proxy)")
+    rp.add_argument("--bus", default=None, help="put the recorded frames on this bus spec")
+    rp.add_argument("--direction", choices=("tx", "rx"), default="tx",
+                    help="which frames of the process to replay (default: those it sent)")
+    rp.add_argument("--source", choices=("controller", "emulator"), default="controller",
+                    help="whose log, in a run directory (default controller)")
+    rp.add_argument("--speed", type=_positive_float, default=1.0, help="time scale (2 = 2x)")
+    rp.add_argument("--through-model", default=None, metavar="FILE",
+                    help="drive this model's plants with the recorded torque commands")
+    rp.add_argument("--horizon", type=_positive_int, default=50,
+                    help="k-step-ahead horizon in cycles (default 50)")
+    rp.add_argument("--json", action="store_true", help="print one JSON object")
+
+    ex = sub.add_parser("export", help="a recording as CSV signals or candump/ASC frames")
+    ex.add_argument("log", help="a run directory or an .mcap file")
+    ex.add_argument("--format", choices=("csv", "candump", "asc"), required=True)
+    ex.add_argument("--out", required=True, help="output file")
+    ex.add_argument("--source", choices=("controller", "emulator"), default="controller",
+                    help="whose log, in a run directory (default controller)")
+    ex.add_argument("--json", action="store_true", help="print one JSON object")
+
     paper = sub.add_parser("paper", help="reproduce the seed's figures 4-7 and a table of errors")
     paper.add_argument("--out", default="paper", help="output directory")
     paper.add_argument("--duration", type=_positive_float, default=30.0, help="seconds per run")
@@ -189,8 +216,58 @@ def _cmd_recover(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from servohil.telemetry import replay
+
+    out: dict = {}
+    if args.through_model:
+        out["through_model"] = replay.through_model(args.log, args.through_model, args.horizon)
+    if args.rerun or args.rerun_save or args.rerun_connect:
+        out["rerun"] = replay.to_rerun(args.log, save=args.rerun_save,
+                                       connect=args.rerun_connect, spawn=args.rerun)
+    if args.bus:
+        out["bus"] = replay.to_bus(args.log, args.bus, args.direction, args.source, args.speed)
+    if not out:
+        raise ServohilError("replay: say where to: --rerun, --rerun-save FILE, "
+                            "--rerun-connect URL, --bus SPEC or --through-model FILE")
+    if args.json:
+        print(json.dumps(out, sort_keys=True))
+        return 0
+    for name, a in out.get("through_model", {}).get("axes", {}).items():
+        print(f"axis {name} through {out['through_model']['model']}: fit "
+              f"{a['fit_percent']:.2f} %, RMS {a['rms_counts']:.2f} counts, max "
+              f"{a['max_abs_counts']:.0f}, {args.horizon}-step-ahead RMS "
+              f"{a['k_step_rms_counts'] or float('nan'):.2f} counts")
+    if "rerun" in out:
+        print(f"rerun: {out['rerun']['cycles']} cycles of {out['rerun']['file']}"
+              + (f" -> {args.rerun_save}" if args.rerun_save else ""))
+    if "bus" in out:
+        b = out["bus"]
+        print(f"bus: {b['frames']} {b['direction']} frames of {b['file']} in "
+              f"{b['wall_s']:.2f} s, send late p99 {b['send_late_us']['p99']:.0f} us")
+    for key in ("through_model", "rerun"):
+        if out.get(key, {}).get("truncated"):
+            print("note: the log is unfinished; replayed what it holds", file=sys.stderr)
+    return 0
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from servohil.telemetry.export import export
+
+    out = export(args.log, args.format, args.out, args.source)
+    if args.json:
+        print(json.dumps(out, sort_keys=True))
+    else:
+        what = f"{out['rows']} rows" if "rows" in out else f"{out['frames']} frames"
+        print(f"{what} of {out['file']} -> {out['out']}")
+    if out["truncated"]:
+        print("note: the log is unfinished; exported what it holds", file=sys.stderr)
+    return 0
+
+
 COMMANDS = {"simulate": _cmd_simulate, "paper": _cmd_paper, "emulate": _cmd_emulate,
-            "control": _cmd_control, "run": _cmd_run, "recover": _cmd_recover}
+            "control": _cmd_control, "run": _cmd_run, "recover": _cmd_recover,
+            "replay": _cmd_replay, "export": _cmd_export}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
