@@ -24,6 +24,7 @@ from servohil.controller.tracking import AxisRun, Run
 from servohil.errors import ServohilError
 from servohil.plant import machine
 from servohil.protocol.bus import open_bus
+from servohil.telemetry.common import add_log_arguments
 
 HEARTBEAT_PERIOD_S = 0.02
 HEARTBEAT_TIMEOUT_MS = 200
@@ -44,16 +45,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--boot-timeout", type=_positive_float, default=10.0)
     add_log_arguments(p)
     p.add_argument("--json", action="store_true", help="print one JSON summary object")
-
-
-def add_log_arguments(p: argparse.ArgumentParser) -> None:
-    """--log-dir, --run-id, --run-start-ns, --no-record (shared with `servohil emulate`)."""
-    p.add_argument("--log-dir", default=None,
-                   help="directory for the recording (default: logs/<run-id>/)")
-    p.add_argument("--run-id", default=None, help="run id (default: date-time-random)")
-    p.add_argument("--run-start-ns", type=int, default=None,
-                   help="lockstep timeline origin, ns since the epoch (default: now)")
-    p.add_argument("--no-record", action="store_true", help="write no recording")
 
 
 def _positive_float(text: str) -> float:

@@ -52,7 +52,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="stop after S seconds of wall time")
     parser.add_argument("--idle-exit", type=_positive(float), default=None, metavar="S",
                         help="stop when no frame arrived for S seconds")
-    from servohil.controller.main import add_log_arguments
+    from servohil.telemetry.common import add_log_arguments
 
     add_log_arguments(parser)
 

@@ -8,6 +8,7 @@ same in both processes, so their logs line up and repeat run after run.
 
 from __future__ import annotations
 
+import argparse
 import os
 import platform
 import secrets
@@ -105,3 +106,13 @@ def open_recorder(path: str, process: str, translate, run_id: str, args, machine
     rec.metadata("machine", machine_metadata(machine))
     return rec, rec.channel("/can/tx", schemas.CAN_FRAME), rec.channel("/can/rx",
                                                                         schemas.CAN_FRAME)
+
+
+def add_log_arguments(p: argparse.ArgumentParser) -> None:
+    """--log-dir, --run-id, --run-start-ns, --no-record, for `control` and `emulate`."""
+    p.add_argument("--log-dir", default=None,
+                   help="directory for the recording (default: logs/<run-id>/)")
+    p.add_argument("--run-id", default=None, help="run id (default: date-time-random)")
+    p.add_argument("--run-start-ns", type=int, default=None,
+                   help="lockstep timeline origin, ns since the epoch (default: now)")
+    p.add_argument("--no-record", action="store_true", help="write no recording")
