@@ -10,6 +10,7 @@ both sides, with the frames one side sent that the other never received.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import signal
@@ -22,6 +23,7 @@ from servohil.protocol.bus import multicast_spec
 from servohil.telemetry.common import CONTROLLER_FILE, EMULATOR_FILE, new_run_id, run_directory
 
 EMULATOR_STOP_TIMEOUT_S = 10.0
+LIVE_PERIOD_S = 0.5  # the writers flush every 0.5 s: what is new in the files
 # frames the controller sends and the emulator consumes, and the other way round
 CONTROLLER_TO_EMULATOR = ("sync", "rpdo1", "nmt", "sdo_rx", "heartbeat")
 EMULATOR_TO_CONTROLLER = ("tpdo1", "sdo_tx", "emcy")
@@ -43,6 +45,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--log-dir", default=None,
                    help="where the run's recordings go (default: logs/<run-id>/)")
     p.add_argument("--no-record", action="store_true", help="write no recordings")
+    p.add_argument("--rerun", action="store_true",
+                   help="stream the run live to a rerun viewer we spawn")
+    p.add_argument("--rerun-connect", default=None, metavar="URL",
+                   help="stream live to a running viewer (rerun+http://HOST:PORT/proxy)")
+    p.add_argument("--rerun-save", default=None, metavar="FILE.rrd",
+                   help="write the rerun recording to a file (headless)")
     p.add_argument("--json", action="store_true", help="print one JSON summary object")
 
 
@@ -75,6 +83,33 @@ def _lost(sender: dict, receiver: dict, classes) -> dict:
             if sender.get(c, 0)}
 
 
+def _wait(controller: subprocess.Popen, live, log_dir: str | None) -> tuple[str, str]:
+    """The controller's output once it exits; meanwhile, with ``live``, feed rerun from
+    its growing recording (in this process, so the control loop pays nothing): every
+    LIVE_PERIOD_S, or five times as long as the last read took."""
+    if live is None:
+        return controller.communicate()
+    from servohil.telemetry import reader
+
+    path = os.path.join(log_dir, CONTROLLER_FILE)
+    emu_path = os.path.join(log_dir, EMULATOR_FILE)
+    period = LIVE_PERIOD_S
+    while True:
+        try:
+            out = controller.communicate(timeout=period)
+            break
+        except subprocess.TimeoutExpired:
+            t = time.monotonic()
+            # a file not yet there, or without a whole chunk yet: try again next time
+            with contextlib.suppress(Exception):
+                live.send(reader.read(path),
+                          reader.read(emu_path) if os.path.exists(emu_path) else None)
+            period = max(LIVE_PERIOD_S, 5 * (time.monotonic() - t))
+    live.send(reader.read(path), reader.read(emu_path) if os.path.exists(emu_path) else None)
+    live.rr.flush()
+    return out
+
+
 def main(args: argparse.Namespace) -> int:
     _check_inputs(args)
     run_id = new_run_id()
@@ -95,6 +130,14 @@ def main(args: argparse.Namespace) -> int:
     if args.dob:
         controller_cmd += ["--dob", args.dob]
     controller_cmd += log_args
+    live = None
+    if args.rerun or args.rerun_connect or args.rerun_save:
+        if args.no_record:
+            raise ServohilError("--rerun needs the recording: drop --no-record")
+        from servohil.telemetry.rerun_view import View, stream
+
+        live = View(stream("servohil", run_id, save=args.rerun_save,
+                           connect=args.rerun_connect, spawn=args.rerun))
     emulator = subprocess.Popen(emulator_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                 text=True)
     controller = None
@@ -102,7 +145,7 @@ def main(args: argparse.Namespace) -> int:
         controller = subprocess.Popen(controller_cmd, stdout=subprocess.PIPE,
                                       stderr=subprocess.PIPE, text=True)
         try:
-            c_out, c_err = controller.communicate()
+            c_out, c_err = _wait(controller, live, log_dir)
         except KeyboardInterrupt:
             controller.send_signal(signal.SIGINT)
             c_out, c_err = controller.communicate()

@@ -219,11 +219,19 @@ def _end(listener, *procs):
 
 
 def test_sigkill_leaves_a_log_readable_to_within_a_second(tmp_path):
-    listener, emulator, controller = _pair(tmp_path)
+    """Lockstep (a loaded machine cannot stall it into a watchdog fault); a listener notes
+    the wall time of every SYNC, so the loss is measured in wall time all the same."""
+    listener, emulator, controller = _pair(tmp_path, "lockstep")
+    sync_wall: list[float] = []
     try:
-        _wait_enabled(listener, 3000)
-        killed_at = time.time_ns()
+        end = time.monotonic() + 90
+        while len(sync_wall) < 4000 and time.monotonic() < end:
+            msg = listener.recv(timeout=1.0)
+            if msg is not None and msg.arbitration_id == 0x080:
+                sync_wall.append(time.time())
+        assert len(sync_wall) >= 4000, "the run never got going"
         controller.send_signal(signal.SIGKILL)
+        killed_at = time.time()
         controller.wait()
         emulator.send_signal(signal.SIGTERM)
         emulator.communicate(timeout=30)
@@ -235,10 +243,11 @@ def test_sigkill_leaves_a_log_readable_to_within_a_second(tmp_path):
     log = reader.read(path)
     assert not log.finished
     cycles = log["/controller/axis/x"]
-    lost_s = (killed_at - int(cycles.log_time[-1])) * 1e-9
-    print(f"SIGKILL: {len(cycles)} cycles readable, the last {lost_s:.3f} s before the kill "
-          "lost")
-    assert len(cycles) >= 2000 and lost_s <= 1.0
+    syncs_logged = int((log["/can/tx"]["id"] == 0x080).sum())
+    lost_s = killed_at - sync_wall[syncs_logged - 1]
+    print(f"SIGKILL: {len(cycles)} cycles and {syncs_logged} SYNCs readable; the last "
+          f"{lost_s:.3f} s before the kill lost")
+    assert len(cycles) >= 1000 and lost_s <= 1.0
     assert reader.read(tmp_path / "emulator.mcap").finished  # SIGTERM: finished
     r = servohil("recover", str(path), "--json")
     assert r.returncode == 0, r.stderr

@@ -17,14 +17,14 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import os
 import sys
 import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterable
 
-from mcap.writer import CompressionType, IndexType, Writer
-
+from servohil.telemetry.mcap_file import McapFile
 from servohil.telemetry.schemas import MESSAGE_ENCODING, SCHEMA_ENCODING, MsgSchema
 
 FLUSH_PERIOD_S = 0.5
@@ -32,7 +32,8 @@ WAIT_S = 0.05  # longest wait between slices when nobody kicks
 SLICE_S = 2e-4  # work this long per wake-up unless there is a backlog
 BACKLOG = 2000  # items: beyond this the writer works without slicing
 QUEUE_CAP = 200_000  # items; ~200 ms of a 1 kHz loop's worth of frames many times over
-SWITCH_INTERVAL_S = 2e-4  # bounds how long the writer can keep the GIL from the loop
+SWITCH_INTERVAL_S = 2e-4
+WRITER_NICE = 19  # bounds how long the writer can keep the GIL from the loop
 
 Message = tuple[int, int, int, bytes]
 """(channel id, log_time ns, publish_time ns, payload); the MCAP sequence field gets the
@@ -47,10 +48,7 @@ class Recorder:
                  queue_cap: int = QUEUE_CAP) -> None:
         self.path = path
         self._file = open(path, "wb")  # noqa: SIM115 - closed in close()
-        self._writer = Writer(self._file, chunk_size=64 * 1024 * 1024,
-                              compression=CompressionType.ZSTD,
-                              index_types=IndexType.CHUNK | IndexType.METADATA)
-        self._writer.start(profile="", library=library)
+        self._writer = McapFile(self._file, library)
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self.translate = translate
@@ -109,6 +107,10 @@ class Recorder:
     # --- the writer thread -------------------------------------------------------------
 
     def _run(self) -> None:
+        # Linux schedules threads as tasks: at nice 19 the writer yields the CPU to the
+        # loop's thread whenever both want it (a loaded 2-core machine)
+        with contextlib.suppress(AttributeError, OSError):
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), WRITER_NICE)
         next_flush = time.monotonic() + FLUSH_PERIOD_S
         while True:
             stopping = self._stop.is_set()
@@ -124,23 +126,21 @@ class Recorder:
             self._wake.clear()
 
     def _work(self, budget: float | None) -> None:
-        q, translate = self.queue, self.translate
+        q, translate, add = self.queue, self.translate, self._writer.add_message
         end = time.perf_counter() + budget if budget is not None else float("inf")
-        n = 0
         while q:
-            item = q.popleft()
-            try:
-                messages = translate(item) if translate is not None else (item,)
-                with self._lock:
-                    add = self._writer.add_message
-                    for cid, log_time, publish_time, data in messages:
-                        add(cid, log_time, data, publish_time, self.written & 0xFFFFFFFF)
-                        self.written += 1
-            except Exception as exc:  # a bad item must not end the recording
-                if len(self.errors) < 10:
-                    self.errors.append(f"{type(exc).__name__}: {exc}")
-            n += 1
-            if n % 16 == 0 and len(q) < BACKLOG and time.perf_counter() >= end:
+            with self._lock:  # 16 items per acquisition, then check the time budget
+                for _ in range(min(16, len(q))):
+                    item = q.popleft()
+                    try:
+                        messages = translate(item) if translate is not None else (item,)
+                        for cid, log_time, publish_time, data in messages:
+                            add(cid, log_time, data, publish_time, self.written & 0xFFFFFFFF)
+                            self.written += 1
+                    except Exception as exc:  # a bad item must not end the recording
+                        if len(self.errors) < 10:
+                            self.errors.append(f"{type(exc).__name__}: {exc}")
+            if len(q) < BACKLOG and time.perf_counter() >= end:
                 return
 
     # --- end ---------------------------------------------------------------------------

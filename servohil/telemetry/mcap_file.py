@@ -1,0 +1,155 @@
+"""A lean MCAP writer: messages packed straight into the open chunk, one struct call each.
+
+mcap's `Writer.add_message` costs ~8 µs a message in Python (a record object, a
+builder, statistics); at ~10 000 messages a second that is a tenth of a core taken
+from the control loop's process.  Here a message is one ``struct.pack`` appended to a
+bytearray (~1 µs); chunks are zstd-compressed on `flush`.  Every other record (header,
+schema, channel, chunk, metadata, the summary with statistics, chunk and metadata
+indexes, summary offsets, footer) is written by mcap's own record classes, and the
+files are read back by mcap's `make_reader` in the tests.  No message indexes: readers
+use the chunk index (chunks are at most `FLUSH_PERIOD_S` of data).
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from collections import defaultdict
+from typing import IO
+
+import zstandard
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
+from mcap.records import (
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
+
+MAGIC = b"\x89MCAP0\r\n"
+_MESSAGE = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log, publish
+
+
+class McapFile:
+    """Chunked, zstd-compressed MCAP on ``stream``; `finish` writes summary and footer."""
+
+    def __init__(self, stream: IO[bytes], library: str, profile: str = "") -> None:
+        self.f = stream
+        self.f.write(MAGIC)
+        self._record(Header(profile=profile, library=library))
+        self.schemas: list[Schema] = []
+        self.channels: list[Channel] = []
+        self.chunk_indexes: list[ChunkIndex] = []
+        self.metadata_indexes: list[MetadataIndex] = []
+        self.counts: dict[int, int] = defaultdict(int)
+        self.message_count = 0
+        self.t_first: int | None = None
+        self.t_last = 0
+        self._chunk = bytearray()
+        self._chunk_t = [0, 0]  # start, end of the open chunk
+        self._chunk_messages = 0
+        self._cctx = zstandard.ZstdCompressor(level=3)
+
+    @staticmethod
+    def _bytes(record) -> bytes:
+        b = RecordBuilder()
+        record.write(b)
+        return b.end()
+
+    def _record(self, record) -> tuple[int, int]:
+        data = self._bytes(record)
+        offset = self.f.tell()
+        self.f.write(data)
+        return offset, len(data)
+
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        s = Schema(id=len(self.schemas) + 1, name=name, encoding=encoding, data=data)
+        self.schemas.append(s)
+        self._chunk += self._bytes(s)  # in the chunk too, so an unfinished file has it
+        return s.id
+
+    def register_channel(self, topic: str, message_encoding: str, schema_id: int) -> int:
+        c = Channel(id=len(self.channels) + 1, topic=topic, message_encoding=message_encoding,
+                    metadata={}, schema_id=schema_id)
+        self.channels.append(c)
+        self._chunk += self._bytes(c)
+        return c.id
+
+    def add_message(self, channel: int, log_time: int, data: bytes, publish_time: int,
+                    sequence: int = 0) -> None:
+        self._chunk += _MESSAGE.pack(Opcode.MESSAGE, 22 + len(data), channel, sequence,
+                                     log_time, publish_time)
+        self._chunk += data
+        self.counts[channel] += 1
+        if self._chunk_messages == 0:
+            self._chunk_t[0] = self._chunk_t[1] = log_time
+        elif log_time < self._chunk_t[0]:
+            self._chunk_t[0] = log_time
+        elif log_time > self._chunk_t[1]:
+            self._chunk_t[1] = log_time
+        self._chunk_messages += 1
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        offset, length = self._record(Metadata(name=name, metadata=data))
+        self.metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=name))
+
+    def flush(self) -> None:
+        """Close the open chunk (if it holds anything) and hand it to the OS."""
+        if self._chunk:
+            raw = bytes(self._chunk)
+            self._chunk = bytearray()
+            start, end = self._chunk_t
+            compressed = self._cctx.compress(raw)
+            chunk = Chunk(compression="zstd", data=compressed, message_start_time=start,
+                          message_end_time=end, uncompressed_crc=zlib.crc32(raw),
+                          uncompressed_size=len(raw))
+            offset, length = self._record(chunk)
+            self.chunk_indexes.append(ChunkIndex(
+                chunk_length=length, chunk_start_offset=offset, compression="zstd",
+                compressed_size=len(compressed), message_end_time=end,
+                message_index_length=0, message_index_offsets={}, message_start_time=start,
+                uncompressed_size=len(raw)))
+            if self._chunk_messages:
+                self.message_count += self._chunk_messages
+                self.t_first = start if self.t_first is None else min(self.t_first, start)
+                self.t_last = max(self.t_last, end)
+            self._chunk_messages = 0
+        self.f.flush()
+
+    def finish(self) -> None:
+        self.flush()
+        self._record(DataEnd(data_section_crc=0))
+        summary_start = self.f.tell()
+        offsets = []
+        stats = Statistics(
+            attachment_count=0, channel_count=len(self.channels),
+            channel_message_counts=dict(self.counts), chunk_count=len(self.chunk_indexes),
+            message_count=self.message_count, message_end_time=self.t_last,
+            message_start_time=self.t_first or 0, metadata_count=len(self.metadata_indexes),
+            schema_count=len(self.schemas))
+        for opcode, group in ((Opcode.SCHEMA, self.schemas), (Opcode.CHANNEL, self.channels),
+                              (Opcode.STATISTICS, [stats]),
+                              (Opcode.CHUNK_INDEX, self.chunk_indexes),
+                              (Opcode.METADATA_INDEX, self.metadata_indexes)):
+            if not group:
+                continue
+            start = self.f.tell()
+            for r in group:
+                self._record(r)
+            offsets.append(SummaryOffset(group_opcode=opcode, group_start=start,
+                                         group_length=self.f.tell() - start))
+        offset_start = self.f.tell()
+        for o in offsets:
+            self._record(o)
+        self._record(Footer(summary_start=summary_start, summary_offset_start=offset_start,
+                            summary_crc=0))
+        self.f.write(MAGIC)
+        self.f.flush()
