@@ -122,6 +122,11 @@ def _build_parser() -> argparse.ArgumentParser:
                     help="whose log, in a run directory (default controller)")
     ex.add_argument("--json", action="store_true", help="print one JSON object")
 
+    from servohil.analysis import command as diagnose_command
+
+    diagnose_command.add_arguments(sub.add_parser(
+        "diagnose", help="model vs measurement: compare, locate, explain, add"))
+
     paper = sub.add_parser("paper", help="reproduce the seed's figures 4-7 and a table of errors")
     paper.add_argument("--out", default="paper", help="output directory")
     paper.add_argument("--duration", type=_positive_float, default=30.0, help="seconds per run")
@@ -265,9 +270,15 @@ def _cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_diagnose(args: argparse.Namespace) -> int:
+    from servohil.analysis import command as diagnose_command
+
+    return diagnose_command.main(args)
+
+
 COMMANDS = {"simulate": _cmd_simulate, "paper": _cmd_paper, "emulate": _cmd_emulate,
             "control": _cmd_control, "run": _cmd_run, "recover": _cmd_recover,
-            "replay": _cmd_replay, "export": _cmd_export}
+            "replay": _cmd_replay, "export": _cmd_export, "diagnose": _cmd_diagnose}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

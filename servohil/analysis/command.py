@@ -1,0 +1,157 @@
+"""`servohil diagnose LOG --model FILE`: arguments, text output, --json, --write-model, --report."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+from servohil.errors import ServohilError
+
+
+def _bounded(kind, lo, hi, what: str):
+    """An argparse type: a number of ``kind`` with lo < v < hi (``what`` says the range)."""
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not lo < v < hi:
+            raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}")
+        return v
+    return parse
+
+
+_fraction = _bounded(float, 0.0, 1.0, "between 0 and 1")
+_count = _bounded(int, 0, 10**9, ">= 1")
+_hz = _bounded(float, 0.99, 200.01, "1..200 Hz")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("log", help="a run directory or the controller's .mcap")
+    p.add_argument("--model", default=None, help="the model (TOML or shipped name; default: "
+                   "the model recorded in the log)")
+    p.add_argument("--horizon", type=_count, default=10, help="k-step prediction horizon [cycles]")
+    p.add_argument("--iterate", type=_count, default=1,
+                   help="add up to N findings greedily and print the waterfall")
+    p.add_argument("--write-model", metavar="OUT", help="write the model with the findings added")
+    p.add_argument("--report", metavar="DIR", help="write PNG plots and index.html")
+    p.add_argument("--rerun", action="store_true", help="stream the plots to a rerun viewer")
+    p.add_argument("--rerun-save", metavar="FILE.rrd", help="save the rerun stream to a file")
+    p.add_argument("--bandwidth", type=_hz, default=None,
+                   help="zero-phase low-pass of the torque equation [Hz] (default 50)")
+    p.add_argument("--min-reduction", type=_fraction, default=None,
+                   help="held-out reduction a finding needs to be claimed (default 0.2)")
+    p.add_argument("--alpha", type=_fraction, default=None,
+                   help="significance level, Bonferroni over the candidates (default 0.01)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def options(args: argparse.Namespace, long_log: bool):
+    from servohil.analysis.diagnose import Options
+
+    o = Options(horizon=args.horizon, iterate=args.iterate,
+                progress=long_log and not args.no_progress)
+    if args.bandwidth is not None:
+        o.bandwidth = args.bandwidth
+    if args.min_reduction is not None:
+        o.min_reduction = args.min_reduction
+    if args.alpha is not None:
+        o.alpha = args.alpha
+    return o
+
+
+LONG_LOG_S = 60.0
+
+
+def main(args: argparse.Namespace) -> int:
+    from servohil.analysis.diagnose import diagnose
+    from servohil.analysis.measurement import Measurement
+    from servohil.plant import machine
+
+    model = machine.load(args.model) if args.model else None
+    meas = Measurement.from_log(args.log, model)
+    d = diagnose(meas, options(args, meas.n * meas.ts >= LONG_LOG_S))
+    out = d.to_json()
+    if args.write_model:
+        path = Path(args.write_model)
+        try:
+            path.write_text(machine.dumps(d.model), encoding="utf-8")
+        except OSError as exc:
+            raise ServohilError(f"{path}: cannot write the model: {exc.strerror}") from None
+        out["model_written"] = str(path)
+    if args.report:
+        from servohil.analysis import report
+
+        out["report"] = report.write(d, args.report)
+    if args.rerun or args.rerun_save:
+        from servohil.analysis import rerun_view
+
+        rerun_view.stream(d, spawn=args.rerun, save=args.rerun_save)
+    if args.json:
+        print(json.dumps(_finite(out), sort_keys=True))
+    else:
+        print(text(out))
+    return 0
+
+
+def _finite(x):
+    """JSON has no NaN/inf: they become null."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_finite(v) for v in x]
+    return x
+
+
+def text(out: dict) -> str:
+    s = out["settings"]
+    lines = [f"diagnose {s['log']} against {s['model']}: {s['duration_s']:.1f} s, "
+             f"{len(out['axes'])} axes, {out['seconds']:.1f} s of analysis"]
+    lines.append("compare (model driven by the recorded torque):")
+    for n, a in out["axes"].items():
+        lines.append(f"  {n}: torque residual {a['torque_rms_mnm']:.4f} mN·m RMS; "
+                     f"{a['prediction_horizon_cycles']}-step prediction "
+                     f"{a['prediction_rms_counts']:.2f} counts RMS (fit "
+                     f"{a['prediction_increment_fit_percent']:.1f} % of the increments); "
+                     f"simulation {a['simulation_rms_counts']:.0f} counts RMS")
+        r = a["resid"]
+        lines.append(f"     residual whiteness: {r['outside_bound_autocorrelation']} of 25 lags "
+                     f"outside ±{r['bound']:.3f}; residual-input: "
+                     f"{r['outside_bound_cross_nonneg_lags']} lags >= 0 and "
+                     f"{r['outside_bound_cross_neg_lags']} lags < 0 outside")
+    lines.append(f"  warning: {next(iter(out['axes'].values()))['resid']['warning']}")
+    lines.append("locate (fraction of the residual each conditioning explains):")
+    for n, loc in out["located"].items():
+        parts = ", ".join(f"{k} {v:.0%}" for k, v in loc["explained"].items())
+        lines.append(f"  {n}: best {loc['best']}: {parts}")
+    lines.append("explain (held-out reduction, best first):")
+    for f in out["findings"]:
+        m = f["main"]
+        mark = "CLAIMED" if f["significant"] else "-"
+        lines.append(f"  {mark:<7} {f['axis']}: {f['effect']:<21} {m['name']} = {m['value']:.4g}"
+                     f" ± {_fmt(m['sigma'])}  reduction {f['reduction']:6.1%}  "
+                     f"p {f['p_value']:.1e}{'  (' + f['note'] + ')' if f['note'] else ''}")
+    lines.append("waterfall:")
+    for w in out["waterfall"]:
+        lines.append(f"  {w['added'] or 'model as given':<30} torque {w['torque_rms_mnm']:.4f} "
+                     f"mN·m   prediction {w['prediction_rms_counts']:.2f} counts")
+    u = out["unexplained"]
+    lines.append(f"unexplained: {u['torque_rms_mnm']:.4f} mN·m RMS ({u['note']})")
+    for n, a in u["axes"].items():
+        if a["structured"]:
+            lines.append(f"  {n}: lives in {a['where']} ({a['where_explained']:.0%}); spectrum "
+                         f"peaks {', '.join(f'{f:.2f}' for f in a['spectrum_peaks_hz'][:3])} Hz")
+    if out.get("model_written"):
+        lines.append(f"model with the findings written to {out['model_written']}")
+    if out.get("report"):
+        lines.append(f"report written to {out['report']}")
+    return "\n".join(lines)
+
+
+def _fmt(x):
+    return "?" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{x:.2g}"
