@@ -30,6 +30,7 @@ from servohil.analysis.residual import (
     Residual,
     Signals,
     derivatives,
+    friction_residual,
     lowpass,
     residual,
     shifted,
@@ -63,6 +64,14 @@ class Context:
     sig: Signals
     base: Residual
     idx: np.ndarray  # indices of the samples the fits use (masked, decimated)
+    _orders: tuple | None = None
+
+    @property
+    def orders(self) -> tuple[np.ndarray, np.ndarray]:
+        """The residual's spectrum against motor angle (`angle_orders`), computed once."""
+        if self._orders is None:
+            self._orders = angle_orders(self.sig.theta_f[self.idx], self.r[self.idx])
+        return self._orders
 
     @property
     def r(self) -> np.ndarray:
@@ -85,7 +94,7 @@ def context(name: str, axis: Axis, sig: Signals, max_samples: int = 200_000) -> 
 
 
 def angle_orders(theta: np.ndarray, r: np.ndarray, max_order: int = MAX_ORDER,
-                 max_points: int = 20_000) -> tuple[np.ndarray, np.ndarray]:
+                 max_points: int = 10_000) -> tuple[np.ndarray, np.ndarray]:
     """(orders, amplitude) of r against motor angle: |LS projection on e^{ihθ}|, h = 1..max."""
     step = max(1, -(-theta.size // max_points))
     th, rr = theta[::step], r[::step] - r[::step].mean()
@@ -237,8 +246,7 @@ class _Harmonics(Candidate):
     """Shared by cogging and the encoder error: a few orders, a sin and cos term each."""
 
     def __init__(self, ctx: Context) -> None:
-        orders, amp = angle_orders(ctx.sig.theta_f[ctx.idx], ctx.r[ctx.idx])
-        self.orders = pick_orders(orders, amp)
+        self.orders = pick_orders(*ctx.orders)
         super().__init__(ctx)
 
     @property
@@ -314,12 +322,15 @@ class EncoderErrorC(_Harmonics):
 
 
 class _FrictionC(Candidate):
-    """Nonlinear in the LuGre state: recompute the residual with the changed model."""
+    """Nonlinear in the LuGre state: recompute the friction with the changed model."""
 
     linear = False
 
     def new_residual(self, theta):
-        return residual(self.ctx.sig, self.apply(self.ctx.axis, theta)).r
+        c = self.ctx
+        if (c.axis.kernel_params()[1][:, 0] == P.TAB_ENCODER).any():
+            return residual(c.sig, self.apply(c.axis, theta)).r
+        return friction_residual(c.sig, c.base, self.apply(c.axis, theta))
 
     def _sliding(self):
         """sign(v) and the Stribeck weight e = exp(−|v|/vs) along the motion."""
@@ -495,7 +506,7 @@ class DelayC(Candidate):
         i = self.idx
         u, d0 = self._u()
         base = c.r[i] - shifted(u, d0)[i]
-        grid = np.arange(0.25, MAX_DELAY_S * 1e3 + 1e-9, 0.25) * 1e-3
+        grid = np.arange(0.5, MAX_DELAY_S * 1e3 + 1e-9, 0.5) * 1e-3  # Gauss-Newton refines
         sse = [np.sum((base + np.interp(i - d0 - d / c.sig.ts, np.arange(u.size), u)) ** 2)
                for d in grid]
         return np.array([grid[int(np.argmin(sse))]])

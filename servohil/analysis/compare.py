@@ -25,10 +25,11 @@ from servohil.plant.machine import Axis
 CLOSED_LOOP_WARNING = ("closed-loop data: the torque depends on past errors, so residual and "
                        "input correlate at negative lags (input after residual) even for a "
                        "perfect model; read only the lags >= 0")
-PREDICTION_NSUB = 2  # plant sub-steps per cycle in the predictions (exact bristles, RK2)
+PREDICTION_NSUB = 2  # plant sub-steps per cycle in simulation and predictions (exact
+# bristles, RK2 at 0.5 ms: the pre-sliding mode at |hλ| ≈ 0.4)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _simulate(u, ts, nsub, p, tab, out):
     state = np.zeros(dynamics.STATE_SIZE)
     for i in range(dynamics.HISTORY):
@@ -38,7 +39,7 @@ def _simulate(u, ts, nsub, p, tab, out):
         dynamics.advance(state, u[k], ts, nsub, p, tab)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _predict(theta, omega, z, u, starts, horizon, ts, nsub, p, tab, out):
     for j in range(starts.size):
         k = starts[j]
@@ -68,12 +69,12 @@ def simulation(axis: Axis, applied: np.ndarray, ts: float) -> np.ndarray:
     """θ [rad] of the model from rest, driven by the applied torque."""
     p, tab = axis.kernel_params()
     out = np.empty(applied.size)
-    _simulate(np.ascontiguousarray(applied, dtype=np.float64), ts, 10, p, tab, out)
+    _simulate(np.ascontiguousarray(applied, dtype=np.float64), ts, PREDICTION_NSUB, p, tab, out)
     return out
 
 
 def prediction(axis: Axis, sig: Signals, res: Residual, applied: np.ndarray, horizon: int,
-               max_starts: int = 100_000) -> tuple[np.ndarray, np.ndarray]:
+               max_starts: int = 20_000) -> tuple[np.ndarray, np.ndarray]:
     """(end indices, predicted θ there) of H-step predictions from the masked samples."""
     p, tab = axis.kernel_params()
     ok = np.flatnonzero(sig.mask[: sig.n - horizon])

@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -155,14 +156,17 @@ def _round(meas: Measurement, sigs: dict[str, Signals], model: Machine, opts: Op
                                     opts.horizon)
         progress.step(f"compare {name}")
         cands += candidates(ctx)
+    def one(c):
+        return explain.evaluate(c, n_tried=len(cands), alpha=opts.alpha,
+                                min_reduction=opts.min_reduction, min_torque=opts.min_torque,
+                                folds=opts.folds)
+
     findings = []
-    for c in cands:
-        f = explain.evaluate(c, n_tried=len(cands), alpha=opts.alpha,
-                             min_reduction=opts.min_reduction, min_torque=opts.min_torque,
-                             folds=opts.folds)
-        progress.step(f"explain {c.effect} ({c.ctx.name})")
-        if f is not None:
-            findings.append(f)
+    with ThreadPoolExecutor(max_workers=min(len(sigs), 4) or 1) as pool:  # kernels drop the GIL
+        for c, f in zip(cands, pool.map(one, cands), strict=True):
+            progress.step(f"explain {c.effect} ({c.ctx.name})")
+            if f is not None:
+                findings.append(f)
     best: dict[tuple[str, str], explain.Finding] = {}
     for f in findings:
         k = (f.effect, f.axis)
@@ -185,7 +189,7 @@ def unexplained(rnd: Round, baseline: dict, opts: Options) -> dict:
     for name, ctx in rnd.contexts.items():
         sig = ctx.sig
         r = ctx.r
-        loc = locate.locate(sig, r, ctx.screw, ctx.idx)
+        loc = locate.locate(sig, r, ctx.screw, ctx.idx, ctx.orders)
         m = sig.mask
         f, p = sps.welch(r[m], fs=1.0 / sig.ts, nperseg=min(4096, int(m.sum())))
         p[0] = 0.0
@@ -221,13 +225,16 @@ def diagnose(meas: Measurement, opts: Options | None = None) -> Diagnosis:
         sigs[name] = signals(meas.radians(name), a.applied, meas.ts, opts.bandwidth)
         progress.step(f"signals {name}")
     rounds = [_round(meas, sigs, meas.model, opts, progress)]
-    located = {n: locate.locate(c.sig, c.r, c.screw, c.idx) for n, c in rounds[0].contexts.items()}
+    located = {n: locate.locate(c.sig, c.r, c.screw, c.idx, c.orders)
+               for n, c in rounds[0].contexts.items()}
     added: list[explain.Finding] = []
     for _ in range(max(opts.iterate, 1)):
         cur = rounds[-1]
-        if not cur.findings or not cur.findings[0].significant:
+        claimed = [f for f in cur.findings if f.significant]
+        if not claimed:
             break
-        top = cur.findings[0]
+        # the waterfall adds the finding that removes the most squared error, all axes
+        top = max(claimed, key=lambda f: f.reduction * f.rms_before ** 2)
         added.append(top)
         rounds.append(_round(meas, sigs, with_finding(cur.model, top), opts, progress))
     progress.close()

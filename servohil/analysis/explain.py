@@ -71,7 +71,7 @@ class Finding:
 def _iterations(c: Candidate) -> int:
     if c.linear:
         return 0
-    return 0 if c.effect in ("encoder_cyclic_error", "position_friction") else 8
+    return 0 if c.effect in ("encoder_cyclic_error", "position_friction") else 5
 
 
 def fit(c: Candidate) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -84,9 +84,10 @@ def fit(c: Candidate) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return theta, c.new_residual(theta)[i], -c.X[i]
     r = c.new_residual(theta)[i]
     sse = float(r @ r)
-    jac = None
-    for _ in range(_iterations(c)):
-        jac = _jacobian(c, theta, r)
+    jac = _jacobian(c, theta, r)
+    for it in range(_iterations(c)):
+        if it == 2:  # Newton-chord: the Jacobian refreshed once, near the optimum
+            jac = _jacobian(c, theta, r)
         step = -np.linalg.lstsq(jac, r, rcond=None)[0]
         for lam in (1.0, 0.5, 0.25, 0.125):
             t_new = theta + lam * step
@@ -100,7 +101,7 @@ def fit(c: Candidate) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             break
         if np.all(np.abs(lam * step) < 1e-4 * np.asarray(c.scale)):
             break
-    return theta, r, _jacobian(c, theta, r) if jac is not None else -c.X[i]
+    return theta, r, jac
 
 
 def _jacobian(c: Candidate, theta: np.ndarray, r: np.ndarray) -> np.ndarray:

@@ -36,7 +36,8 @@ def _quantile_edges(x: np.ndarray, k: int) -> np.ndarray:
     return e if e.size > 1 else np.array([x.min() - 1, x.max() + 1])
 
 
-def locate(sig: Signals, r: np.ndarray, screw: float, idx: np.ndarray) -> dict:
+def locate(sig: Signals, r: np.ndarray, screw: float, idx: np.ndarray,
+           orders: tuple | None = None) -> dict:
     """Explained fractions per conditioning, best first, with the profiles for plots."""
     rr = r[idx]
     sst = float(rr @ rr)
@@ -61,7 +62,7 @@ def locate(sig: Signals, r: np.ndarray, screw: float, idx: np.ndarray) -> dict:
     edges = np.unique(edges)
     add("velocity", *_bin_fit(rr, om, edges))
     add("direction", *_bin_fit(rr, om, np.array([-np.inf, 0.0, np.inf])))
-    orders, amp = angle_orders(th, rr)
+    orders, amp = angle_orders(th, rr) if orders is None else orders
     top = pick_orders(orders, amp, 4)
     if top:
         cols = [np.ones(rr.size)]

@@ -22,6 +22,7 @@ acceleration of [k−1, k) and [k, k+1), so the torque that matches it is (u_{k�
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -37,10 +38,14 @@ DEFAULT_BANDWIDTH_HZ = 50.0  # S: the equation filter
 RATE_BANDWIDTH_FACTOR = 5.0  # the decay rate σ0|v|/g needs |v| through reversals (250 Hz)
 
 
+@functools.lru_cache(maxsize=16)
+def _sos(fc: float, ts: float) -> np.ndarray:
+    return signal.butter(2, fc, fs=1.0 / ts, output="sos")
+
+
 def lowpass(x: np.ndarray, fc: float, ts: float) -> np.ndarray:
     """S: zero-phase low-pass (2nd-order Butterworth run forward and backward) along axis 0."""
-    sos = signal.butter(2, fc, fs=1.0 / ts, output="sos")
-    return signal.sosfiltfilt(sos, x, axis=0)
+    return signal.sosfiltfilt(_sos(fc, ts), x, axis=0)
 
 
 def guard_samples(fc: float, ts: float) -> int:
@@ -111,7 +116,7 @@ def derivatives(theta: np.ndarray, ts: float) -> tuple[np.ndarray, np.ndarray]:
     return omega, alpha
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _bristles(theta_raw, omega, theta, p, xs, ss, ts):
     """(F, z) along the measured motion: eq. (3) exactly per sample, F of eq. (2).
 
@@ -188,6 +193,15 @@ class Residual:
 
     def rms(self, mask: np.ndarray) -> float:
         return float(np.sqrt(np.mean(self.r[mask] ** 2)))
+
+
+def friction_residual(sig: Signals, base: Residual, axis: Axis) -> np.ndarray:
+    """The residual of ``axis`` when it differs from base's model in its friction alone
+    (LuGre parameters, position_friction): only F is recomputed."""
+    p, tab = axis.kernel_params()
+    xs, ss = _scale_points(tab)
+    f, _z = _bristles(sig.theta, sig.omega_rate, sig.theta_f, p, xs, ss, sig.ts)
+    return base.r + base.friction_f - lowpass(p[P.R] * f, sig.fc, sig.ts) / base.gain
 
 
 def residual(sig: Signals, axis: Axis) -> Residual:
