@@ -17,7 +17,6 @@ from __future__ import annotations
 import contextlib
 import io
 import json
-import os
 import sys
 import threading
 import time
@@ -32,8 +31,9 @@ WAIT_S = 0.05  # longest wait between slices when nobody kicks
 SLICE_S = 2e-4  # work this long per wake-up unless there is a backlog
 BACKLOG = 2000  # items: beyond this the writer works without slicing
 QUEUE_CAP = 200_000  # items; ~200 ms of a 1 kHz loop's worth of frames many times over
-SWITCH_INTERVAL_S = 2e-4
-WRITER_NICE = 19  # bounds how long the writer can keep the GIL from the loop
+SWITCH_INTERVAL_S = 2e-4  # bounds how long the writer can keep the GIL from the loop
+# The writer keeps normal priority on purpose: lowered (nice 19), it could hold the GIL
+# while starved of CPU on a loaded machine, and the loop would wait for it.
 
 Message = tuple[int, int, int, bytes]
 """(channel id, log_time ns, publish_time ns, payload); the MCAP sequence field gets the
@@ -107,10 +107,6 @@ class Recorder:
     # --- the writer thread -------------------------------------------------------------
 
     def _run(self) -> None:
-        # Linux schedules threads as tasks: at nice 19 the writer yields the CPU to the
-        # loop's thread whenever both want it (a loaded 2-core machine)
-        with contextlib.suppress(AttributeError, OSError):
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), WRITER_NICE)
         next_flush = time.monotonic() + FLUSH_PERIOD_S
         while True:
             stopping = self._stop.is_set()
