@@ -145,3 +145,10 @@ def test_measurement_alignment():
     a = meas.axes["x"]
     assert a.applied[0] == 0 and np.array_equal(a.applied[1:], a.command[:-1])
     assert math.isclose(meas.ts, 1e-3)
+
+
+def test_progress_bar_on_stderr(capsys):
+    model = _model("model")
+    diagnose(measure(model.text, model, TRAVEL, duration=2.0), Options(progress=True))
+    err = capsys.readouterr().err
+    assert "diagnose [" in err and "100%" in err

@@ -72,8 +72,11 @@ def test_diagnose_json_write_model_and_error_falls(run_dir, tmp_path, capsys):
     assert not any(f["significant"] and f["effect"] == "load_torque" for f in j2["findings"])
 
 
-def test_diagnose_text_iterate(run_dir, capsys):
-    rc, out, err = _diagnose(capsys, run_dir, "--iterate", "2")
+def test_diagnose_text_iterate_rerun(run_dir, tmp_path, capsys):
+    pytest.importorskip("rerun")
+    rrd = tmp_path / "d.rrd"
+    rc, out, err = _diagnose(capsys, run_dir, "--iterate", "2", "--rerun-save", rrd)
+    assert rrd.stat().st_size > 1000
     assert rc == 0, err
     assert "waterfall:" in out and "load_torque (x)" in out
     assert "negative lags" in out  # the closed-loop warning

@@ -144,8 +144,10 @@ def text(out: dict) -> str:
     lines.append(f"unexplained: {u['torque_rms_mnm']:.4f} mN·m RMS ({u['note']})")
     for n, a in u["axes"].items():
         if a["structured"]:
-            lines.append(f"  {n}: lives in {a['where']} ({a['where_explained']:.0%}); spectrum "
-                         f"peaks {', '.join(f'{f:.2f}' for f in a['spectrum_peaks_hz'][:3])} Hz")
+            where = (f"lives in {a['where']} ({a['where_explained']:.0%})"
+                     if a["where_explained"] >= 0.1 else "no conditioning holds it")
+            lines.append(f"  {n}: {a['torque_rms_mnm']:.4f} mN·m RMS, {where}; spectrum peaks "
+                         f"{', '.join(f'{f:.2f}' for f in a['spectrum_peaks_hz'][:3])} Hz")
     if out.get("model_written"):
         lines.append(f"model with the findings written to {out['model_written']}")
     if out.get("report"):

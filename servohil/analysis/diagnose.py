@@ -58,6 +58,8 @@ class Progress:
 
     def close(self) -> None:
         if self.enabled:
+            self.done = self.total - 1
+            self.step("done")
             sys.stderr.write("\n")
             sys.stderr.flush()
 

@@ -1,0 +1,50 @@
+"""`diagnose --rerun / --rerun-save FILE.rrd`: the report's series streamed to rerun.
+
+Entities per axis A: ``diagnose/A/residual_mnm/model`` and ``.../with_findings`` (the
+torque residual), ``diagnose/A/position_counts/measured`` and ``.../simulation``,
+``diagnose/A/prediction_error_counts``; ``diagnose/waterfall_mnm`` (a bar chart, static).
+Timeline ``t``: seconds from the start of the log.  The stream itself (file, spawned
+viewer) is the telemetry's `rerun_view.stream`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from servohil.errors import ServohilError
+
+MAX_POINTS = 50_000
+
+
+def stream(d, spawn: bool = False, save: str | None = None) -> None:
+    try:
+        import rerun as rr
+
+        from servohil.telemetry.rerun_view import stream as open_stream
+    except ImportError:
+        raise ServohilError("--rerun needs rerun-sdk (pip install rerun-sdk)") from None
+    rec = open_stream("servohil diagnose", "diagnose", save=save, spawn=spawn)
+
+    def series(entity, t, values):
+        rec.send_columns(entity, indexes=[rr.TimeColumn("t", duration=t)],
+                         columns=rr.Scalars.columns(scalars=np.asarray(values, float)))
+
+    first, last = d.rounds[0], d.final
+    for name, sig in d.signals.items():
+        i = first.contexts[name].idx
+        i = i[:: max(1, -(-i.size // MAX_POINTS))]
+        t = sig.t[i]
+        series(f"diagnose/{name}/residual_mnm/model", t, first.contexts[name].r[i] * 1e3)
+        series(f"diagnose/{name}/residual_mnm/with_findings", t, last.contexts[name].r[i] * 1e3)
+        cpr = d.measurement.model.axis(name).encoder_counts / (2 * math.pi)
+        series(f"diagnose/{name}/position_counts/measured", t, sig.theta[i] * cpr)
+        series(f"diagnose/{name}/position_counts/simulation", t,
+               first.figures[name]["_simulation"][i] * cpr)
+        ends, pred = first.figures[name]["_prediction"]
+        series(f"diagnose/{name}/prediction_error_counts", sig.t[ends],
+               (sig.theta[ends] - pred) * cpr)
+    rec.log("diagnose/waterfall_mnm",
+            rr.BarChart([w["torque_rms_mnm"] for w in d.waterfall()]), static=True)
+    rec.flush()
