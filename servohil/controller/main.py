@@ -154,8 +154,8 @@ def _open_log(args, model, names, reference, n):
     """The controller's recorder, or None with --no-record."""
     if args.no_record:
         return None
+    from servohil.controller.recording import ControllerLog
     from servohil.telemetry import common
-    from servohil.telemetry.controller_log import ControllerLog
 
     run_id = args.run_id or common.new_run_id()
     directory = common.run_directory(args.log_dir, run_id)

@@ -143,7 +143,8 @@ class DriveNode:
         self.p, self.cog = axis.kernel_params()
         self.cpr = axis.encoder_counts
         self.plant = dynamics.initial_state()
-        """[θ rad, ω rad/s, z m]: starts at rest at 0, survives NMT resets."""
+        """dynamics state ([θ, ω, z, table side, time, commands]): at rest at 0, survives
+        NMT resets."""
         self.plant_time = 0.0
         self.nmt: NmtState | None = None
         self.state = State.SWITCH_ON_DISABLED  # transitions 0 and 1 done at power-on

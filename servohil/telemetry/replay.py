@@ -95,12 +95,13 @@ def _applied(ch, limit: int, quantum: float, nsync: int) -> np.ndarray:
 
 
 def through_model(log: str, model_name: str, horizon: int = 50, stride: int = 10) -> dict:
-    from servohil.controller.law import TS
     from servohil.plant import dynamics, machine
 
     if horizon < 1 or stride < 1:
         raise ServohilError("--horizon and --stride must be >= 1")
     ctl = reader.read(pick_file(log, "controller"))
+    period = ctl.meta("run", "period_ns")
+    ts = float(period) * 1e-9 if period else 1e-3  # the cycle the run was recorded at
     model = machine.load(model_name)
     out: dict = {"file": ctl.path, "model": model.source, "horizon_cycles": horizon,
                  "axes": {}, "truncated": ctl.truncated}
@@ -121,7 +122,7 @@ def through_model(log: str, model_name: str, horizon: int = 50, stride: int = 10
         starts = set(sync[::stride].tolist())
         for j in range(nsync):
             if j > 0:
-                dynamics.advance(state, torque[j - 1], TS, SUBSTEPS, p, tab)
+                dynamics.advance(state, torque[j - 1], ts, SUBSTEPS, p, tab)
             pred[j] = dynamics.read_encoder(state, p, tab)
             if j in starts:
                 states[j] = state.copy()
@@ -131,7 +132,7 @@ def through_model(log: str, model_name: str, horizon: int = 50, stride: int = 10
         err = y - yhat
         spread = np.linalg.norm(y - y.mean())
         fit = 100.0 * (1 - np.linalg.norm(err) / spread) if spread > 0 else math.nan
-        kstep = _k_step(states, pred, torque, sync, meas, ok, horizon, axis, p, tab, TS)
+        kstep = _k_step(states, pred, torque, sync, meas, ok, horizon, axis, p, tab, ts)
         out["axes"][name] = {"cycles": int(ok.sum()), "fit_percent": float(fit),
                              "rms_counts": float(np.sqrt(np.mean(err**2))),
                              "max_abs_counts": float(np.max(np.abs(err))),
