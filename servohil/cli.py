@@ -11,6 +11,7 @@ import json
 import sys
 from collections.abc import Sequence
 
+from servohil.argtypes import positive_float, positive_int
 from servohil.errors import ServohilError
 
 
@@ -19,26 +20,6 @@ class _Parser(argparse.ArgumentParser):
 
     def error(self, message: str) -> None:  # type: ignore[override]
         raise ServohilError(f"{self.prog}: {message}")
-
-
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not v > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
-    return v
-
-
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
-    return v
 
 
 def _add_loop_options(p: argparse.ArgumentParser) -> None:
@@ -68,8 +49,8 @@ def _build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--model", default="model", help="the controller's model (TOML or name)")
     sim.add_argument("--reference", default="paper1",
                      help="paper1, paper2, circle, or a CSV file of t, x, y [rad]")
-    sim.add_argument("--duration", type=_positive_float, default=30.0, help="seconds")
-    sim.add_argument("--substeps", type=_positive_int, default=10,
+    sim.add_argument("--duration", type=positive_float, default=30.0, help="seconds")
+    sim.add_argument("--substeps", type=positive_int, default=10,
                      help="plant integration sub-steps per 1 ms cycle")
     _add_loop_options(sim)
     sim.add_argument("--json", action="store_true", help="print one JSON object")
@@ -107,10 +88,10 @@ def _build_parser() -> argparse.ArgumentParser:
                     help="which frames of the process to replay (default: those it sent)")
     rp.add_argument("--source", choices=("controller", "emulator"), default="controller",
                     help="whose log, in a run directory (default controller)")
-    rp.add_argument("--speed", type=_positive_float, default=1.0, help="time scale (2 = 2x)")
+    rp.add_argument("--speed", type=positive_float, default=1.0, help="time scale (2 = 2x)")
     rp.add_argument("--through-model", default=None, metavar="FILE",
                     help="drive this model's plants with the recorded torque commands")
-    rp.add_argument("--horizon", type=_positive_int, default=50,
+    rp.add_argument("--horizon", type=positive_int, default=50,
                     help="k-step-ahead horizon in cycles (default 50)")
     rp.add_argument("--json", action="store_true", help="print one JSON object")
 
@@ -129,7 +110,7 @@ def _build_parser() -> argparse.ArgumentParser:
 
     paper = sub.add_parser("paper", help="reproduce the seed's figures 4-7 and a table of errors")
     paper.add_argument("--out", default="paper", help="output directory")
-    paper.add_argument("--duration", type=_positive_float, default=30.0, help="seconds per run")
+    paper.add_argument("--duration", type=positive_float, default=30.0, help="seconds per run")
     paper.add_argument("--json", action="store_true", help="print the table as one JSON object")
     return parser
 

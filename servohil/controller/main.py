@@ -17,6 +17,7 @@ import sys
 
 import numpy as np
 
+from servohil.argtypes import positive_float
 from servohil.controller import cyclic, master, references
 from servohil.controller.busio import MasterPort
 from servohil.controller.law import TS, AxisLaw, Settings, default_dob
@@ -35,26 +36,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", default="model", help="the controller's model (TOML or name)")
     p.add_argument("--reference", default="paper1",
                    help="paper1, paper2, circle, or a CSV file of t, x, y [rad]")
-    p.add_argument("--duration", type=_positive_float, default=30.0, help="seconds")
+    p.add_argument("--duration", type=positive_float, default=30.0, help="seconds")
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="realtime")
     p.add_argument("--dob", choices=("none", "sym", "asym"), default=None)
     p.add_argument("--dob-gain", choices=("poly", "exact"), default="poly")
     p.add_argument("--dob-discretisation", choices=("seed", "exact"), default="exact")
     p.add_argument("--quantize", choices=("round", "shaped"), default="shaped",
                    help="how the controller rounds torque to the bus's per-mille steps")
-    p.add_argument("--boot-timeout", type=_positive_float, default=10.0)
+    p.add_argument("--boot-timeout", type=positive_float, default=10.0)
     add_log_arguments(p)
     p.add_argument("--json", action="store_true", help="print one JSON summary object")
-
-
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not v > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
-    return v
 
 
 class _Stop(Exception):
