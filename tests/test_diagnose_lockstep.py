@@ -1,0 +1,180 @@
+"""Hidden effects through real logs: lockstep runs of the two processes, then diagnose.
+
+For each effect: a plant file with it at a realistic size, a model without it,
+`servohil run --clock lockstep --plant P --model M --reference R --log-dir DIR`, and
+`servohil diagnose DIR --model M --json` on the controller's log only.  The true effect
+must come first on the right axis, its main parameter within 15 % of the truth, a held-out
+reduction of at least 0.5, and the model written with `--write-model` must leave at most
+half the squared torque residual on that axis.  (load_torque has its own real-log test in
+test_diagnose_cli.py.)  The seed's story closes the file: symmetric model against the
+asymmetric truth, diagnose, write, run again with the written model.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from servohil.cli import main
+from servohil.plant import machine
+
+DURATION = 5.0
+SEED_STORY_S = 15.0  # paper1: the symmetric DOB's error builds after the 7.5 s reversal
+
+
+def sweep(amplitude: float, period: float, t_end: float = DURATION + 2) -> np.ndarray:
+    """t, x = A·sin(2πt/T), y = A/2·sin(2πt/0.7T) [rad]."""
+    t = np.arange(0, t_end, 0.01)
+    return np.column_stack([t, amplitude * np.sin(2 * np.pi * t / period),
+                            0.5 * amplitude * np.sin(2 * np.pi * t / (0.7 * period))])
+
+
+def mixed() -> np.ndarray:
+    """The ±2 rad sweep with a 5 Hz, ±0.04 rad shake on top: friction and inertia torque."""
+    a, b = sweep(2.0, 10.0), sweep(0.04, 0.2)
+    a[:, 1:] += b[:, 1:]
+    return a
+
+
+REFS = {"travel": lambda: sweep(3.0, 10.0),  # ±3 rad, both directions in 5 s on y
+        "shake": lambda: sweep(0.05, 0.2),  # 5 Hz, ±40 rad/s²
+        "mixed": mixed}
+
+
+def effect(axis: str, body: str) -> str:
+    return f"\n[[axes.{axis}.effects]]\n{body}\n"
+
+
+def _plant(spec: str) -> str:
+    model = machine.load("model").text
+    if spec == "truth":
+        return machine.load("plant").text
+    if spec == "viscous":  # σ2 of the x axis only
+        return model.replace("sigma2 = 1083.0", "sigma2 = 2500.0", 1)
+    return model + spec
+
+
+# name: (model, plant, reference, axis, main parameter, truth)
+CASES = {
+    "cogging": ("model", effect("y", 'type = "cogging"\namplitude = [0.001]\n'
+                                'harmonic = [6.0]\nphase = [0.5]'), "travel",
+                "y", "amplitude", 0.001),
+    "torque_gain": ("model", effect("x", 'type = "torque_gain"\ngain = 0.9'), "mixed",
+                    "x", "gain", 0.9),
+    "inertia": ("model", effect("x", 'type = "inertia"\nadded_mass = 20.0'), "shake",
+                "x", "added_mass", 20.0),
+    "viscous": ("model", "viscous", "travel", "x", "sigma2", 2500.0),
+    "position_friction": ("model", effect("x", 'type = "position_friction"\n'
+                                          'position = [-0.001, 0.001]\nscale = [0.8, 1.3]'),
+                          "travel", "x", "scale", None),
+    "delay": ("model", effect("x", 'type = "delay"\ndelay = 0.008'), "mixed",
+              "x", "delay", 0.008),
+    # the truth is asymmetric on both axes: either may come first
+    "asymmetric_friction": ("model_sym", "truth", "travel", "xy", "fs_neg", 27.0),
+}
+
+_RUNS: dict = {}
+
+
+def servohil(*args) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "servohil", *map(str, args)],
+                          capture_output=True, text=True, timeout=600)
+
+
+def lockstep(tmp, plant: str, model, ref: str, tag: str = "run") -> tuple:
+    """(run dir, the run's --json summary)."""
+    (tmp / "plant.toml").write_text(_plant(plant))
+    np.savetxt(tmp / "ref.csv", REFS[ref](), delimiter=",")
+    out = tmp / tag
+    r = servohil("run", "--clock", "lockstep", "--plant", tmp / "plant.toml", "--model",
+                 model, "--reference", tmp / "ref.csv", "--duration", DURATION,
+                 "--log-dir", out, "--json")
+    assert r.returncode == 0, r.stderr
+    return out, json.loads(r.stdout)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """One lockstep run per case, made on first use and shared (the seed's story reuses one)."""
+    def get(name):
+        if name not in _RUNS:
+            model, plant, ref, *_ = CASES[name]
+            _RUNS[name] = lockstep(tmp_path_factory.mktemp(name), plant, model, ref)
+        return _RUNS[name]
+    yield get
+    _RUNS.clear()
+
+
+def diagnose_json(capsys, *argv) -> dict:
+    rc = main(["diagnose", *map(str, argv), "--json"])
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    return json.loads(cap.out)
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_hidden_effect_through_a_real_log(name, runs, tmp_path, capsys):
+    model, _plant_spec, _ref, axis, param, truth = CASES[name]
+    run_dir, _summary = runs(name)
+    written = tmp_path / "found.toml"
+    j = diagnose_json(capsys, run_dir, "--model", model, "--write-model", written)
+    top = j["findings"][0]
+    assert top["effect"] == name and top["axis"] in axis, [
+        (f["effect"], f["axis"], f["reduction"]) for f in j["findings"][:4]]
+    axis = top["axis"]
+    assert top["significant"]
+    key, value = top["main"]["name"], top["main"]["value"]
+    if name == "position_friction":  # the largest departure, against the true line
+        key, i = key.rstrip("]").split("[")
+        truth = float(np.interp(top["params"]["position"][int(i)], [-0.001, 0.001],
+                                [0.8, 1.3]))
+    assert key == param
+    assert value == pytest.approx(truth, rel=0.15)
+    assert top["reduction"] >= 0.5
+    assert name in [e.type for e in machine.load(written).axis(axis).effects] or (
+        name in ("viscous", "asymmetric_friction"))  # these change [friction] instead
+    again = diagnose_json(capsys, run_dir, "--model", written)
+    before = j["axes"][axis]["torque_rms_mnm"]
+    after = again["axes"][axis]["torque_rms_mnm"]
+    assert 1 - (after / before) ** 2 >= 0.5, (before, after)
+    assert not any(f["significant"] and (f["effect"], f["axis"]) == (name, axis)
+                   for f in again["findings"])
+
+
+def test_seed_story_symmetric_model_diagnosed_then_tracking_falls_10x(runs, tmp_path, capsys):
+    """Symmetric model vs the asymmetric truth: diagnose names asymmetric_friction on both
+    axes with Fc-/Fs- near 25/27 N; the written model's run (asymmetric DOB, its default
+    when the model has fc_neg/fs_neg) tracks the seed's paper1 at least 10x better.
+
+    The identification run is the ±3 rad sweep: under the symmetric controller on paper1
+    the table never slides in the negative direction, so Fs- is not seen there.
+    """
+    run_dir, _ = runs("asymmetric_friction")
+    written = tmp_path / "found.toml"
+    j = diagnose_json(capsys, run_dir, "--model", "model_sym", "--iterate", "2",
+                      "--write-model", written)
+    found = {f["axis"]: f["params"] for f in j["findings"][:2]
+             if f["effect"] == "asymmetric_friction" and f["significant"]}
+    assert set(found) == {"x", "y"}, j["findings"][:3]
+    for p in found.values():
+        assert p["fc_neg"] == pytest.approx(25.0, rel=0.15)
+        assert p["fs_neg"] == pytest.approx(27.0, rel=0.15)
+    m = machine.load(written)
+    assert all(m.axis(n).friction.fs_neg is not None for n in ("x", "y"))
+    errors = {}
+    for model in ("model_sym", written):
+        r = servohil("run", "--clock", "lockstep", "--reference", "paper1", "--duration",
+                     SEED_STORY_S, "--model", model, "--no-record", "--json")
+        assert r.returncode == 0, r.stderr
+        out = json.loads(r.stdout)
+        errors[str(model)] = out["axes"]
+        assert set(out["settings"]["dob"].values()) == (
+            {"sym"} if model == "model_sym" else {"asym"})
+    for n in ("x", "y"):
+        before = errors["model_sym"][n]["rms_error_counts"]
+        after = errors[str(written)][n]["rms_error_counts"]
+        assert after * 10 <= before, (n, before, after)
