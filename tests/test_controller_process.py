@@ -29,7 +29,8 @@ GLUE_STATES = {0x06: 0x0021, 0x07: 0x0023, 0x0F: 0x0027, 0x02: 0x0007, 0x00: 0x0
 class GlueDrive:
     """A canopen LocalNode made to behave like a CST drive, for the test."""
 
-    def __init__(self, network: canopen.Network, node_id: int, cst: bool = True) -> None:
+    def __init__(self, network: canopen.Network, node_id: int, cst: bool = True,
+                 reboot_after: int | None = None) -> None:
         self.node = canopen.LocalNode(node_id, str(EDS_PATH))
         network.add_node(self.node)
         self.network = network
@@ -42,6 +43,8 @@ class GlueDrive:
         self.position = 0
         self.torque = 0
         self.statusword = 0x0040
+        self.syncs = 0
+        self.reboot_after = reboot_after
         if not cst:
             self.node.sdo[0x6502].raw = 0x0000_0001  # profile position only
         self.node.sdo[0x6041].raw = self.statusword
@@ -78,6 +81,11 @@ class GlueDrive:
                 self._controlword(cw)
 
     def _on_sync(self, can_id, data, timestamp):
+        self.syncs += 1
+        if self.reboot_after is not None and self.syncs == self.reboot_after:
+            self.statusword = 0x0040  # a reset drive is back in Switch On Disabled
+            self.network.send_message(0x700 + self.id, [0x00])
+            return
         with self.lock:
             self.position += self.torque  # a crude "plant": counts follow torque
             payload = struct.pack("<HiH", self.statusword, self.position, 0)
@@ -147,3 +155,32 @@ def test_controller_reports_missing_drives(glue_bus):
     _network, channel = glue_bus
     with pytest.raises(ServohilError, match=r"no boot-up from node\(s\) \[1, 2\]"):
         controller_main.main(_args(channel, "--boot-timeout", "0.3"))
+
+
+def test_dry_run_reads_drives_and_enables_nothing(glue_bus, capsys):
+    import json
+
+    network, channel = glue_bus
+    drives = [GlueDrive(network, 1), GlueDrive(network, 2)]
+    rc = controller_main.main(_args(channel, "--dry-run"))
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0 and out["dry_run"] is True
+    assert [d["cia402"] for d in out["drives"]] == ["Switch On Disabled"] * 2
+    assert [d["device_type"] for d in out["drives"]] == ["0x00020192"] * 2
+    assert {d["rated_torque_mNm"] for d in out["drives"]} == {640}
+    for d in drives:
+        assert d.controlwords == [] and d.torques == []  # nothing enabled, no torque sent
+        assert 0x01 not in d.nmt  # never started
+
+
+def test_unexpected_boot_up_stops_the_run(glue_bus, capsys):
+    import json
+
+    network, channel = glue_bus
+    GlueDrive(network, 1, reboot_after=150)
+    GlueDrive(network, 2)
+    rc = controller_main.main(_args(channel, "--duration", "2"))
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 1
+    assert out["stop_reason"] == "node(s) [1]: unexpected boot-up (the drive reset itself)"
+    assert out["timing"]["cycles"] < 2000

@@ -16,8 +16,9 @@ shutdown, switch on, enable operation), with zero torque; SYNC therefore runs fr
 moment the drives are operational, as their SYNC watchdog expects.
 
 An isolated missing TPDO is bridged with the observer's own prediction (counted);
-``max_missing`` in a row, a drive leaving Operation Enabled, or an EMCY other than the
-informational ones (error reset, PDO length) ends the loop with a reason.
+``max_missing`` in a row, a drive leaving Operation Enabled, an unexpected boot-up, or an
+EMCY other than the informational ones (error reset, PDO length) ends the loop with a
+reason.
 """
 
 from __future__ import annotations
@@ -213,6 +214,7 @@ def run(port: MasterPort, drives: list[Drive], laws: list[AxisLaw], n: int, ts: 
     try:
         rec.stop_reason = _enable(cyc, enable_timeout)
         emcy_seen = len(port.emcy)
+        port.bootups.clear()  # from here on a boot-up means a drive reset itself
         for k in range(n if rec.stop_reason is None else 0):
             scheduled, t_sync, got = cyc.sync_and_collect()
             rec.sync_time[k], rec.scheduled[k] = t_sync, scheduled
@@ -254,6 +256,9 @@ def run(port: MasterPort, drives: list[Drive], laws: list[AxisLaw], n: int, ts: 
                 log.put(("cycle", k, port.syncs, t_sync, scheduled, rec.compute_s[k],
                          tuple(logged)))
                 log.kick()
+            if rec.stop_reason is None and port.bootups:
+                rec.stop_reason = (f"node(s) {sorted(port.bootups)}: unexpected boot-up "
+                                   "(the drive reset itself)")
             while rec.stop_reason is None and len(port.emcy) > emcy_seen:
                 _t, node, code = port.emcy[emcy_seen]
                 emcy_seen += 1

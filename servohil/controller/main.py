@@ -44,12 +44,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quantize", choices=("round", "shaped"), default="shaped",
                    help="how the controller rounds torque to the bus's per-mille steps")
     p.add_argument("--boot-timeout", type=positive_float, default=10.0)
+    p.add_argument("--dry-run", action="store_true",
+                   help="boot the drives, read identity, scaling and state back, enable "
+                        "nothing, and print what was found")
     add_log_arguments(p)
     p.add_argument("--json", action="store_true", help="print one JSON summary object")
 
 
 class _Stop(Exception):
     pass
+
+
+class _DryRunDone(Exception):
+    """The dry run has read everything it reads; nothing is enabled."""
 
 
 def _on_signal(signum, _frame):
@@ -100,6 +107,10 @@ def main(args: argparse.Namespace) -> int:
             drives.append(master.inspect(port, model.axis(name).node_id, name))
         if log is not None:
             log.drives(drives, port.nodes)
+        if args.dry_run:
+            for d in drives:
+                d.state = master.read_state(port, d.node_id)
+            raise _DryRunDone
         for d, law in zip(drives, laws, strict=True):
             law.quantum = d.torque_quantum if law.quantum else 0.0
             master.configure(port, d, 1000 if args.clock == "realtime" else 0,
@@ -110,6 +121,8 @@ def main(args: argparse.Namespace) -> int:
         for law in laws:
             law.reset(0.0)
         rec = cyclic.run(port, drives, laws, n, TS, args.clock == "realtime", log=log)
+    except _DryRunDone:
+        pass
     except _Stop as stop:
         interrupted = str(stop)
     except ServohilError as exc:
@@ -128,6 +141,11 @@ def main(args: argparse.Namespace) -> int:
         if log is not None and failure is not None:
             log.event(0, "stop", f"error: {failure}", port.syncs)
             log.close({"error": str(failure)})
+    if args.dry_run and interrupted is None:
+        if log is not None:
+            log.event(0, "stop", "dry run", port.syncs)
+            log.close({"dry_run": [d.as_dict() for d in drives]})
+        return _dry_run_report(args, drives)
     summary = _summary(args, model, reference, drives, laws, rec, port)
     if interrupted:
         summary["stop_reason"] = f"interrupted by {interrupted}"
@@ -139,6 +157,20 @@ def main(args: argparse.Namespace) -> int:
         print(f"servohil control: stopped: {rec.stop_reason}", file=sys.stderr)
         return 1
     return 130 if interrupted == "SIGINT" else 0
+
+
+def _dry_run_report(args, drives: list[master.Drive]) -> int:
+    found = [{**d.as_dict(), "cia402": d.state} for d in drives]
+    if args.json:
+        print(json.dumps({"dry_run": True, "drives": found}, sort_keys=True))
+    else:
+        for d in found:
+            print(f"node {d['node_id']} ({d['axis']}): {d['name']}, device type "
+                  f"{d['device_type']}, modes {d['supported_modes']}, "
+                  f"{d['counts_per_rev']} counts/rev, rated {d['rated_torque_mNm']} mN m, "
+                  f"max {d['max_torque_permille']} per mille, {d['cia402']}")
+        print("dry run: nothing was enabled")
+    return 0
 
 
 def _open_log(args, model, names, reference, n):

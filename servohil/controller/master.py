@@ -38,6 +38,7 @@ class Drive:
     max_permille: int = 0
     tpdo: PdoLayout | None = None
     rpdo: PdoLayout | None = None
+    state: str = ""  # CiA 402 state read back (dry run)
 
     @property
     def torque_quantum(self) -> float:
@@ -121,6 +122,11 @@ def inspect(port: MasterPort, node: int, axis: str) -> Drive:
             raise ServohilError(f"node {node}: {layout.channel.name} does not map "
                                 f"{[f'0x{k[0]:04X}' for k in missing]} or is not valid")
     return d
+
+
+def read_state(port: MasterPort, node: int) -> str:
+    """The drive's CiA 402 state, from its statusword over SDO."""
+    return cia402.state_from_statusword(_read_int(port, node, obj.STATUSWORD)).value
 
 
 def configure(port: MasterPort, d: Drive, cycle_us: int, heartbeat_ms: int) -> None:
