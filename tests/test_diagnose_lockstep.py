@@ -15,6 +15,8 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -77,36 +79,43 @@ CASES = {
     "asymmetric_friction": ("model_sym", "truth", "travel", "xy", "fs_neg", 27.0),
 }
 
-_RUNS: dict = {}
-
-
 def servohil(*args) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "servohil", *map(str, args)],
                           capture_output=True, text=True, timeout=600)
 
 
-def lockstep(tmp, plant: str, model, ref: str, tag: str = "run") -> tuple:
-    """(run dir, the run's --json summary)."""
+def lockstep(tmp, plant: str, model, ref: str) -> Path:
+    """The run directory of a lockstep run of `plant` under `model` on reference `ref`."""
     (tmp / "plant.toml").write_text(_plant(plant))
     np.savetxt(tmp / "ref.csv", REFS[ref](), delimiter=",")
-    out = tmp / tag
+    out = tmp / "run"
     r = servohil("run", "--clock", "lockstep", "--plant", tmp / "plant.toml", "--model",
                  model, "--reference", tmp / "ref.csv", "--duration", DURATION,
-                 "--log-dir", out, "--json")
+                 "--log-dir", out)
     assert r.returncode == 0, r.stderr
-    return out, json.loads(r.stdout)
+    return out
+
+
+def tracking(model) -> dict:
+    """Per-axis tracking errors of a lockstep run of the truth on paper1 (no log)."""
+    r = servohil("run", "--clock", "lockstep", "--reference", "paper1", "--duration",
+                 SEED_STORY_S, "--model", model, "--no-record", "--json")
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout)
 
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    """One lockstep run per case, made on first use and shared (the seed's story reuses one)."""
-    def get(name):
-        if name not in _RUNS:
-            model, plant, ref, *_ = CASES[name]
-            _RUNS[name] = lockstep(tmp_path_factory.mktemp(name), plant, model, ref)
-        return _RUNS[name]
-    yield get
-    _RUNS.clear()
+    """All the module's lockstep runs, two at a time (each is two processes that take
+    turns), started on first use: name -> future of the run directory."""
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        futures = {name: pool.submit(lockstep, tmp_path_factory.mktemp(name), plant, model,
+                                     ref)
+                   for name, (model, plant, ref, *_rest) in CASES.items()}
+        futures["paper1 model_sym"] = pool.submit(tracking, "model_sym")
+        yield lambda name: futures[name].result()
+        for f in futures.values():
+            f.cancel()
 
 
 def diagnose_json(capsys, *argv) -> dict:
@@ -119,7 +128,7 @@ def diagnose_json(capsys, *argv) -> dict:
 @pytest.mark.parametrize("name", list(CASES))
 def test_hidden_effect_through_a_real_log(name, runs, tmp_path, capsys):
     model, _plant_spec, _ref, axis, param, truth = CASES[name]
-    run_dir, _summary = runs(name)
+    run_dir = runs(name)
     written = tmp_path / "found.toml"
     j = diagnose_json(capsys, run_dir, "--model", model, "--write-model", written)
     top = j["findings"][0]
@@ -153,7 +162,7 @@ def test_seed_story_symmetric_model_diagnosed_then_tracking_falls_10x(runs, tmp_
     The identification run is the ±3 rad sweep: under the symmetric controller on paper1
     the table never slides in the negative direction, so Fs- is not seen there.
     """
-    run_dir, _ = runs("asymmetric_friction")
+    run_dir = runs("asymmetric_friction")
     written = tmp_path / "found.toml"
     j = diagnose_json(capsys, run_dir, "--model", "model_sym", "--iterate", "2",
                       "--write-model", written)
@@ -165,16 +174,10 @@ def test_seed_story_symmetric_model_diagnosed_then_tracking_falls_10x(runs, tmp_
         assert p["fs_neg"] == pytest.approx(27.0, rel=0.15)
     m = machine.load(written)
     assert all(m.axis(n).friction.fs_neg is not None for n in ("x", "y"))
-    errors = {}
-    for model in ("model_sym", written):
-        r = servohil("run", "--clock", "lockstep", "--reference", "paper1", "--duration",
-                     SEED_STORY_S, "--model", model, "--no-record", "--json")
-        assert r.returncode == 0, r.stderr
-        out = json.loads(r.stdout)
-        errors[str(model)] = out["axes"]
-        assert set(out["settings"]["dob"].values()) == (
-            {"sym"} if model == "model_sym" else {"asym"})
+    sym, asym = runs("paper1 model_sym"), tracking(written)
+    assert set(sym["settings"]["dob"].values()) == {"sym"}
+    assert set(asym["settings"]["dob"].values()) == {"asym"}
     for n in ("x", "y"):
-        before = errors["model_sym"][n]["rms_error_counts"]
-        after = errors[str(written)][n]["rms_error_counts"]
+        before = sym["axes"][n]["rms_error_counts"]
+        after = asym["axes"][n]["rms_error_counts"]
         assert after * 10 <= before, (n, before, after)
