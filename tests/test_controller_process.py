@@ -184,3 +184,25 @@ def test_unexpected_boot_up_stops_the_run(glue_bus, capsys):
     assert rc == 1
     assert out["stop_reason"] == "node(s) [1]: unexpected boot-up (the drive reset itself)"
     assert out["timing"]["cycles"] < 2000
+
+
+def test_following_error_limit_stops_the_run(glue_bus, capsys, tmp_path):
+    """The glue's crude plant cannot follow the reference: a tight bound trips at once."""
+    import json
+
+    from servohil.plant import machine
+
+    text = machine.dumps(machine.load("model")).replace(
+        "[axes.y]", "[axes.x.safety]\nfollowing_error = 0.001\n\n[axes.y]", 1)
+    model = tmp_path / "tight.toml"
+    model.write_text(text)
+    network, channel = glue_bus
+    drives = [GlueDrive(network, 1), GlueDrive(network, 2)]
+    rc = controller_main.main(_args(channel, "--model", str(model), "--duration", "2"))
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 1
+    assert out["stop_reason"].startswith("node 1: following error ")
+    for d in drives:  # stopped safely: zero torque, quick stop, disable
+        _wait_for(lambda d=d: d.nmt and d.nmt[-1] == 0x80)
+        assert d.torques[-1] == 0
+        assert d.controlwords[-2:] == [0x02, 0x00]

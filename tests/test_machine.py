@@ -88,3 +88,23 @@ def test_missing_file_and_directory(tmp_path):
         machine.load(tmp_path / "nope.toml")
     with pytest.raises(ServohilError, match="is a directory"):
         machine.load(tmp_path)
+
+
+def test_safety_limits_parse_round_trip_and_reject_nonsense(plant):
+    base = _x_only(plant)
+    ok = machine.parse(base + "\n[axes.x.safety]\nfollowing_error = 0.1\ntorque_limit = 0.5\n",
+                       "s.toml")
+    a = ok.axis("x")
+    assert a.safety.following_error == 0.1 and a.torque_limit == 0.5
+    assert machine.parse(machine.dumps(ok), "t.toml").axis("x").safety == a.safety
+    assert plant.axis("x").torque_limit == plant.axis("x").max_torque  # default
+    for extra, key, reason in (
+        ("torque_limit = 5.0", "torque_limit", "<= max_torque"),
+        ("following_error = 0.0", "following_error", "> 0"),
+        ("position_min = 1.0\nposition_max = -1.0", "position_max", "> position_min"),
+        ("speed = 3", "speed", "unknown key"),
+    ):
+        with pytest.raises(ServohilError) as exc:
+            machine.parse(base + f"\n[axes.x.safety]\n{extra}\n", "bad.toml")
+        assert str(exc.value).startswith(f"bad.toml: axes.x.safety.{key}: ")
+        assert reason in str(exc.value)

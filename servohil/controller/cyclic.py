@@ -16,9 +16,10 @@ shutdown, switch on, enable operation), with zero torque; SYNC therefore runs fr
 moment the drives are operational, as their SYNC watchdog expects.
 
 An isolated missing TPDO is bridged with the observer's own prediction (counted);
-``max_missing`` in a row, a drive leaving Operation Enabled, an unexpected boot-up, or an
-EMCY other than the informational ones (error reset, PDO length) ends the loop with a
-reason.
+``max_missing`` in a row, a drive leaving Operation Enabled, an unexpected boot-up, an
+EMCY other than the informational ones (error reset, PDO length), or a position outside
+the model's safety limits (following error, position window) ends the loop with a
+reason; the caller then stops the drives safely.
 """
 
 from __future__ import annotations
@@ -200,6 +201,7 @@ def _enable(cyc: _Cycle, timeout: float) -> str | None:
 
 def run(port: MasterPort, drives: list[Drive], laws: list[AxisLaw], n: int, ts: float,
         realtime: bool, max_missing: int = 10, enable_timeout: float = 2.0,
+        reference: np.ndarray | None = None,
         log=None) -> Record:
     """The enable phase and ``n`` control cycles.  ``log`` (a recorder with ``put`` and
     ``kick``) gets one small tuple per cycle and a kick once the cycle's RPDOs are out."""
@@ -242,6 +244,11 @@ def run(port: MasterPort, drives: list[Drive], laws: list[AxisLaw], n: int, ts: 
                     counts = fields[obj.POSITION_ACTUAL]
                     rec.counts[k, i] = counts
                     theta = counts * two_pi / d.counts_per_rev
+                    limit = _safety_breach(law.axis.safety, theta,
+                                           None if reference is None else reference[k, i])
+                    if limit:
+                        rec.stop_reason = f"node {d.node_id}: {limit}"
+                        break
                 torque = law.step(theta, k)
                 permille = round(torque / quanta[i])
                 rec.command_permille[k, i] = permille
@@ -270,6 +277,16 @@ def run(port: MasterPort, drives: list[Drive], laws: list[AxisLaw], n: int, ts: 
         gc.enable()
         rec.late_tpdo = cyc.late_tpdo
     return rec
+
+
+def _safety_breach(safety, theta: float, ref: float | None) -> str | None:
+    """The model file's safety limits (plant.machine.Safety): which one θ breaks, if any."""
+    if not safety.position_min <= theta <= safety.position_max:
+        return (f"position {theta:.4f} rad outside the window [{safety.position_min:g}, "
+                f"{safety.position_max:g}] rad")
+    if ref is not None and abs(ref - theta) > safety.following_error:
+        return (f"following error {abs(ref - theta):.4f} rad > {safety.following_error:g} rad")
+    return None
 
 
 def _drain_stale(port: MasterPort, by_cob: dict[int, int]) -> int:

@@ -160,7 +160,7 @@ class AxisLaw:
 
     def kernel_args(self) -> tuple:
         """Arguments of `law_step` after (θ, k, xhat, pend, qerr, out)."""
-        return (self.u0, self.x0, self.flq, self.axis.screw_constant, self.axis.max_torque,
+        return (self.u0, self.x0, self.flq, self.axis.screw_constant, self.axis.torque_limit,
                 self.settings.delay, self.quantum, self.settings.quantize == "shaped",
                 *self.dob.arrays())
 

@@ -120,7 +120,9 @@ def main(args: argparse.Namespace) -> int:
         enabled = True
         for law in laws:
             law.reset(0.0)
-        rec = cyclic.run(port, drives, laws, n, TS, args.clock == "realtime", log=log)
+        cols = [("x", "y").index(d.axis) for d in drives]
+        rec = cyclic.run(port, drives, laws, n, TS, args.clock == "realtime", log=log,
+                         reference=reference.at(np.arange(n) * TS)[0][:, cols])
     except _DryRunDone:
         pass
     except _Stop as stop:

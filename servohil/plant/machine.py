@@ -57,6 +57,20 @@ class Friction:
 
 
 @dataclass(frozen=True)
+class Safety:
+    """The controller's own limits; exceeding one is a safe stop (zero torque, disable).
+
+    Defaults are generous enough for the seed's references even when tracking fails
+    (the symmetric controller lags ~0.6 rad), so they catch runaways, not poor control.
+    """
+
+    following_error: float = 2 * math.pi  # |reference − position| [rad]
+    position_min: float = -20 * math.pi  # [rad], ±10 revolutions = ±20 mm of travel
+    position_max: float = 20 * math.pi
+    torque_limit: float | None = None  # [N m], ≤ max_torque; None: max_torque
+
+
+@dataclass(frozen=True)
 class Axis:
     name: str
     node_id: int
@@ -68,6 +82,13 @@ class Axis:
     max_torque: float
     friction: Friction
     effects: tuple[Effect, ...] = ()
+    safety: Safety = Safety()
+
+    @property
+    def torque_limit(self) -> float:
+        """The controller's torque limit [N m]: the safety table's, else max_torque."""
+        t = self.safety.torque_limit
+        return self.max_torque if t is None else t
 
     @property
     def screw_constant(self) -> float:
@@ -232,9 +253,28 @@ def _effect(source: str, prefix: str, table: Any) -> Effect:
     return effect
 
 
+_SAFETY_KEYS = ("following_error", "position_min", "position_max", "torque_limit")
+
+
+def _safety(source: str, prefix: str, table: dict[str, Any], max_torque: float) -> Safety:
+    _unknown(source, prefix, table, _SAFETY_KEYS)
+    vals = {k: _number(source, f"{prefix}.{k}", table[k], "float",
+                       "positive" if k in ("following_error", "torque_limit") else "finite")
+            for k in _SAFETY_KEYS if k in table}
+    safety = Safety(**vals)
+    if not safety.position_min < safety.position_max:
+        raise DescriptionError(source, f"{prefix}.position_max",
+                               f"must be > position_min ({safety.position_max} <= "
+                               f"{safety.position_min})")
+    if safety.torque_limit is not None and safety.torque_limit > max_torque:
+        raise DescriptionError(source, f"{prefix}.torque_limit",
+                               f"must be <= max_torque ({safety.torque_limit} > {max_torque})")
+    return safety
+
+
 def _axis(source: str, name: str, table: dict[str, Any]) -> Axis:
     prefix = f"axes.{name}"
-    _unknown(source, prefix, table, (*_AXIS_KEYS, "friction", "effects"))
+    _unknown(source, prefix, table, (*_AXIS_KEYS, "friction", "effects", "safety"))
     vals: dict[str, Any] = {}
     for k, (kind, constraint) in _AXIS_KEYS.items():
         if k not in table:
@@ -250,7 +290,10 @@ def _axis(source: str, name: str, table: dict[str, Any]) -> Axis:
                                "expected an array of tables [[...effects]]")
     effects = tuple(_effect(source, f"{prefix}.effects[{i}]", e)
                     for i, e in enumerate(effects_raw))
-    axis = Axis(name=name, friction=friction, effects=effects, **vals)
+    safety = _safety(source, f"{prefix}.safety",
+                     _table(source, f"{prefix}.safety", table.get("safety", {})),
+                     vals["max_torque"])
+    axis = Axis(name=name, friction=friction, effects=effects, safety=safety, **vals)
     try:
         terms = axis.terms()
     except ValueError as exc:
@@ -326,6 +369,12 @@ def dumps(machine: Machine) -> str:
             v = getattr(a.friction, k)
             if v is not None:
                 lines.append(f"{k} = {_toml_value(v)}")
+        if a.safety != Safety():
+            lines.append(f"\n[axes.{name}.safety]")
+            for k in _SAFETY_KEYS:
+                v = getattr(a.safety, k)
+                if v is not None:
+                    lines.append(f"{k} = {_toml_value(v)}")
         for e in a.effects:
             lines.append(f"\n[[axes.{name}.effects]]")
             for k, v in e.to_toml().items():
