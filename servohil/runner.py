@@ -33,6 +33,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bus", default=None,
                    help="bus spec (default: udp_multicast on a fresh host-local group/port)")
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="realtime")
+    p.add_argument("--fault", action="append", default=None, metavar="KEY=VALUE",
+                   help="inject a fault in the emulator (repeatable; see servohil emulate)")
     p.add_argument("--plant", default="plant", help="the emulator's true plant (TOML or name)")
     p.add_argument("--model", default="model", help="the controller's model (TOML or name)")
     p.add_argument("--reference", default="paper1",
@@ -61,9 +63,12 @@ def _check_inputs(args: argparse.Namespace) -> None:
 
     if not args.duration > 0:
         raise ServohilError(f"--duration must be > 0, got {args.duration}")
+    from servohil.emulator import faults
+
     machine.load(args.plant)
     machine.load(args.model)
     references.get(args.reference)
+    faults.parse(args.fault)
 
 
 # the emulator's names for the classes it counts, in busio.cob_class terms
@@ -123,6 +128,8 @@ def main(args: argparse.Namespace) -> int:
     py = [sys.executable, "-m", "servohil"]
     emulator_cmd = [*py, "emulate", "--bus", spec, "--plant", args.plant, "--clock", args.clock,
                     "--json", *log_args]
+    for fault in args.fault or []:
+        emulator_cmd += ["--fault", fault]
     controller_cmd = [*py, "control", "--bus", spec, "--model", args.model, "--reference",
                       args.reference, "--duration", repr(args.duration), "--clock", args.clock,
                       "--dob-gain", args.dob_gain, "--dob-discretisation",

@@ -527,6 +527,15 @@ class DriveNode:
             if final is not State.QUICK_STOP_ACTIVE:
                 self._enter(final, 12, now, "quick stop done")
 
+    def inject_fault(self, now: float, code: int) -> Out:
+        """A drive fault of its own (fault injection): EMCY with ``code``, then Fault."""
+        self.values.set(*obj.ERROR_CODE, int(code))
+        self.values.set(*obj.ERROR_REGISTER, 1)
+        self._emcy(now, code, 1)
+        self._fault(now, f"drive fault 0x{int(code):04X}")
+        self._apply_torque(now)
+        return self._flush()
+
     def _fault(self, now: float, why: str) -> None:
         """Transitions 13 and 14: fault reaction (torque off at once), then Fault."""
         if self.state in (State.FAULT, State.FAULT_REACTION_ACTIVE):

@@ -11,6 +11,7 @@ import json
 import signal
 import sys
 
+from servohil.emulator import faults
 from servohil.errors import ServohilError
 from servohil.plant import machine
 from servohil.protocol.bus import DEFAULT_BUS_SPEC, open_bus
@@ -47,6 +48,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="lockstep plant step [s] while 0x1006 is 0 (default 0.001)")
     parser.add_argument("--substeps", type=_positive(int), default=10,
                         help="plant integration sub-steps per period (default 10)")
+    parser.add_argument("--fault", action="append", default=None, metavar="KEY=VALUE",
+                        help="inject a fault (repeatable): loss=P, burst=SYNC:COUNT, "
+                             "duplicate=P, corrupt=P, sync_loss=SYNC, reset=SYNC, fault=SYNC, "
+                             "seed=S (see servohil/emulator/faults.py)")
     parser.add_argument("--json", action="store_true", help="print one JSON summary at exit")
     parser.add_argument("--exit-after", type=_positive(float), default=None, metavar="S",
                         help="stop after S seconds of wall time")
@@ -78,11 +83,12 @@ def main(args: argparse.Namespace) -> int:
     if args.clock not in CLOCKS:
         raise ServohilError(f"--clock {args.clock!r}: expected one of {', '.join(CLOCKS)}")
     plant = machine.load(args.plant)
+    plan = faults.parse(args.fault)
     clock = make_clock(args.clock, args.period, args.substeps)
     log = _open_log(args, plant)
     bus = open_bus(args.bus)
     try:
-        emulator = Emulator(bus, plant, clock)
+        emulator = Emulator(bus, plant, clock, faults=plan)
         if log is not None:
             log.attach(emulator)
         previous = {sig: signal.signal(sig, lambda *_: emulator.stop())

@@ -33,10 +33,13 @@ import numpy as np
 
 from servohil.plant import dynamics
 from servohil.plant.machine import Machine
+from servohil.protocol.emcy import EmcyCode
 from servohil.protocol.frames import (
     NMT_COB_ID,
     SYNC_COB_ID,
     FrameError,
+    NmtCommand,
+    NmtRequest,
     decode_heartbeat,
     decode_nmt,
     decode_sdo_request,
@@ -46,6 +49,7 @@ from servohil.protocol.frames import (
 from .clock import Clock
 from .drive import DriveNode, Ignored, Out
 from .events import EventLog
+from .faults import FaultPlan
 
 MAX_WAIT_S = 0.005
 """Longest single wait in recv (the loop re-checks stop requests and timers this often)."""
@@ -59,8 +63,9 @@ class Emulator:
     """The drive nodes of `machine` (one per axis, its node id) on `bus`."""
 
     def __init__(self, bus: can.BusABC, machine: Machine, clock: Clock,
-                 t0: float | None = None) -> None:
+                 t0: float | None = None, faults: FaultPlan | None = None) -> None:
         self.bus = bus
+        self.faults = faults or FaultPlan()
         self.clock = clock
         self.t0 = time.monotonic() if t0 is None else t0
         axes = sorted(machine.axes.values(), key=lambda a: a.node_id)
@@ -152,10 +157,14 @@ class Emulator:
 
     def _on_sync(self, msg: can.Message, now: float) -> None:
         decode_sync(msg)
+        if self.faults.active and self._inject_at_sync(now):
+            return
         self.syncs += 1
         out: Out = []
         for node in self._node_list:
             out += node.sync_sample(now)
+        if self.faults.active:
+            out = self._inject_in_tpdos(out, now)
         self._send(out, now)  # all TPDOs together: one wake-up of the master, not one per node
         took = time.monotonic() - now
         self._turnaround[min(int(took * 1e6), TURNAROUND_BINS_US)] += 1
@@ -164,6 +173,49 @@ class Emulator:
             self._send(node.sync_apply(now), now)
         if self.on_sync is not None:
             self.on_sync(now)
+
+    # --- fault injection (faults.py) -----------------------------------------------------
+
+    def _inject_at_sync(self, now: float) -> bool:
+        """Drive-side faults due at this SYNC; True when the SYNC itself is lost."""
+        f, sync, first = self.faults, self.syncs + 1, self._node_list[0]
+        if f.sync_lost(sync):
+            if sync == f.sync_loss:
+                first.events.record(now, "fault_injected", "SYNC lost from here on")
+            self.received["sync_lost"] += 1
+            self.syncs += 1
+            return True
+        if sync == f.reset:
+            first.events.record(now, "fault_injected", "the drive resets itself")
+            self._send(first.handle_nmt(NmtRequest(NmtCommand.RESET_NODE, first.node_id),
+                                        now), now)
+        if sync == f.fault:
+            first.events.record(now, "fault_injected", "drive fault (over-current)")
+            self._send(first.inject_fault(now, EmcyCode.CONTINUOUS_OVER_CURRENT), now)
+        return False
+
+    def _inject_in_tpdos(self, out: Out, now: float) -> Out:
+        f, sync = self.faults, self.syncs
+        result: Out = []
+        for kind, msg in out:
+            if kind != "tpdo":
+                result.append((kind, msg))
+                continue
+            node = self.nodes.get(msg.arbitration_id & 0x7F, self._node_list[0])
+            why = f.tpdo_lost(sync)
+            if why:
+                node.events.record(now, "fault_injected", f"TPDO {why}")
+                self.sent["tpdo_dropped"] += 1
+                continue
+            result.append((kind, msg))
+            if f.duplicated():
+                node.events.record(now, "fault_injected", "TPDO duplicated")
+                result.append((kind, msg))
+            junk = f.garbage(msg)
+            if junk is not None:
+                node.events.record(now, "fault_injected", f"garbage 0x{junk.arbitration_id:03X}")
+                result.append(("garbage", junk))
+        return result
 
     def _on_rpdo(self, node: DriveNode, msg: can.Message, now: float) -> None:
         self._send(node.handle_rpdo(msg, now), now)

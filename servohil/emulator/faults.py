@@ -1,0 +1,108 @@
+"""Fault injection in the emulator: what a bad bus or a bad drive does to the master.
+
+A plan is built from ``--fault KEY=VALUE`` options; times are SYNC numbers (so lockstep
+runs stay deterministic; the random choices use ``seed``):
+
+- ``loss=P``: each TPDO is lost with probability P;
+- ``burst=N:K``: from SYNC N on, K SYNCs in a row get no TPDO;
+- ``duplicate=P``: a TPDO is sent twice;
+- ``corrupt=P``: after a TPDO, a malformed frame (wrong DLC, unknown COB-ID or garbage)
+  goes out too;
+- ``sync_loss=N``: from SYNC N on, the drives never see SYNC again;
+- ``reset=N``: at SYNC N the first drive resets itself (NMT reset node: boot-up, Switch
+  On Disabled, torque off);
+- ``fault=N``: at SYNC N the first drive faults (EMCY 0x2310 over-current, Fault);
+- ``seed=S``.
+
+Each injection is an event of the drive it concerns, so the log holds it.
+"""
+
+from __future__ import annotations
+
+import random
+from dataclasses import dataclass
+
+import can
+
+from servohil.errors import ServohilError
+
+KEYS = ("loss", "burst", "duplicate", "corrupt", "sync_loss", "reset", "fault", "seed")
+
+
+@dataclass
+class FaultPlan:
+    loss: float = 0.0
+    burst: tuple[int, int] | None = None
+    duplicate: float = 0.0
+    corrupt: float = 0.0
+    sync_loss: int | None = None
+    reset: int | None = None
+    fault: int | None = None
+    seed: int = 1
+
+    def __post_init__(self) -> None:
+        self.rng = random.Random(self.seed)
+
+    @property
+    def active(self) -> bool:
+        return self != FaultPlan(seed=self.seed)
+
+    def sync_lost(self, sync: int) -> bool:
+        return self.sync_loss is not None and sync >= self.sync_loss
+
+    def tpdo_lost(self, sync: int) -> str | None:
+        """Why this SYNC's TPDO is lost, or None."""
+        if self.burst is not None and self.burst[0] <= sync < self.burst[0] + self.burst[1]:
+            return "burst loss"
+        if self.loss and self.rng.random() < self.loss:
+            return "random loss"
+        return None
+
+    def duplicated(self) -> bool:
+        return bool(self.duplicate) and self.rng.random() < self.duplicate
+
+    def garbage(self, tpdo: can.Message) -> can.Message | None:
+        """A malformed frame to send after ``tpdo``, or None."""
+        if not self.corrupt or self.rng.random() >= self.corrupt:
+            return None
+        kind = self.rng.randrange(3)
+        if kind == 0:  # the TPDO's COB-ID with a length its mapping cannot have
+            return can.Message(arbitration_id=tpdo.arbitration_id, is_extended_id=False,
+                               data=self.rng.randbytes(self.rng.choice((1, 3, 5))))
+        if kind == 1:  # a COB-ID nobody uses
+            return can.Message(arbitration_id=0x3F0 + self.rng.randrange(8),
+                               is_extended_id=False, data=self.rng.randbytes(8))
+        return can.Message(arbitration_id=0x580 + (tpdo.arbitration_id & 0x7F),
+                           is_extended_id=False, data=self.rng.randbytes(3))  # short SDO
+
+
+def parse(specs: list[str] | None) -> FaultPlan:
+    """``["loss=0.01", "burst=500:20", ...]`` → plan; one-line error for a bad spec."""
+    values: dict = {}
+    for spec in specs or []:
+        key, sep, value = spec.partition("=")
+        key = key.strip()
+        if not sep or key not in KEYS:
+            raise ServohilError(f"--fault {spec!r}: expected KEY=VALUE with KEY one of "
+                                f"{', '.join(KEYS)}")
+        try:
+            if key in ("loss", "duplicate", "corrupt"):
+                v: object = float(value)
+                if not 0.0 <= v <= 1.0:  # type: ignore[operator]
+                    raise ValueError
+            elif key == "burst":
+                start, _, count = value.partition(":")
+                v = (int(start), int(count))
+                if v[0] < 1 or v[1] < 1:  # type: ignore[index]
+                    raise ValueError
+            else:
+                v = int(value)
+                if v < (0 if key == "seed" else 1):  # type: ignore[operator]
+                    raise ValueError
+        except ValueError:
+            want = {"burst": "SYNC:COUNT, both >= 1", "seed": "an integer"}.get(
+                key, "a probability 0..1" if key in ("loss", "duplicate", "corrupt")
+                else "a SYNC number >= 1")
+            raise ServohilError(f"--fault {spec!r}: {key} must be {want}") from None
+        values[key] = v
+    return FaultPlan(**values)
