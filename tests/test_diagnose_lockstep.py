@@ -57,6 +57,8 @@ def _plant(spec: str) -> str:
         return machine.load("plant").text
     if spec == "viscous":  # σ2 of the x axis only
         return model.replace("sigma2 = 1083.0", "sigma2 = 2500.0", 1)
+    if spec == "stribeck":  # Fs+ of the x axis only
+        return model.replace("fs_pos = 15.0", "fs_pos = 20.0", 1)
     return model + spec
 
 
@@ -75,6 +77,9 @@ CASES = {
                           "travel", "x", "scale", None),
     "delay": ("model", effect("x", 'type = "delay"\ndelay = 0.008'), "mixed",
               "x", "delay", 0.008),
+    # static friction 20 N instead of 15 N on x, positive direction; fs and vs trade off,
+    # so only fs_pos is checked (vs came out 2.1e-3 against 1e-3 m/s)
+    "stribeck": ("model", "stribeck", "travel", "x", "fs_pos", 20.0),
     # the truth is asymmetric on both axes: either may come first
     "asymmetric_friction": ("model_sym", "truth", "travel", "xy", "fs_neg", 27.0),
 }
@@ -145,7 +150,7 @@ def test_hidden_effect_through_a_real_log(name, runs, tmp_path, capsys):
     assert value == pytest.approx(truth, rel=0.15)
     assert top["reduction"] >= 0.5
     assert name in [e.type for e in machine.load(written).axis(axis).effects] or (
-        name in ("viscous", "asymmetric_friction"))  # these change [friction] instead
+        name in ("viscous", "stribeck", "asymmetric_friction"))  # these change [friction] instead
     again = diagnose_json(capsys, run_dir, "--model", written)
     before = j["axes"][axis]["torque_rms_mnm"]
     after = again["axes"][axis]["torque_rms_mnm"]
