@@ -12,6 +12,7 @@ asymmetric truth, diagnose, write, run again with the written model.
 
 from __future__ import annotations
 
+import itertools
 import json
 import subprocess
 import sys
@@ -84,6 +85,13 @@ CASES = {
     "asymmetric_friction": ("model_sym", "truth", "travel", "xy", "fs_neg", 27.0),
 }
 
+# runs of the model itself and of two hidden effects at once, both under `model`
+OTHER_RUNS = {"identical": "",
+              "two effects": effect("x", 'type = "load_torque"\ntorque = 0.002')
+              + effect("y", 'type = "cogging"\namplitude = [0.001]\nharmonic = [6.0]\n'
+                       'phase = [0.5]')}
+
+
 def servohil(*args) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "servohil", *map(str, args)],
                           capture_output=True, text=True, timeout=600)
@@ -117,6 +125,9 @@ def runs(tmp_path_factory):
         futures = {name: pool.submit(lockstep, tmp_path_factory.mktemp(name), plant, model,
                                      ref)
                    for name, (model, plant, ref, *_rest) in CASES.items()}
+        for name, plant in OTHER_RUNS.items():
+            futures[name] = pool.submit(lockstep, tmp_path_factory.mktemp(name), plant,
+                                        "model", "travel")
         futures["paper1 model_sym"] = pool.submit(tracking, "model_sym")
         yield lambda name: futures[name].result()
         for f in futures.values():
@@ -186,3 +197,19 @@ def test_seed_story_symmetric_model_diagnosed_then_tracking_falls_10x(runs, tmp_
         before = sym["axes"][n]["rms_error_counts"]
         after = asym["axes"][n]["rms_error_counts"]
         assert after * 10 <= before, (n, before, after)
+
+
+def test_identical_plant_claims_nothing_on_a_real_log(runs, capsys):
+    j = diagnose_json(capsys, runs("identical"), "--model", "model")
+    assert not any(f["significant"] for f in j["findings"]), j["findings"][:3]
+    assert not j["unexplained"]["structured"]
+
+
+def test_two_hidden_effects_iterate_3_on_a_real_log(runs, capsys):
+    j = diagnose_json(capsys, runs("two effects"), "--model", "model", "--iterate", "3")
+    added = [w["added"] for w in j["waterfall"][1:]]
+    assert {"load_torque (x)", "cogging (y)"} <= set(added[:2]), added
+    w = [s["torque_rms_mnm"] for s in j["waterfall"]]
+    drops = [1 - (b / a) ** 2 for a, b in itertools.pairwise(w)][:2]
+    assert all(d > 0.2 for d in drops), w
+    assert w[2] ** 2 < 0.2 * w[0] ** 2, w
