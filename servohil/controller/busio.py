@@ -126,13 +126,18 @@ class MasterPort:
             return None
         return kind
 
-    def drain(self) -> None:
-        """Book-keep whatever is waiting, without blocking."""
+    def drain(self) -> int:
+        """Book-keep whatever is waiting, without blocking; the number of TPDOs among it.
+
+        Called just before a SYNC, those TPDOs answer an older SYNC: they are dropped.
+        """
+        tpdos = 0
         while True:
             msg = self.bus.recv(timeout=0.0)
             if msg is None:
-                return
-            self._consume(msg)
+                return tpdos
+            if self._consume(msg) == "tpdo1":
+                tpdos += 1
 
     # --- SDO (expedited and segmented, CiA 301 7.2.4) ----------------------------------
 

@@ -145,7 +145,7 @@ class _Cycle:
         if self.realtime:
             self._idle_until(scheduled)
         elif self.missed_last:
-            self.late_tpdo += _drain_stale(self.port, self.by_cob)
+            self.late_tpdo += self.port.drain()
         t_sync = time.perf_counter()
         self.port.send(self.sync)
         got: dict[int, dict] = {}
@@ -287,17 +287,6 @@ def _safety_breach(safety, theta: float, ref: float | None) -> str | None:
     if ref is not None and abs(ref - theta) > safety.following_error:
         return (f"following error {abs(ref - theta):.4f} rad > {safety.following_error:g} rad")
     return None
-
-
-def _drain_stale(port: MasterPort, by_cob: dict[int, int]) -> int:
-    """TPDOs still queued before a new SYNC answer an older one: drop and count them."""
-    stale = 0
-    while True:
-        msg = port.bus.recv(timeout=0.0)
-        if msg is None:
-            return stale
-        if port._consume(msg) == "tpdo1" and msg.arbitration_id in by_cob:
-            stale += 1
 
 
 def zero_torque(port: MasterPort, drives: list[Drive]) -> None:
