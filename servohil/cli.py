@@ -118,7 +118,7 @@ def _build_parser() -> argparse.ArgumentParser:
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from servohil import simulation
     from servohil.controller import references
-    from servohil.controller.law import Settings, default_dob
+    from servohil.controller.law import settings_for
     from servohil.plant import machine
 
     plant = machine.load(args.plant)
@@ -127,16 +127,11 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     common = [a for a in ("x", "y") if a in plant.axes and a in model.axes]
     if not common:
         raise ServohilError(f"{args.plant} and {args.model} share no axis")
-    settings = {}
-    for name in common:
-        axis = model.axis(name)
-        dob = args.dob or default_dob(axis)
-        if dob == "asym" and not axis.friction.asymmetric:
-            raise ServohilError(f"{model.source}: axes.{name}.friction: --dob asym needs "
-                                "fc_neg and fs_neg")
-        settings[name] = Settings(dob=dob, exact_gain=args.dob_gain == "exact",
-                                  delay=args.delay, quantize=args.quantize,
-                                  discretisation=args.dob_discretisation)
+    settings = {name: settings_for(model.axis(name), model.source, args.dob,
+                                   exact_gain=args.dob_gain == "exact", delay=args.delay,
+                                   quantize=args.quantize,
+                                   discretisation=args.dob_discretisation)
+                for name in common}
     run = simulation.simulate(plant, model, reference, settings, args.duration, args.substeps)
     summary = run.summary()
     summary["settings"] = {

@@ -31,6 +31,7 @@ from numba import njit
 from servohil.controller import dob as dobmod
 from servohil.controller.lq import NominalModel, lq_gain
 from servohil.controller.ptc import N_FRAME, Feedforward
+from servohil.errors import ServohilError
 from servohil.plant.machine import Axis
 
 TS = 1e-3  # Ts = Tu = Ty, seed section 5
@@ -61,6 +62,15 @@ class Settings:
 def default_dob(axis: Axis) -> str:
     """asym when the model has negative-direction friction levels, else sym."""
     return "asym" if axis.friction.asymmetric else "sym"
+
+
+def settings_for(axis: Axis, source: str, dob: str | None, **settings) -> Settings:
+    """Settings for one axis of a model, the DOB by default as `default_dob` chooses."""
+    dob = dob or default_dob(axis)
+    if dob == "asym" and not axis.friction.asymmetric:
+        raise ServohilError(f"{source}: axes.{axis.name}.friction: --dob asym needs fc_neg "
+                            "and fs_neg")
+    return Settings(dob=dob, **settings)
 
 
 @njit(cache=True)

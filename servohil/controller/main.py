@@ -20,7 +20,7 @@ import numpy as np
 from servohil.argtypes import positive_float
 from servohil.controller import cyclic, master, references
 from servohil.controller.busio import MasterPort
-from servohil.controller.law import TS, AxisLaw, Settings, default_dob
+from servohil.controller.law import TS, AxisLaw, settings_for
 from servohil.controller.tracking import AxisRun, Run
 from servohil.errors import ServohilError
 from servohil.plant import machine
@@ -67,16 +67,11 @@ def main(args: argparse.Namespace) -> int:
     model = machine.load(args.model)
     reference = references.get(args.reference)
     names = [a for a in ("x", "y") if a in model.axes]
-    laws: list[AxisLaw] = []
-    for name in names:
-        axis = model.axis(name)
-        dob = args.dob or default_dob(axis)
-        if dob == "asym" and not axis.friction.asymmetric:
-            raise ServohilError(f"{model.source}: axes.{name}.friction: --dob asym needs "
-                                "fc_neg and fs_neg")
-        laws.append(AxisLaw(axis, Settings(dob=dob, exact_gain=args.dob_gain == "exact",
-                                           delay=1, quantize=args.quantize,
-                                           discretisation=args.dob_discretisation)))
+    laws = [AxisLaw(model.axis(name),
+                    settings_for(model.axis(name), model.source, args.dob,
+                                 exact_gain=args.dob_gain == "exact", delay=1,
+                                 quantize=args.quantize, discretisation=args.dob_discretisation))
+            for name in names]
     n = round(args.duration / TS)
     tf = AxisLaw.frame_times(n, 1)
     pos, vel = reference.at(tf)
