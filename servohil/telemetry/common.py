@@ -101,7 +101,9 @@ def open_recorder(path: str, process: str, translate, run_id: str, args, machine
     registered; returns (recorder, tx channel id, rx channel id)."""
     from servohil.telemetry.writer import Recorder
 
-    rec = Recorder(path, f"servohil {process}", translate)
+    # realtime runs write chunks uncompressed: zstd on the writer thread cost the 1 kHz loop
+    # milliseconds (it shares the GIL); lockstep runs have no deadline and keep zstd
+    rec = Recorder(path, f"servohil {process}", translate, compress=time_base.lockstep)
     rec.metadata("run", run_metadata(process, run_id, args, time_base))
     rec.metadata("machine", machine_metadata(machine))
     return rec, rec.channel("/can/tx", schemas.CAN_FRAME), rec.channel("/can/rx",

@@ -39,9 +39,11 @@ _MESSAGE = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log, p
 
 
 class McapFile:
-    """Chunked, zstd-compressed MCAP on ``stream``; `finish` writes summary and footer."""
+    """Chunked MCAP on ``stream`` (zstd unless ``compress=False``); `finish` writes the summary."""
 
-    def __init__(self, stream: IO[bytes], library: str, profile: str = "") -> None:
+    def __init__(self, stream: IO[bytes], library: str, profile: str = "",
+                 compress: bool = True) -> None:
+        self.compression = "zstd" if compress else ""
         self.f = stream
         self.f.write(MAGIC)
         self._record(Header(profile=profile, library=library))
@@ -107,13 +109,14 @@ class McapFile:
             raw = bytes(self._chunk)
             self._chunk = bytearray()
             start, end = self._chunk_t
-            compressed = self._cctx.compress(raw)
-            chunk = Chunk(compression="zstd", data=compressed, message_start_time=start,
+            compressed = self._cctx.compress(raw) if self.compression else raw
+            chunk = Chunk(compression=self.compression, data=compressed,
+                          message_start_time=start,
                           message_end_time=end, uncompressed_crc=zlib.crc32(raw),
                           uncompressed_size=len(raw))
             offset, length = self._record(chunk)
             self.chunk_indexes.append(ChunkIndex(
-                chunk_length=length, chunk_start_offset=offset, compression="zstd",
+                chunk_length=length, chunk_start_offset=offset, compression=self.compression,
                 compressed_size=len(compressed), message_end_time=end,
                 message_index_length=0, message_index_offsets={}, message_start_time=start,
                 uncompressed_size=len(raw)))

@@ -45,10 +45,10 @@ class Recorder:
     """One MCAP file, written off the caller's thread."""
 
     def __init__(self, path: str, library: str, translate: Translate | None = None,
-                 queue_cap: int = QUEUE_CAP) -> None:
+                 queue_cap: int = QUEUE_CAP, compress: bool = True) -> None:
         self.path = path
         self._file = open(path, "wb")  # noqa: SIM115 - closed in close()
-        self._writer = McapFile(self._file, library)
+        self._writer = McapFile(self._file, library, compress=compress)
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self.translate = translate
