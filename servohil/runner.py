@@ -25,7 +25,8 @@ from servohil.telemetry.common import CONTROLLER_FILE, EMULATOR_FILE, new_run_id
 EMULATOR_STOP_TIMEOUT_S = 10.0
 LIVE_PERIOD_S = 0.5  # the writers flush every 0.5 s: what is new in the files
 # frames the controller sends and the emulator consumes, and the other way round
-CONTROLLER_TO_EMULATOR = ("sync", "rpdo1", "nmt", "sdo_rx", "heartbeat")
+# the master's heartbeat is a broadcast the drives consume only while their 0x1016 is armed
+CONTROLLER_TO_EMULATOR = ("sync", "rpdo1", "nmt", "sdo_rx")
 EMULATOR_TO_CONTROLLER = ("tpdo1", "sdo_tx", "emcy")
 
 
