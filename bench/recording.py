@@ -71,8 +71,9 @@ def _ten_minutes(src: str, dst: str, minutes: float) -> int:
         off = k * span
         for _s, cid, lt, p in rows:
             rec.put((cid, lt + off, lt + off, p))
-        while len(rec.queue) > 100_000:
+        while rec.backlog > 16 << 20:
             time.sleep(0.01)
+            rec.kick()
     rec.close()
     return copies
 

@@ -19,6 +19,7 @@ import time
 import pytest
 
 from servohil.protocol.bus import multicast_spec, open_bus
+from servohil.telemetry import reader
 
 _runs = itertools.count()
 HEARTBEAT_TIMEOUT_S = 0.2
@@ -34,7 +35,7 @@ def _start(*args: str) -> subprocess.Popen:
     ("realtime", 0x8100, SYNC_TIMEOUT_S),
     ("lockstep", 0x8130, HEARTBEAT_TIMEOUT_S),
 ])
-def test_sigkill_controller_faults_the_drives(clock, emcy_code, timeout_s):
+def test_sigkill_controller_faults_the_drives(clock, emcy_code, timeout_s, tmp_path):
     spec = multicast_spec(f"test-kill-{os.getpid()}-{next(_runs)}")
     listener = open_bus(spec)
     emulator = _start("emulate", "--bus", spec, "--clock", clock, "--json")
@@ -42,8 +43,9 @@ def test_sigkill_controller_faults_the_drives(clock, emcy_code, timeout_s):
     try:
         time.sleep(0.5)
         controller = _start("control", "--bus", spec, "--clock", clock, "--duration", "60",
-                            "--json")
+                            "--log-dir", str(tmp_path), "--json")
         enabled_tpdos = 0
+        syncs_seen = 0
         last_sync = None
         end = time.monotonic() + 60
         while enabled_tpdos < 400 and time.monotonic() < end:
@@ -52,6 +54,7 @@ def test_sigkill_controller_faults_the_drives(clock, emcy_code, timeout_s):
                 continue
             if msg.arbitration_id == 0x080:
                 last_sync = msg.timestamp
+                syncs_seen += 1
             statusword = int.from_bytes(msg.data[:2], "little")
             if msg.arbitration_id in (0x181, 0x182) and statusword & 0x6F == 0x27:
                 enabled_tpdos += 1  # Operation Enabled
@@ -91,3 +94,11 @@ def test_sigkill_controller_faults_the_drives(clock, emcy_code, timeout_s):
         assert n["cia402"] == "Fault"
         assert n["final_torque_permille"] == 0
         assert any(e[1] == "fault" for e in n["events"])
+    # the controller's writer process outlived it and finished its file: all but the
+    # batch of the cycle it was killed in (the listener may have missed SYNCs: >=)
+    log = reader.read(tmp_path / "controller.mcap")
+    assert log.finished and log.meta("recording", "ended") == "abandoned"
+    syncs_logged = int((log["/can/tx"]["id"] == 0x080).sum())
+    print(f"{clock}: controller.mcap finished by its writer: {syncs_logged} SYNCs logged, "
+          f"{syncs_seen} heard before the kill")
+    assert syncs_logged >= syncs_seen - 2

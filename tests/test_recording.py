@@ -185,9 +185,9 @@ def test_lockstep_logs_repeat(run, tmp_path):
         assert (np.diff(cyc.log_time) % 1_000_000 == 0).all()  # simulated ms steps
 
 
-def _start(*args: str) -> subprocess.Popen:
+def _start(*args: str, session: bool = False) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "servohil", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, start_new_session=session)
 
 
 def _wait_enabled(listener, cycles: int) -> None:
@@ -199,11 +199,13 @@ def _wait_enabled(listener, cycles: int) -> None:
     assert seen >= cycles, "the run never got going"
 
 
-def _pair(tmp_path, clock="realtime"):
+def _pair(tmp_path, clock="realtime", emulator_session=False):
+    """Listener, emulator, controller; ``emulator_session``: the emulator (and its writer
+    process) in a process group of their own, to be killed together."""
     spec = multicast_spec(f"test-rec-{os.getpid()}-{next(_runs)}")
     listener = open_bus(spec)
     emulator = _start("emulate", "--bus", spec, "--clock", clock, "--log-dir",
-                      str(tmp_path), "--json")
+                      str(tmp_path), "--json", session=emulator_session)
     time.sleep(0.5)
     controller = _start("control", "--bus", spec, "--clock", clock, "--duration", "60",
                         "--log-dir", str(tmp_path), "--json")
@@ -219,9 +221,11 @@ def _end(listener, *procs):
 
 
 def test_sigkill_leaves_a_log_readable_to_within_a_second(tmp_path):
-    """Lockstep (a loaded machine cannot stall it into a watchdog fault); a listener notes
-    the wall time of every SYNC, so the loss is measured in wall time all the same."""
-    listener, emulator, controller = _pair(tmp_path, "lockstep")
+    """SIGKILL the emulator together with its writer process (its process group), so
+    nothing finishes the file.  Lockstep (a loaded machine cannot stall it into a watchdog
+    fault); a listener notes the wall time of every SYNC, so the loss is measured in wall
+    time all the same.  The controller sees the drives fall silent and stops safely."""
+    listener, emulator, controller = _pair(tmp_path, "lockstep", emulator_session=True)
     sync_wall: list[float] = []
     try:
         end = time.monotonic() + 90
@@ -230,35 +234,35 @@ def test_sigkill_leaves_a_log_readable_to_within_a_second(tmp_path):
             if msg is not None and msg.arbitration_id == 0x080:
                 sync_wall.append(time.time())
         assert len(sync_wall) >= 4000, "the run never got going"
-        controller.send_signal(signal.SIGKILL)
+        os.killpg(emulator.pid, signal.SIGKILL)
         killed_at = time.time()
-        controller.wait()
-        emulator.send_signal(signal.SIGTERM)
-        emulator.communicate(timeout=30)
+        emulator.wait()
+        _, err = controller.communicate(timeout=60)
+        assert controller.returncode not in (0, None), err
     finally:
         _end(listener, controller, emulator)
-    path = tmp_path / "controller.mcap"
+    assert reader.read(tmp_path / "controller.mcap").finished  # stopped safely: finished
+    path = tmp_path / "emulator.mcap"
     with open(path, "rb") as f, pytest.raises(Exception):  # noqa: B017 - mcap's own fails
         make_reader(f).get_summary()
     log = reader.read(path)
     assert not log.finished
-    cycles = log["/controller/axis/x"]
-    syncs_logged = int((log["/can/tx"]["id"] == 0x080).sum())
+    truth = log["/emulator/truth/x"]
+    syncs_logged = int((log["/can/rx"]["id"] == 0x080).sum())
     lost_s = killed_at - sync_wall[syncs_logged - 1]
-    print(f"SIGKILL: {len(cycles)} cycles and {syncs_logged} SYNCs readable; the last "
+    print(f"SIGKILL: {len(truth)} cycles and {syncs_logged} SYNCs readable; the last "
           f"{lost_s:.3f} s before the kill lost")
-    assert len(cycles) >= 1000 and lost_s <= 1.0
-    assert reader.read(tmp_path / "emulator.mcap").finished  # SIGTERM: finished
+    assert len(truth) >= 1000 and lost_s <= 1.0
     r = servohil("recover", str(path), "--json")
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert out["files"][0]["was_finished"] is False
-    assert (tmp_path / "controller.mcap.unfinished").exists()
+    assert (tmp_path / "emulator.mcap.unfinished").exists()
     with open(path, "rb") as f:
         summary = make_reader(f).get_summary()
         assert summary.statistics.message_count == sum(len(c) for c in log.channels.values())
     fixed = reader.read(path)
-    assert fixed.finished and len(fixed["/controller/axis/x"]) == len(cycles)
+    assert fixed.finished and len(fixed["/emulator/truth/x"]) == len(truth)
 
 
 def test_sigint_finalises_the_log(tmp_path):

@@ -15,7 +15,8 @@ Channels (schemas in `schemas`):
 
 The loop hands over tuples (`frame`, `cycle`); the translation into messages, derived
 events and the contour error (batched against the reference path's k-d tree) all run
-on the writer thread.
+in the writer process (`writer`), which holds its own copy of this object: state set
+after it started goes there by `Recorder.update`.
 """
 
 from __future__ import annotations
@@ -46,8 +47,9 @@ class ControllerLog:
         self.names = names
         self.ref = reference_rad  # (n, len(names)) rad, the reference at k * Ts
         self.model = model
-        self.rec, self.c_tx, self.c_rx = open_recorder(path, "controller", self._translate,
-                                                       run_id, args, model, time_base)
+        self.rec, self.c_tx, self.c_rx = open_recorder(
+            path, "controller", self._translate, run_id, args, model, time_base,
+            counts=lambda: {"echoes_not_logged": self.echoes})
         ch = self.rec.channel
         self.c_axis = [ch(f"/controller/axis/{n}", schemas.AXIS_CYCLE) for n in names]
         self.c_timing = ch("/controller/timing", schemas.LOOP_TIMING)
@@ -76,9 +78,10 @@ class ControllerLog:
 
     def drives(self, drives, node_ids) -> None:
         """After inspection: scaling and PDO layouts (for derived events and torque)."""
-        self.quantum = [d.torque_quantum for d in drives]
-        self.cpr = [d.counts_per_rev or c for d, c in zip(drives, self.cpr, strict=True)]
-        self.tpdo = {d.tpdo.cob_id: (d.node_id, d.tpdo) for d in drives if d.tpdo is not None}
+        self.rec.update(
+            quantum=[d.torque_quantum for d in drives],
+            cpr=[d.counts_per_rev or c for d, c in zip(drives, self.cpr, strict=True)],
+            tpdo={d.tpdo.cob_id: (d.node_id, d.tpdo) for d in drives if d.tpdo is not None})
         for d in drives:
             self.event(d.node_id, "drive", d.as_dict())
 
@@ -87,7 +90,7 @@ class ControllerLog:
         ids = {frames.NMT_COB_ID, frames.SYNC_COB_ID, frames.HEARTBEAT_BASE + MASTER_NODE_ID}
         for n in node_ids:
             ids |= {0x200 + n, 0x600 + n}
-        self.echo_ids = frozenset(ids)
+        self.rec.update(echo_ids=frozenset(ids))
 
     def event(self, node: int, name: str, detail="", syncs: int = 0) -> None:
         self.put(("event", time.perf_counter(), syncs, node, name, str(detail)))
@@ -95,9 +98,9 @@ class ControllerLog:
     def close(self, summary: dict | None) -> dict:
         """Finish the file; the recording's own counts (messages, drops, echoes)."""
         self.rec.put(("end",))
-        return {**self.rec.close(summary), "echoes_not_logged": self.echoes}
+        return self.rec.close(summary)
 
-    # --- the writer thread --------------------------------------------------------------
+    # --- the writer process --------------------------------------------------------------
 
     def _translate(self, item: tuple):
         kind = item[0]

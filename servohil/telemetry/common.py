@@ -96,14 +96,12 @@ def machine_metadata(machine) -> dict:
 
 
 def open_recorder(path: str, process: str, translate, run_id: str, args, machine,
-                  time_base: TimeBase):
+                  time_base: TimeBase, counts=None):
     """A Recorder with the run and machine metadata and the two frame channels
     registered; returns (recorder, tx channel id, rx channel id)."""
     from servohil.telemetry.writer import Recorder
 
-    # realtime runs write chunks uncompressed: zstd on the writer thread cost the 1 kHz loop
-    # milliseconds (it shares the GIL); lockstep runs have no deadline and keep zstd
-    rec = Recorder(path, f"servohil {process}", translate, compress=time_base.lockstep)
+    rec = Recorder(path, f"servohil {process}", translate, counts=counts)
     rec.metadata("run", run_metadata(process, run_id, args, time_base))
     rec.metadata("machine", machine_metadata(machine))
     return rec, rec.channel("/can/tx", schemas.CAN_FRAME), rec.channel("/can/rx",

@@ -14,7 +14,7 @@ Channels:
 
 Ground truth is for tests and for checking models; analysis must not read it to
 diagnose (DESIGN.md §7).  The bus loop only copies a few floats per node per SYNC;
-friction and effect torques are computed on the writer thread.
+friction and effect torques are computed in the writer process.
 """
 
 from __future__ import annotations
@@ -84,12 +84,15 @@ class EmulatorLog:
         self.syncs = 0
         self.echoes = 0
         self.emulator = None
+        self.params: dict[int, tuple] = {}  # node id -> (plant parameters, tables)
         self.put = self.rec.put
         self.rec.start()
 
     def attach(self, emulator) -> None:
         """Hook into the emulator's frames, SYNCs and node events."""
         self.emulator = emulator
+        self.rec.update(params={n.node_id: (n.p, n.cog) for n in emulator._node_list})
+
         def on_frame(direction, msg, now, put=self.put):
             if direction == "rx" and msg.arbitration_id in emulator._produced:
                 self.echoes += 1  # our own frame, looped back by a multicast bus
@@ -115,7 +118,7 @@ class EmulatorLog:
         """Finish the file; the recording's own counts (messages, drops, echoes)."""
         return {**self.rec.close(summary), "echoes_not_logged": self.echoes}
 
-    # --- the writer thread --------------------------------------------------------------
+    # --- the writer process --------------------------------------------------------------
 
     def _translate(self, item: tuple):
         kind = item[0]
@@ -140,7 +143,7 @@ class EmulatorLog:
         out = []
         for node_id, syncs, plant_time, state, torque, permille, counts in nodes:
             c_truth, c_eff, effects, _r = self.axes[node_id]
-            p, tab = self.emulator.nodes[node_id].p, self.emulator.nodes[node_id].cog
+            p, tab = self.params[node_id]
             try:
                 friction = float(dynamics.friction_force(state, p, tab))
             except Exception:

@@ -1,170 +1,354 @@
-"""The MCAP writer of one process: a background thread fed by a bounded queue.
+"""The MCAP writer of one process: a forked writer process fed through a pipe.
 
-The loop's side is `put` (one ``deque.append`` of a small tuple, or a counted drop
-when the queue is full) and `kick` (wake the writer now, i.e. when the loop has just
-finished its cycle and will idle).  Everything else runs on the writer thread: the
-``translate`` callable turns an item into messages, which are encoded and added to
-the MCAP.  The thread works in slices of `SLICE_S` and then waits, so it holds the
-GIL only briefly while the loop is idle; with a backlog it works on without pause.
+Why a process: a writer thread shares the GIL with the 1 kHz loop, and every slice it
+held the lock delayed the loop's wake-up (measured: SYNC period error p99 0.4–1.1 ms
+with a thread and uncompressed chunks, 14 ms with zstd, against ~0.1 ms without
+recording).  The writer process has its own interpreter, so translating, encoding and
+compressing cost the loop nothing but a core's share.
 
-Crash safety: chunks reach the disk when `Writer.flush` closes them, every
-`FLUSH_PERIOD_S`, so a SIGKILL loses at most that plus one wait (< 1 s); a clean
-`close` writes the summary and index (a finished file).
+The loop's side is `put` (one ``list.append``) and `kick` (the loop has finished its
+cycle and will idle: the batch so far is pickled and written to a non-blocking pipe).
+A batch the pipe cannot take waits in a bounded buffer (`BUFFER_CAP` bytes); beyond it
+batches are dropped and counted, never waited for.  The writer process (forked in
+`start`, so it inherits the ``translate`` callable and everything it refers to) turns
+each item into messages, which are encoded into the MCAP.  State of the translator set
+after the fork travels as `update` items.
+
+Crash safety: chunks reach the disk every `FLUSH_PERIOD_S` (`McapFile.flush`).  If the
+recording process dies without `close` (SIGKILL), the writer process sees the pipe's
+end, writes what it holds and finishes the file, noting ``"ended": "abandoned"`` in
+the ``recording`` metadata; what is lost is the last unsent batch (one cycle).  If both
+die, the file is unfinished and readable up to its last chunk (< 1 s lost).
 """
 
 from __future__ import annotations
 
 import contextlib
-import io
+import fcntl
 import json
+import os
+import pickle
+import select
+import signal
 import sys
-import threading
 import time
-from collections import deque
+import weakref
 from collections.abc import Callable, Iterable
 
 from servohil.telemetry.mcap_file import McapFile
 from servohil.telemetry.schemas import MESSAGE_ENCODING, SCHEMA_ENCODING, MsgSchema
 
 FLUSH_PERIOD_S = 0.5
-WAIT_S = 0.05  # longest wait between slices when nobody kicks
-SLICE_S = 2e-4  # work this long per wake-up unless there is a backlog
-BACKLOG = 2000  # items: beyond this the writer works without slicing
-QUEUE_CAP = 200_000  # items; ~200 ms of a 1 kHz loop's worth of frames many times over
-SWITCH_INTERVAL_S = 2e-4  # bounds how long the writer can keep the GIL from the loop
-# The writer keeps normal priority on purpose: lowered (nice 19), it could hold the GIL
-# while starved of CPU on a loaded machine, and the loop would wait for it.
+BATCH = 256  # items: a batch goes out at this size even without a kick
+BATCH_AGE_S = 0.2  # ... or when it is this old (phases of a run without kicks)
+BUFFER_CAP = 256 << 20  # bytes of pickled batches waiting for the pipe; beyond: dropped
+PIPE_SIZE = 1 << 20  # asked of the kernel (F_SETPIPE_SZ); capped by fs.pipe-max-size
+CLOSE_TIMEOUT_S = 120.0  # for the writer process to write its backlog and finish
+WRITER_NICE = 10  # below the loop: a waking loop preempts a busy writer
+_F_SETPIPE_SZ = getattr(fcntl, "F_SETPIPE_SZ", 1031)
+_HEADER = 4  # bytes of batch length before each pickled batch
 
 Message = tuple[int, int, int, bytes]
 """(channel id, log_time ns, publish_time ns, payload); the MCAP sequence field gets the
 message's index in the file, so frames of several channels can be merged in file order."""
 Translate = Callable[[tuple], Iterable[Message]]
 
+_live: weakref.WeakSet[Recorder] = weakref.WeakSet()  # their pipe ends close in a new child
+
 
 class Recorder:
-    """One MCAP file, written off the caller's thread."""
+    """One MCAP file, written by a writer process of its own."""
 
     def __init__(self, path: str, library: str, translate: Translate | None = None,
-                 queue_cap: int = QUEUE_CAP, compress: bool = True) -> None:
+                 buffer_cap: int = BUFFER_CAP, compress: bool = True,
+                 counts: Callable[[], dict] | None = None) -> None:
         self.path = path
         self._file = open(path, "wb")  # noqa: SIM115 - closed in close()
         self._writer = McapFile(self._file, library, compress=compress)
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self.translate = translate
-        self.queue: deque = deque()
-        self.cap = queue_cap
-        self.dropped = 0
-        self.written = 0
+        self.counts = counts  # called in the writer process at the end: extra stats
+        self.cap = buffer_cap
+        self.dropped = 0  # items
+        self.written = 0  # messages (known in the parent only after close)
         self.errors: list[str] = []
-        self._wake = threading.Event()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._lock = threading.Lock()  # writer access: the thread vs. metadata/close
+        self._items: list = []
+        self._since = 0.0
+        self._out = bytearray()
+        self._fd = -1
+        self._result_fd = -1
+        self._pid = 0
         self.closed = False
+        self._stats: dict | None = None
 
-    # --- set-up (any thread, before or while running) --------------------------------
+    # --- set-up (before start) ----------------------------------------------------------
 
     def channel(self, topic: str, schema: MsgSchema) -> int:
-        """The id of ``topic`` (registered on first use with ``schema``)."""
-        with self._lock:
-            if topic in self._channels:
-                return self._channels[topic]
-            sid = self._schemas.get(schema.name)
-            if sid is None:
-                sid = self._writer.register_schema(schema.name, SCHEMA_ENCODING,
-                                                   schema.definition.encode())
-                self._schemas[schema.name] = sid
-            cid = self._writer.register_channel(topic, MESSAGE_ENCODING, sid)
-            self._channels[topic] = cid
-            return cid
+        """The id of ``topic`` (registered on first use with ``schema``); before `start`."""
+        if topic in self._channels:
+            return self._channels[topic]
+        if self._pid:
+            raise RuntimeError("channels are registered before the recorder starts")
+        sid = self._schemas.get(schema.name)
+        if sid is None:
+            sid = self._writer.register_schema(schema.name, SCHEMA_ENCODING,
+                                               schema.definition.encode())
+            self._schemas[schema.name] = sid
+        cid = self._writer.register_channel(topic, MESSAGE_ENCODING, sid)
+        self._channels[topic] = cid
+        return cid
 
     def metadata(self, name: str, data: dict) -> None:
         """An MCAP metadata record; non-string values are stored as JSON."""
         flat = {k: v if isinstance(v, str) else json.dumps(v, sort_keys=True)
                 for k, v in data.items()}
-        with self._lock:
+        if self._pid:
+            self.put(("__meta__", name, flat))
+        else:
             self._writer.add_metadata(name, flat)
 
+    def update(self, **attrs) -> None:
+        """Set attributes of the translator's object (``translate.__self__``) in the
+        writer process, in order with the items around it."""
+        if self._pid:
+            self.put(("__set__", attrs))
+        else:
+            owner = getattr(self.translate, "__self__", None)
+            for k, v in attrs.items():
+                setattr(owner, k, v)
+
     def start(self) -> Recorder:
-        sys.setswitchinterval(min(sys.getswitchinterval(), SWITCH_INTERVAL_S))
-        self._thread = threading.Thread(target=self._run, name="servohil-recorder",
-                                        daemon=True)
-        self._thread.start()
+        """Fork the writer process; from here on the parent only sends items."""
+        self._file.flush()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        rfd, wfd = os.pipe()
+        res_r, res_w = os.pipe()
+        with contextlib.suppress(OSError):
+            fcntl.fcntl(wfd, _F_SETPIPE_SZ, PIPE_SIZE)
+        pid = os.fork()
+        if pid == 0:  # the writer process
+            code = 1
+            try:
+                os.close(wfd)
+                os.close(res_r)
+                for other in list(_live):  # their writers must see their parent's end
+                    with contextlib.suppress(OSError):
+                        os.close(other._fd)
+                code = self._serve(rfd, res_w)
+            finally:
+                os._exit(code)
+        os.close(rfd)
+        os.close(res_w)
+        os.set_blocking(wfd, False)
+        self._fd, self._result_fd, self._pid = wfd, res_r, pid
+        self._since = time.monotonic()
+        _live.add(self)
         return self
 
-    # --- the loop's side --------------------------------------------------------------
+    # --- the loop's side ----------------------------------------------------------------
 
     def put(self, item: tuple) -> None:
-        if len(self.queue) < self.cap:
-            self.queue.append(item)
-        else:
-            self.dropped += 1
+        items = self._items
+        items.append(item)
+        if len(items) >= BATCH or (self._pid and time.monotonic() - self._since > BATCH_AGE_S):
+            self.kick()
 
     def kick(self) -> None:
-        self._wake.set()
+        """Hand the items so far to the writer process (never blocks)."""
+        if not self._pid or self.closed:
+            return
+        self._since = time.monotonic()
+        if self._items:
+            items, self._items = self._items, []
+            blob = pickle.dumps(items, protocol=pickle.HIGHEST_PROTOCOL)
+            if len(self._out) + len(blob) > self.cap:
+                self.dropped += len(items)
+            else:
+                self._out += len(blob).to_bytes(_HEADER, "little")
+                self._out += blob
+        if self._out:
+            self._push()
 
-    # --- the writer thread -------------------------------------------------------------
+    @property
+    def backlog(self) -> int:
+        """Bytes of batches waiting for the pipe (the writer process is behind)."""
+        return len(self._out)
 
-    def _run(self) -> None:
+    def _push(self) -> None:
+        try:
+            n = os.write(self._fd, self._out)
+        except BlockingIOError:
+            return
+        except OSError as exc:  # the writer process is gone: nothing can be recorded
+            self._lost(f"writer process: {exc.strerror or exc}")
+            return
+        del self._out[:n]
+
+    def _lost(self, why: str) -> None:
+        if len(self.errors) < 10:
+            self.errors.append(why)
+        self._out.clear()
+        self.closed = True
+
+    # --- the writer process ---------------------------------------------------------------
+
+    def _serve(self, rfd: int, result_fd: int) -> int:
+        for sig in (signal.SIGINT, signal.SIGTERM):  # the parent decides when to stop
+            signal.signal(sig, signal.SIG_IGN)
+        with contextlib.suppress(OSError):
+            os.nice(WRITER_NICE)
+        owner = getattr(self.translate, "__self__", None)
+        buf = bytearray()
+        summary: dict | None = None
+        ended, dropped = "abandoned", 0
         next_flush = time.monotonic() + FLUSH_PERIOD_S
-        while True:
-            stopping = self._stop.is_set()
-            self._work(None if stopping else SLICE_S)
-            now = time.monotonic()
-            if stopping:
-                return
-            if now >= next_flush:
-                with self._lock:
+        try:
+            while True:
+                wait = max(0.0, next_flush - time.monotonic())
+                ready, _, _ = select.select([rfd], [], [], wait)
+                if ready:
+                    chunk = os.read(rfd, PIPE_SIZE)
+                    if not chunk:
+                        break
+                    buf += chunk
+                    start = 0
+                    while len(buf) - start >= _HEADER:
+                        n = int.from_bytes(buf[start:start + _HEADER], "little")
+                        if len(buf) - start - _HEADER < n:
+                            break
+                        items = pickle.loads(buf[start + _HEADER:start + _HEADER + n])
+                        start += _HEADER + n
+                        for item in items:
+                            kind = item[0]
+                            if kind == "__meta__":
+                                self._writer.add_metadata(item[1], item[2])
+                            elif kind == "__set__":
+                                for k, v in item[1].items():
+                                    setattr(owner, k, v)
+                            elif kind == "__close__":
+                                summary, dropped, ended = item[1], item[2], "closed"
+                            else:
+                                self._add(item)
+                    del buf[:start]
+                if time.monotonic() >= next_flush:
                     self._writer.flush()
-                next_flush = now + FLUSH_PERIOD_S
-            self._wake.wait(WAIT_S)
-            self._wake.clear()
+                    next_flush = time.monotonic() + FLUSH_PERIOD_S
+        except Exception as exc:  # finish the file with what it holds
+            self.errors.append(f"writer process: {type(exc).__name__}: {exc}")
+            ended = "writer failed"
+        stats = {"messages": self.written, "dropped": dropped, "errors": self.errors,
+                 "ended": ended}
+        if self.counts is not None:
+            try:
+                stats.update(self.counts())
+            except Exception as exc:  # the file matters more than a count
+                self.errors.append(f"counts: {type(exc).__name__}: {exc}")
+        try:
+            if summary is not None:
+                self._writer.add_metadata("summary", summary)
+            self._writer.add_metadata("recording", {k: v if isinstance(v, str) else
+                                                    json.dumps(v, sort_keys=True)
+                                                    for k, v in stats.items()})
+            self._writer.finish()
+            self._file.close()
+        except (OSError, ValueError) as exc:
+            stats["errors"] = [*self.errors, f"finishing the file: {exc}"]
+        with contextlib.suppress(OSError):
+            os.write(result_fd, json.dumps(stats).encode())
+        return 0
 
-    def _work(self, budget: float | None) -> None:
-        q, translate, add = self.queue, self.translate, self._writer.add_message
-        end = time.perf_counter() + budget if budget is not None else float("inf")
-        while q:
-            with self._lock:  # 16 items per acquisition, then check the time budget
-                for _ in range(min(16, len(q))):
-                    item = q.popleft()
-                    try:
-                        messages = translate(item) if translate is not None else (item,)
-                        for cid, log_time, publish_time, data in messages:
-                            add(cid, log_time, data, publish_time, self.written & 0xFFFFFFFF)
-                            self.written += 1
-                    except Exception as exc:  # a bad item must not end the recording
-                        if len(self.errors) < 10:
-                            self.errors.append(f"{type(exc).__name__}: {exc}")
-            if len(q) < BACKLOG and time.perf_counter() >= end:
-                return
+    def _add(self, item: tuple) -> None:
+        add = self._writer.add_message
+        try:
+            messages = self.translate(item) if self.translate is not None else (item,)
+            for cid, log_time, publish_time, data in messages:
+                add(cid, log_time, data, publish_time, self.written & 0xFFFFFFFF)
+                self.written += 1
+        except Exception as exc:  # a bad item must not end the recording
+            if len(self.errors) < 10:
+                self.errors.append(f"{type(exc).__name__}: {exc}")
 
-    # --- end ---------------------------------------------------------------------------
+    # --- end --------------------------------------------------------------------------------
 
     def close(self, summary: dict | None = None) -> dict:
-        """Write what is queued, the summary metadata and the index; close the file.
-
-        Returns the recording's counts: path, messages, dropped, errors."""
-        if self.closed:
-            return self.stats()
-        self._stop.set()
-        self._wake.set()
-        if self._thread is not None:
-            self._thread.join()
-        else:
-            self._work(None)
-        stats = {"messages": self.written, "dropped": self.dropped,
-                 "errors": self.errors}
-        with contextlib.suppress(OSError, ValueError, io.UnsupportedOperation):
-            if summary is not None:
-                self.metadata("summary", summary)
-            self.metadata("recording", stats)
-            with self._lock:
+        """Send what is queued and the summary; wait for the writer process to write the
+        index and finish the file.  Returns the recording's counts: path, messages,
+        dropped, errors (and the translator's own counts)."""
+        if self._stats is not None:
+            return self._stats
+        if not self._pid:  # never started: write here
+            for item in self._items:
+                self._add(item)
+            self._items = []
+            with contextlib.suppress(OSError, ValueError):
+                if summary is not None:
+                    self.metadata("summary", summary)
+                self.metadata("recording", {"messages": self.written,
+                                            "dropped": self.dropped, "errors": self.errors})
                 self._writer.finish()
-        self._file.close()
+            self._file.close()
+            self.closed = True
+            self._stats = self.stats()
+            return self._stats
+        flat = (None if summary is None else
+                {k: v if isinstance(v, str) else json.dumps(v, sort_keys=True, default=str)
+                 for k, v in summary.items()})
+        if not self.closed:
+            self._items.append(("__close__", flat, self.dropped))
+            self.kick()
+            if self._out and not self.closed:
+                os.set_blocking(self._fd, True)
+                with contextlib.suppress(OSError):
+                    os.write(self._fd, self._out)  # blocking: writes it all
+                self._out.clear()
+        with contextlib.suppress(OSError):
+            os.close(self._fd)
+        self._file.close()  # the parent's handle; its buffer was flushed before the fork
         self.closed = True
-        return self.stats()
+        _live.discard(self)
+        result = self._result(CLOSE_TIMEOUT_S)
+        stats = {"path": self.path, "messages": 0, "dropped": self.dropped,
+                 "errors": list(self.errors)}
+        if result is None:
+            stats["errors"].append("the writer process did not finish the file")
+        else:
+            stats.update(result)
+            stats["dropped"] = self.dropped
+            stats["errors"] = list(self.errors) + list(result.get("errors", []))
+        stats.pop("ended", None)
+        self.written = stats["messages"]
+        self._stats = stats
+        return stats
+
+    def _result(self, timeout: float) -> dict | None:
+        data = bytearray()
+        end = time.monotonic() + timeout
+        try:
+            while True:
+                left = end - time.monotonic()
+                if left <= 0:
+                    os.kill(self._pid, signal.SIGKILL)
+                    break
+                ready, _, _ = select.select([self._result_fd], [], [], left)
+                if not ready:
+                    continue
+                chunk = os.read(self._result_fd, 65536)
+                if not chunk:
+                    break
+                data += chunk
+        finally:
+            os.close(self._result_fd)
+            with contextlib.suppress(ChildProcessError):
+                os.waitpid(self._pid, 0)
+        try:
+            return json.loads(data) if data else None
+        except ValueError:
+            return None
 
     def stats(self) -> dict:
+        if self._stats is not None:
+            return self._stats
         return {"path": self.path, "messages": self.written, "dropped": self.dropped,
                 "errors": self.errors}
