@@ -3,7 +3,9 @@
 Lockstep two-process runs (`servohil run --fault ...`), so the injections land on the
 same SYNCs every time.  Bridged faults finish the run; the others end it with a safe stop
 (zero torque, quick stop, disable), a one-line reason and exit 1, within the stated
-number of cycles after the injection.
+number of cycles after the injection.  Latency and reordering leave a lockstep run as it
+was: the controller waits for both TPDOs of a cycle and takes them by COB-ID, so the
+trajectory is the unfaulted run's to the bit.  A bad --fault spec is one line, exit 2.
 """
 
 from __future__ import annotations
@@ -20,6 +22,8 @@ MATRIX = [
     ("loss=0.02", None, None),
     ("duplicate=0.05", None, None),
     ("corrupt=0.05", None, None),
+    ("latency=300:200", None, None),  # every TPDO 100..500 µs late
+    ("reorder=0.2", None, None),
     ("burst=500:20", "no TPDO for 10 cycles", (500, 512)),
     ("sync_loss=800", "no TPDO for 10 cycles", (800, 812)),
     ("reset=700", "unexpected boot-up", (685, 702)),
@@ -27,11 +31,32 @@ MATRIX = [
 ]
 
 
+UNAFFECTED = ("latency", "reorder")
+"""Faults after which a lockstep run is the unfaulted one, bit for bit."""
+
+
+def _run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "servohil", "run", "--clock", "lockstep",
+                           "--duration", "2", "--json", *args],
+                          capture_output=True, text=True, timeout=300)
+
+
+@pytest.fixture(scope="module")
+def unfaulted() -> dict:
+    r = _run("--no-record")
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout)
+
+
+def _trajectory(out: dict) -> tuple:
+    nodes = out["emulator"]["nodes"]
+    return (out["axes"], out["contour"],
+            {k: (n["theta_rad"], n["omega_rad_s"], n["position_counts"]) for k, n in nodes.items()})
+
+
 @pytest.mark.parametrize("fault, reason, window", MATRIX, ids=[m[0] for m in MATRIX])
-def test_fault_matrix(fault, reason, window, tmp_path):
-    r = subprocess.run([sys.executable, "-m", "servohil", "run", "--clock", "lockstep",
-                        "--duration", "2", "--fault", fault, "--log-dir", str(tmp_path),
-                        "--json"], capture_output=True, text=True, timeout=300)
+def test_fault_matrix(fault, reason, window, tmp_path, request):
+    r = _run("--fault", fault, "--log-dir", str(tmp_path))
     out = json.loads(r.stdout)
     events = [e for n in out["emulator"]["nodes"].values() for e in n["events"]
               if e[1] == "fault_injected"]
@@ -45,6 +70,16 @@ def test_fault_matrix(fault, reason, window, tmp_path):
             assert 0 < out["bridged_tpdo"] < 200  # each isolated loss bridged, counted
         if fault.startswith("corrupt"):
             assert sum(out["frames"]["controller"]["bad"].values()) > 0
+        if fault.startswith(UNAFFECTED):
+            assert out["bridged_tpdo"] == 0 and out["late_tpdo"] == 0
+            assert _trajectory(out) == _trajectory(request.getfixturevalue("unfaulted"))
+        if fault.startswith("latency"):  # every TPDO held, at least the least delay
+            assert out["frames"]["emulator"]["sent"]["tpdo_delayed"] == 2 * out["emulator"]["syncs"]
+            assert out["emulator"]["tpdo_latency_us"]["mean"] >= 100
+            assert all(len([e for e in n["events"] if e[1] == "fault_injected"]) == 1
+                       for n in out["emulator"]["nodes"].values())
+        if fault.startswith("reorder"):
+            assert out["frames"]["emulator"]["sent"]["tpdo_reordered"] == len(events) > 100
         return
     assert r.returncode == 1
     assert reason in out["stop_reason"]
@@ -52,3 +87,20 @@ def test_fault_matrix(fault, reason, window, tmp_path):
     assert window[0] <= out["timing"]["cycles"] <= window[1]
     assert (tmp_path / "controller.mcap").stat().st_size > 0
     assert (tmp_path / "emulator.mcap").stat().st_size > 0
+
+
+@pytest.mark.parametrize("command", ["run", "emulate"])
+@pytest.mark.parametrize("spec, needle", [
+    ("latency=-300", "latency must be MEAN_US[:JITTER_US]"),
+    ("latency=300:x", "latency must be MEAN_US[:JITTER_US]"),
+    ("latency=2e6", "together <= 1000000"),
+    ("reorder=2", "reorder must be a probability 0..1"),
+    ("jitter=5", "expected KEY=VALUE with KEY one of"),
+])
+def test_bad_fault_spec_is_one_line_exit_2(command, spec, needle):
+    r = subprocess.run([sys.executable, "-m", "servohil", command, "--fault", spec,
+                        "--no-record"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    assert r.stdout == ""
+    assert len(r.stderr.strip().splitlines()) == 1 and needle in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr

@@ -12,9 +12,26 @@ runs stay deterministic; the random choices use ``seed``):
 - ``reset=N``: at SYNC N the first drive resets itself (NMT reset node: boot-up, Switch
   On Disabled, torque off);
 - ``fault=N``: at SYNC N the first drive faults (EMCY 0x2310 over-current, Fault);
+- ``latency=MEAN_US[:JITTER_US]``: every TPDO is held back by MEAN_US plus a jitter drawn
+  uniformly from ±JITTER_US (never below zero) before it goes out; a drive's TPDOs never
+  overtake each other (a CAN controller sends one COB-ID's frames in order), the two
+  drives' may.  The emulator goes on serving SYNC, RPDO and SDO meanwhile: the held
+  frames wait in a queue its receive loop sends from when due (a timer like the
+  heartbeat's).  The delay is wall time in both clocks.  In realtime a TPDO later than
+  the controller's wait (0.9 of a cycle) misses its cycle: bridged, counted late, or
+  taken as the next cycle's answer, as on a slow bus.  In lockstep the controller waits
+  up to 0.5 s for every TPDO of a cycle, so a delay well below that only slows the run
+  and may swap the order the drives' TPDOs arrive in: the trajectory is the unfaulted
+  one, bit for bit.  A standing condition: recorded once per drive, at its first
+  delayed TPDO (the summary counts them and measures the delays);
+- ``reorder=P``: with probability P a SYNC's TPDOs go out in reversed order (with two
+  drives: swapped; each with whatever duplicate or garbage follows it); with one drive
+  there is nothing to reorder.  The controller takes them by COB-ID;
 - ``seed=S``.
 
-Each injection is an event of the drive it concerns, so the log holds it.
+The random choices come from one generator seeded with ``seed``, drawn in SYNC order, so
+a lockstep run injects the same faults on the same SYNCs every time.  Each injection is
+an event of the drive it concerns, so the log holds it.
 """
 
 from __future__ import annotations
@@ -26,7 +43,11 @@ import can
 
 from servohil.errors import ServohilError
 
-KEYS = ("loss", "burst", "duplicate", "corrupt", "sync_loss", "reset", "fault", "seed")
+KEYS = ("loss", "burst", "duplicate", "corrupt", "sync_loss", "reset", "fault", "latency",
+        "reorder", "seed")
+PROBABILITIES = ("loss", "duplicate", "corrupt", "reorder")
+MAX_LATENCY_US = 1_000_000.0
+"""Longest mean + jitter: a TPDO held back for more than a second is a lost one (use loss)."""
 
 
 @dataclass
@@ -38,6 +59,8 @@ class FaultPlan:
     sync_loss: int | None = None
     reset: int | None = None
     fault: int | None = None
+    latency: tuple[float, float] | None = None  # (mean, jitter) [µs]
+    reorder: float = 0.0
     seed: int = 1
 
     def __post_init__(self) -> None:
@@ -60,6 +83,18 @@ class FaultPlan:
 
     def duplicated(self) -> bool:
         return bool(self.duplicate) and self.rng.random() < self.duplicate
+
+    def tpdo_delay(self) -> float:
+        """How long to hold the next TPDO back [s]: mean + uniform ±jitter, at least 0."""
+        if self.latency is None:
+            return 0.0
+        mean, jitter = self.latency
+        if jitter:
+            mean += self.rng.uniform(-jitter, jitter)
+        return max(0.0, mean) * 1e-6
+
+    def reordered(self) -> bool:
+        return bool(self.reorder) and self.rng.random() < self.reorder
 
     def garbage(self, tpdo: can.Message) -> can.Message | None:
         """A malformed frame to send after ``tpdo``, or None."""
@@ -86,10 +121,16 @@ def parse(specs: list[str] | None) -> FaultPlan:
             raise ServohilError(f"--fault {spec!r}: expected KEY=VALUE with KEY one of "
                                 f"{', '.join(KEYS)}")
         try:
-            if key in ("loss", "duplicate", "corrupt"):
+            if key in PROBABILITIES:
                 v: object = float(value)
                 if not 0.0 <= v <= 1.0:  # type: ignore[operator]
                     raise ValueError
+            elif key == "latency":
+                mean_s, _, jitter_s = value.partition(":")
+                mean, jitter = float(mean_s), float(jitter_s) if jitter_s else 0.0
+                if not (mean >= 0.0 and jitter >= 0.0 and mean + jitter <= MAX_LATENCY_US):
+                    raise ValueError  # (NaN fails the comparisons too)
+                v = (mean, jitter)
             elif key == "burst":
                 start, _, count = value.partition(":")
                 v = (int(start), int(count))
@@ -100,9 +141,10 @@ def parse(specs: list[str] | None) -> FaultPlan:
                 if v < (0 if key == "seed" else 1):  # type: ignore[operator]
                     raise ValueError
         except ValueError:
-            want = {"burst": "SYNC:COUNT, both >= 1", "seed": "an integer"}.get(
-                key, "a probability 0..1" if key in ("loss", "duplicate", "corrupt")
-                else "a SYNC number >= 1")
+            want = {"burst": "SYNC:COUNT, both >= 1", "seed": "an integer",
+                    "latency": f"MEAN_US[:JITTER_US], both >= 0, together <= "
+                               f"{MAX_LATENCY_US:.0f}"}.get(
+                key, "a probability 0..1" if key in PROBABILITIES else "a SYNC number >= 1")
             raise ServohilError(f"--fault {spec!r}: {key} must be {want}") from None
         values[key] = v
     return FaultPlan(**values)

@@ -9,6 +9,12 @@ The loop blocks in `bus.recv(timeout)` until the next timer (heartbeat, watchdog
 most MAX_WAIT_S, never polling with timeout 0. On SYNC it samples every node and sends the
 TPDOs first, then applies the RPDOs, so the SYNC -> TPDO turnaround stays short.
 
+Injected faults (faults.py) act on the SYNC and its TPDOs.  TPDOs held back by the
+``latency`` fault wait in a queue ordered by due time; the loop's timeout is bounded by
+the first due time as by the nodes' timers, and `poll` sends what is due, so holding a
+TPDO never blocks the SYNC, RPDO or SDO handling.  (The SYNC turnaround measures the
+in-process handling only; the summary's ``tpdo_latency_us`` measures the held TPDOs.)
+
 In-process use (tests):
 
     emulator = Emulator(can.Bus(interface="virtual", channel=ch), machine.load("plant"),
@@ -21,6 +27,7 @@ In-process use (tests):
 from __future__ import annotations
 
 import contextlib
+import heapq
 import math
 import threading
 import time
@@ -89,6 +96,12 @@ class Emulator:
         self._turnaround = np.zeros(TURNAROUND_BINS_US + 1, dtype=np.int64)
         self._turnaround_max = 0.0
         self._last_rx = self.t0
+        self._held: list[tuple[float, int, str, can.Message, float]] = []
+        """Heap of held frames: (due, sequence, frame class, message, SYNC receipt time)."""
+        self._held_seq = 0
+        self._held_due: dict[int, float] = {}  # COB-ID -> due time of its last held TPDO
+        self._latency_noted: set[int] = set()
+        self._latency_s = [0, 0.0, 0.0]  # held TPDOs sent: count, sum, max of SYNC -> send
         self._rebuild_routes()
 
     # --- routing ---------------------------------------------------------------------
@@ -195,8 +208,11 @@ class Emulator:
         return False
 
     def _inject_in_tpdos(self, out: Out, now: float) -> Out:
+        """Loss, duplicates, garbage, reordering and latency on this SYNC's TPDOs: the
+        frames to send now (held ones go to the queue `poll` sends from)."""
         f, sync = self.faults, self.syncs
         result: Out = []
+        groups: list[tuple[DriveNode, Out]] = []  # a TPDO and what follows it
         for kind, msg in out:
             if kind != "tpdo":
                 result.append((kind, msg))
@@ -207,15 +223,58 @@ class Emulator:
                 node.events.record(now, "fault_injected", f"TPDO {why}")
                 self.sent["tpdo_dropped"] += 1
                 continue
-            result.append((kind, msg))
+            group: Out = [(kind, msg)]
             if f.duplicated():
                 node.events.record(now, "fault_injected", "TPDO duplicated")
-                result.append((kind, msg))
+                group.append((kind, msg))
             junk = f.garbage(msg)
             if junk is not None:
                 node.events.record(now, "fault_injected", f"garbage 0x{junk.arbitration_id:03X}")
-                result.append(("garbage", junk))
+                group.append(("garbage", junk))
+            groups.append((node, group))
+        reordered = len(groups) > 1 and f.reordered()
+        if reordered:
+            ahead = [g[0] for g in groups]
+            groups.reverse()
+            for place, (node, _) in enumerate(groups):
+                if place > ahead.index(node):
+                    after = ", ".join(str(n.node_id) for n, _ in groups[:place])
+                    node.events.record(now, "fault_injected", f"TPDO reordered: sent after "
+                                                              f"node {after}'s")
+                    self.sent["tpdo_reordered"] += 1
+        if f.latency is None:
+            for _, group in groups:
+                result += group
+            return result
+        floor = now
+        for node, group in groups:
+            cob_id = group[0][1].arbitration_id
+            due = max(now + f.tpdo_delay(), self._held_due.get(cob_id, now))
+            if reordered:  # the delays must not undo the swap
+                due = floor = max(due, floor)
+            self._held_due[cob_id] = due
+            if node.node_id not in self._latency_noted:
+                self._latency_noted.add(node.node_id)
+                mean, jitter = f.latency
+                node.events.record(now, "fault_injected", f"TPDO latency {mean:g} µs ± "
+                                                          f"{jitter:g} µs from here on")
+            self.sent["tpdo_delayed"] += 1
+            for kind, msg in group:
+                heapq.heappush(self._held, (due, self._held_seq, kind, msg, now))
+                self._held_seq += 1
         return result
+
+    def _send_held(self, now: float, everything: bool = False) -> None:
+        """Send the held frames due by `now` (all of them with `everything`)."""
+        held, stats = self._held, self._latency_s
+        while held and (everything or held[0][0] <= now):
+            _due, _seq, kind, msg, sync_time = heapq.heappop(held)
+            if kind == "tpdo":
+                took = now - sync_time
+                stats[0] += 1
+                stats[1] += took
+                stats[2] = max(stats[2], took)
+            self._send([(kind, msg)], now)
 
     def _on_rpdo(self, node: DriveNode, msg: can.Message, now: float) -> None:
         self._send(node.handle_rpdo(msg, now), now)
@@ -265,7 +324,7 @@ class Emulator:
             now = time.monotonic()
             if now >= stop_at or (idle_exit is not None and now - self._last_rx >= idle_exit):
                 break
-            deadline = min([node.deadline() for node in self._node_list])
+            deadline = self.deadline()
             if deadline <= now:
                 # frames that arrived while this process was not running are older than the
                 # deadline: take them first, so a stall here is not blamed on the master
@@ -285,6 +344,7 @@ class Emulator:
                 now = time.monotonic()
                 self.handle(msg, now)
         now = time.monotonic()
+        self._send_held(now, everything=True)  # the TPDOs the drives produced all go out
         for node in self._node_list:
             self._send(node.shutdown(now), now)
 
@@ -300,8 +360,15 @@ class Emulator:
                 return
             self.handle(msg, time.monotonic())
 
+    def deadline(self) -> float:
+        """The next time `poll` has something to do (monotonic seconds; inf: nothing)."""
+        t = min([node.deadline() for node in self._node_list])
+        return min(t, self._held[0][0]) if self._held else t
+
     def poll(self, now: float) -> None:
-        """Run the nodes' timers (heartbeats, watchdogs) as of `now`."""
+        """Send the held TPDOs now due; run the nodes' timers (heartbeats, watchdogs)."""
+        if self._held:
+            self._send_held(now)
         for node in self._node_list:
             self._send(node.poll(now), now)
 
@@ -327,7 +394,15 @@ class Emulator:
             "max": round(self._turnaround_max * 1e6, 1),
         }
 
+    def latency_us(self) -> dict[str, float]:
+        """SYNC receipt -> send of the TPDOs the latency fault held back, in µs."""
+        n, total, most = self._latency_s
+        if n == 0:
+            return {"n": 0}
+        return {"n": n, "mean": round(total / n * 1e6, 1), "max": round(most * 1e6, 1)}
+
     def summary(self) -> dict:
+        extra = {"tpdo_latency_us": self.latency_us()} if self.faults.latency else {}
         return {
             "frames": {
                 "received": dict(self.received),
@@ -339,6 +414,7 @@ class Emulator:
             "plant_time_s": max((n.plant_time for n in self._node_list), default=0.0),
             "sync_turnaround_us": self.turnaround_us(),
             "nodes": {str(i): node.summary() for i, node in self.nodes.items()},
+            **extra,
         }
 
 
