@@ -32,6 +32,14 @@ connection option code says (CiA 402-2 object 0x6007: 0 none, 1 fault, 2 disable
 voltage, 3 quick stop).  The emulator has no speed loop, so every quick stop or fault
 reaction is "torque off at once" and completes immediately (transitions 11+12, 13+14).
 
+Software position limits 0x607D (CiA 402-2, sub 1 min, sub 2 max, in counts of 0x6064):
+min = max = 0, the default, means no limits.  Otherwise, in Operation Enabled, a position
+actual latched at SYNC outside [min, max] faults the drive: EMCY 0x8612 (CiA 402 error
+code "reference limit"), 0x603F, Fault, torque off at once.  A window with min > max
+holds no position, so an enabled drive faults at once (it fails closed).  As for every
+fault, only a fault reset (controlword bit 7 rising, transition 15) leaves Fault; a
+drive enabled again outside the window faults again at the next SYNC.
+
 In NMT stopped the plant still advances at SYNC (time passes for the machine) but no
 PDO, SDO or EMCY is exchanged.
 """
@@ -403,8 +411,11 @@ class DriveNode:
         else:
             self._advance_to(now)
         v = self.values
-        v.put(obj.POSITION_ACTUAL, wrap_i32(dynamics.read_encoder(self.plant, self.p, self.cog)))
+        position = wrap_i32(dynamics.read_encoder(self.plant, self.p, self.cog))
+        v.put(obj.POSITION_ACTUAL, position)
         v.put(obj.VELOCITY_ACTUAL, clamp_i32(round(self.plant[1] * self.cpr / TWO_PI)))
+        if self.state is State.OPERATION_ENABLED:
+            self._check_position_limits(position, now)  # before the TPDO: it shows Fault
         codec = self._tpdo_codec
         if self.nmt is NmtState.OPERATIONAL and codec is not None:
             self._transmit_tpdo(codec)
@@ -529,12 +540,32 @@ class DriveNode:
 
     def inject_fault(self, now: float, code: int) -> Out:
         """A drive fault of its own (fault injection): EMCY with ``code``, then Fault."""
-        self.values.set(*obj.ERROR_CODE, int(code))
-        self.values.set(*obj.ERROR_REGISTER, 1)
-        self._emcy(now, code, 1)
-        self._fault(now, f"drive fault 0x{int(code):04X}")
-        self._apply_torque(now)
+        self._device_fault(now, code, ErrorRegister.GENERIC, f"drive fault 0x{int(code):04X}")
         return self._flush()
+
+    def _check_position_limits(self, position: int, now: float) -> None:
+        """0x607D: fault when ``position`` leaves [min, max] (min = max = 0: no limits)."""
+        v = self.values
+        low = v.get_int(*obj.SOFTWARE_POSITION_LIMIT_MIN)
+        high = v.get_int(*obj.SOFTWARE_POSITION_LIMIT_MAX)
+        if low <= position <= high or low == high == 0:
+            return
+        # CiA 402 (IEC 61800-7-201) error codes: 0x8611 following error, 0x8612 reference
+        # limit; the profile names no code for 0x607D itself, and "reference limit" is
+        # the positioning controller's limit code (vendors that want more detail use
+        # their own, e.g. maxon EPOS4 0x8A82 "software position limit error").
+        self._device_fault(now, EmcyCode.REFERENCE_LIMIT,
+                           ErrorRegister.GENERIC | ErrorRegister.DEVICE_PROFILE,
+                           f"position {position} outside the software position limits "
+                           f"[{low}, {high}] (0x607D)")
+
+    def _device_fault(self, now: float, code: int, register: int, why: str) -> None:
+        """An error of the drive itself: 0x603F, 0x1001, EMCY, then Fault (torque off)."""
+        self.values.set(*obj.ERROR_CODE, int(code))
+        self.values.set(*obj.ERROR_REGISTER, int(register))
+        self._emcy(now, code, register)
+        self._fault(now, why)
+        self._apply_torque(now)
 
     def _fault(self, now: float, why: str) -> None:
         """Transitions 13 and 14: fault reaction (torque off at once), then Fault."""
