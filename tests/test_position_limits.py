@@ -1,21 +1,33 @@
 """Software position limits 0x607D on the emulated drive: off by default, else a fault.
 
 Frame by frame at scripted times (test_emulator_support.Script), then once with the
-`canopen` package as master (BaseNode402 from our EDS) over a `virtual` bus.
+`canopen` package as master (BaseNode402 from our EDS) over a `virtual` bus; and the
+controller's configure step, which writes the model's safety window, widened, as the
+drive's hard limit.
 """
 
 from __future__ import annotations
 
+import math
 import time
+import uuid
 
+import can
 import pytest
 from test_emulator_interop import WAIT_S, master_and_emulator  # noqa: F401 (a fixture)
 from test_emulator_support import Script, make_emulator, rpdo, tpdo_fields
 
+from servohil.controller import master
+from servohil.controller.busio import MasterPort
+from servohil.emulator.clock import make_clock
+from servohil.emulator.process import Emulator, running
+from servohil.plant import machine
+from servohil.plant.machine import Safety
 from servohil.protocol import objects as obj
 from servohil.protocol.cia402 import State, state_from_statusword
 from servohil.protocol.emcy import EmcyCode, ErrorRegister, decode_emcy
 from servohil.protocol.frames import NmtCommand
+from servohil.protocol.od import DataType
 
 LIMIT = 2000  # counts: 0.05 rev, a few hundred SYNCs of push
 PUSH = 300  # per mille of rated torque
@@ -169,3 +181,43 @@ def test_canopen_master_sets_limits_and_sees_the_fault(master_and_emulator):  # 
     assert drive.state == "SWITCH ON DISABLED"
     assert drive.sdo[0x603F].raw == 0
     assert emu.summary()["frames"]["bad"].get("internal_error", 0) == 0
+
+
+def test_hard_limits_are_the_safety_window_widened():
+    d = master.Drive(node_id=1, axis="x", counts_per_rev=250_000)
+    assert master.position_limits(d, Safety()) == (-2_750_000, 2_750_000)  # ±11 rev
+    # [0, 1 rev]: centre 0.5 rev, half-width 0.55 rev
+    assert master.position_limits(d, Safety(position_min=0.0, position_max=2 * math.pi)) == (
+        -12_500, 262_500)
+    tiny = master.position_limits(d, Safety(position_min=0.0, position_max=1e-9))
+    assert tiny != (0, 0) and tiny[0] < tiny[1]  # (0, 0) would switch them off
+    huge = Safety(position_min=-1e12, position_max=1e12)
+    assert master.position_limits(d, huge) == (-(1 << 31), (1 << 31) - 1)
+
+
+def test_configure_writes_the_hard_limits_the_drive_then_holds():
+    channel = f"limits-configure-{uuid.uuid4()}"
+    plant = machine.load("plant")
+    emu = Emulator(can.Bus(interface="virtual", channel=channel), plant,
+                   make_clock("lockstep", 1e-3, 10))
+    bus = can.Bus(interface="virtual", channel=channel)
+    port = MasterPort(bus, [1, 2])
+    safety = Safety(position_min=-math.pi, position_max=3 * math.pi)
+    try:
+        with running(emu):
+            master.boot(port)
+            for name in ("x", "y"):
+                d = master.inspect(port, plant.axis(name).node_id, name)
+                master.configure(port, d, 0, 0, safety)
+                want = master.position_limits(d, safety)
+                assert want == (-150_000, 400_000)  # centre 0.5 rev, half 1.1 rev
+                got = tuple(port.read(d.node_id, *key, DataType.INTEGER32)
+                            for key in (obj.SOFTWARE_POSITION_LIMIT_MIN,
+                                        obj.SOFTWARE_POSITION_LIMIT_MAX))
+                assert got == want
+                node = emu.nodes[d.node_id]
+                assert (node.values.get_int(*obj.SOFTWARE_POSITION_LIMIT_MIN),
+                        node.values.get_int(*obj.SOFTWARE_POSITION_LIMIT_MAX)) == want
+    finally:
+        bus.shutdown()
+        emu.bus.shutdown()

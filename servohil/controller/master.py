@@ -4,16 +4,21 @@ Boot (CiA 301 7.3.2): NMT reset communication to all nodes, then wait for every
 drive's boot-up message.  Identity (0x1000 must be a CiA 402 drive, 0x6502 must offer
 cyclic synchronous torque) and scaling (0x608F encoder resolution, 0x6076 rated torque,
 0x6072 max torque) are read before anything is enabled; the enable sequence itself runs
-cyclically (`cyclic`).  Stop: quick stop, disable voltage, NMT pre-operational.
+cyclically (`cyclic`).  Configure also writes the drive's own software position limits
+0x607D from the model's safety window, widened, so a drive that supports them stops by
+itself a machine its master no longer watches.  Stop: quick stop, disable voltage, NMT
+pre-operational (the position limits stay set).
 """
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
 from servohil.controller.busio import MASTER_NODE_ID, MasterPort
 from servohil.errors import ServohilError
+from servohil.plant.machine import Safety
 from servohil.protocol import cia402, frames
 from servohil.protocol import objects as obj
 from servohil.protocol.od import DataType, OdValues, load_od
@@ -21,6 +26,11 @@ from servohil.protocol.pdo import RPDO1, TPDO1, PdoLayout
 
 CIA402_PROFILE = 0x0192  # device type low word: device profile 402
 OD = load_od()
+HARD_LIMIT_WIDENING = 0.1
+"""The drive's 0x607D window is the model's safety window with its half-width widened by
+this fraction about its centre: the controller's soft limit stops a run first, the
+drive's hard one catches what the controller does not (a hung or lost master)."""
+_I32_MIN, _I32_MAX = -(1 << 31), (1 << 31) - 1
 
 
 @dataclass
@@ -129,8 +139,21 @@ def read_state(port: MasterPort, node: int) -> str:
     return cia402.state_from_statusword(_read_int(port, node, obj.STATUSWORD)).value
 
 
-def configure(port: MasterPort, d: Drive, cycle_us: int, heartbeat_ms: int) -> None:
-    """Mode 10, synchronous PDOs, and the communication watchdogs (armed by us)."""
+def position_limits(d: Drive, safety: Safety) -> tuple[int, int]:
+    """0x607D (min, max) [counts of 0x6064] for the safety window [rad], widened by
+    HARD_LIMIT_WIDENING and clamped to INTEGER32; min < max, so never (0, 0) ("off")."""
+    centre = 0.5 * (safety.position_min + safety.position_max)
+    half = 0.5 * (safety.position_max - safety.position_min) * (1.0 + HARD_LIMIT_WIDENING)
+    per_rad = d.counts_per_rev / (2.0 * math.pi)
+    low = round(min(max((centre - half) * per_rad, _I32_MIN), _I32_MAX - 1))
+    high = round(min(max((centre + half) * per_rad, _I32_MIN + 1), _I32_MAX))
+    return low, max(high, low + 1)
+
+
+def configure(port: MasterPort, d: Drive, cycle_us: int, heartbeat_ms: int,
+              safety: Safety | None = None) -> None:
+    """Mode 10, synchronous PDOs, the communication watchdogs (armed by us), and with
+    ``safety`` (the model's limits) the drive's hard position limits 0x607D."""
     node = d.node_id
     port.write(node, *obj.MODES_OF_OPERATION, DataType.INTEGER8, obj.MODE_CYCLIC_SYNCHRONOUS_TORQUE)
     mode = _read_int(port, node, obj.MODES_OF_OPERATION_DISPLAY)
@@ -141,6 +164,10 @@ def configure(port: MasterPort, d: Drive, cycle_us: int, heartbeat_ms: int) -> N
     port.write(node, *obj.ABORT_CONNECTION_OPTION, DataType.INTEGER16, 1)  # fault
     port.write(node, *obj.CONSUMER_HEARTBEAT_TIME, DataType.UNSIGNED32,
                obj.consumer_heartbeat_entry(MASTER_NODE_ID, heartbeat_ms))
+    if safety is not None:
+        low, high = position_limits(d, safety)
+        port.write(node, *obj.SOFTWARE_POSITION_LIMIT_MIN, DataType.INTEGER32, low)
+        port.write(node, *obj.SOFTWARE_POSITION_LIMIT_MAX, DataType.INTEGER32, high)
 
 
 def start(port: MasterPort, nodes) -> None:
