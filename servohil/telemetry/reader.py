@@ -7,6 +7,14 @@ records, and every fixed-layout channel is gathered into a numpy structured arra
 one step.  A file cut short (SIGKILL) yields every whole chunk before the cut and is
 marked ``truncated``.  `make_reader` is not used: on an unfinished file it looks for a
 footer and fails with a misleading record-length error.
+
+Another program's file, or a damaged one, reads as far as it can and never raises
+anything but `LogError`: a channel whose schema is not ros1msg or does not parse is
+left out; so is one on a servohil topic (`OUR_TOPICS`) whose schema lacks a field
+servohil writes there or gives it another type, so that the commands never meet a
+channel without the fields they read; a chunk whose CRC does not match is left out; a
+message that does not fit its schema is dropped and counted; the first record that
+does not parse ends the reading (``truncated``).  Each is named in `Log.problems`.
 """
 
 from __future__ import annotations
@@ -14,6 +22,7 @@ from __future__ import annotations
 import json
 import os
 import struct
+import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -26,10 +35,25 @@ from mcap.stream_reader import StreamReader
 from numba import njit
 
 from servohil.errors import ServohilError
+from servohil.telemetry import schemas as our
 from servohil.telemetry.schemas import MsgSchema, parse
 
 MAGIC = b"\x89MCAP0\r\n"
 OP_SCHEMA, OP_CHANNEL, OP_MESSAGE = 0x03, 0x04, 0x05
+OUR_TOPICS: tuple[tuple[str, MsgSchema], ...] = (
+    ("/can/tx", our.CAN_FRAME), ("/can/rx", our.CAN_FRAME),
+    ("/controller/axis/", our.AXIS_CYCLE), ("/controller/contour", our.CONTOUR),
+    ("/controller/timing", our.LOOP_TIMING), ("/controller/events", our.EVENT),
+    ("/emulator/events", our.EVENT), ("/emulator/truth/", our.AXIS_TRUTH))
+"""Topic (or topic prefix, ending in /) -> the schema servohil writes there."""
+
+
+def our_schema(topic: str) -> MsgSchema | None:
+    """The schema servohil writes on ``topic``, if the topic is one of its own."""
+    for name, schema in OUR_TOPICS:
+        if topic == name or (name.endswith("/") and topic.startswith(name)):
+            return schema
+    return None
 
 
 class LogError(ServohilError):
@@ -49,6 +73,10 @@ class ChannelData:
         return len(self.log_time)
 
     def __getitem__(self, name: str) -> np.ndarray:
+        """One field over all messages; LogError when the schema has no such field."""
+        if name not in {f.name for f in self.schema.fields}:
+            raise LogError(f"{self.topic}: its schema {self.schema.name} has no field "
+                           f"{name!r}")
         if isinstance(self.data, np.ndarray):
             return self.data[name]
         return np.array([d[name] for d in self.data])
@@ -120,11 +148,15 @@ def _u(buf: np.ndarray, offs: np.ndarray, width: int, dtype: str) -> np.ndarray:
 
 
 class _Collector:
+    """Schemas, channels and messages as the records come, per channel id."""
+
     def __init__(self) -> None:
         self.schemas: dict[int, McapSchema] = {}
         self.channels: dict[int, McapChannel] = {}
-        self.parts: dict[int, list[tuple[np.ndarray, np.ndarray, np.ndarray | list]]] = {}
-        self.parsed: dict[int, MsgSchema] = {}
+        self.parts: dict[int, list[tuple[np.ndarray, np.ndarray, np.ndarray | list,
+                                         np.ndarray]]] = {}
+        self.parsed: dict[int, MsgSchema | None] = {}
+        self.dropped: dict[int, int] = {}  # messages that do not fit their schema
         self.problems: list[str] = []
 
     def schema(self, s: McapSchema) -> None:
@@ -142,18 +174,31 @@ class _Collector:
         if sch is not None and sch.encoding == "ros1msg":
             try:
                 result = parse(sch.name, sch.data.decode())
-            except ValueError as exc:
-                self.problems.append(f"{ch.topic}: {exc}")
+                _ = result.dtype  # duplicate names, absurd array sizes: numpy says no
+            except (ValueError, TypeError, OverflowError, MemoryError) as exc:
+                self.problems.append(f"{ch.topic}: schema {sch.name}: {_line(exc)}")
+                result = None
+            if result is not None and (mismatch := _unlike_ours(ch.topic, result)):
+                self.problems.append(f"{ch.topic}: schema {sch.name} {mismatch}; left out")
+                result = None
         elif ch is not None:
             self.problems.append(f"{ch.topic}: schema encoding not read here")
         self.parsed[cid] = result
         return result
 
+    def _add(self, cid: int, log_t: np.ndarray, pub_t: np.ndarray, data: np.ndarray | list,
+             seq: np.ndarray, keep: np.ndarray) -> None:
+        if not keep.all():
+            self.dropped[cid] = self.dropped.get(cid, 0) + int((~keep).sum())
+            log_t, pub_t, seq = log_t[keep], pub_t[keep], seq[keep]
+        if len(log_t):
+            self.parts.setdefault(cid, []).append((log_t, pub_t, data, seq))
+
     def chunk_records(self, buf: np.ndarray) -> None:
         ops, offs, lens = _walk(buf)
-        raw = buf.tobytes() if (ops != OP_MESSAGE).any() else b""
-        for op, off, ln in zip(ops[ops != OP_MESSAGE], offs[ops != OP_MESSAGE],
-                               lens[ops != OP_MESSAGE], strict=True):
+        other = ops != OP_MESSAGE
+        raw = buf.tobytes() if other.any() else b""
+        for op, off, ln in zip(ops[other], offs[other], lens[other], strict=True):
             body = raw[off:off + ln]
             if op == OP_SCHEMA:
                 sid, = struct.unpack_from("<H", body, 0)
@@ -168,7 +213,10 @@ class _Collector:
                 enc, p = _str(body, p)
                 self.channel(McapChannel(id=cid, schema_id=sid, topic=topic,
                                          message_encoding=enc, metadata={}))
-        m = ops == OP_MESSAGE
+        m = (ops == OP_MESSAGE) & (lens >= 22)  # shorter: not even a message header
+        if (ops == OP_MESSAGE).sum() > m.sum():
+            self.problems.append(f"{int((ops == OP_MESSAGE).sum() - m.sum())} message "
+                                 "record(s) shorter than a message header; left out")
         if not m.any():
             return
         offs, lens = offs[m], lens[m]
@@ -182,24 +230,26 @@ class _Collector:
             if schema is None:
                 continue
             o, ln = offs[sel] + 22, lens[sel] - 22
-            if schema.dtype is not None and (ln == schema.dtype.itemsize).all():
-                rows = buf[o[:, None] + np.arange(schema.dtype.itemsize)]
-                data: np.ndarray | list = rows.copy().view(schema.dtype).ravel()
+            if schema.dtype is not None:
+                data, keep = _fixed(schema.dtype, buf, o, ln)
             else:
-                data = [schema.decode(bytes(buf[a:a + b])) for a, b in zip(o, ln, strict=True)]
-            self.parts.setdefault(int(cid), []).append((log_t[sel], pub_t[sel], data, seq[sel]))
+                data, keep = _variable(schema, [bytes(buf[a:a + b])
+                                                for a, b in zip(o, ln, strict=True)])
+            self._add(int(cid), log_t[sel], pub_t[sel], data, seq[sel], keep)
 
     def message(self, msg: Message) -> None:
         schema = self._msg_schema(msg.channel_id)
         if schema is None:
             return
-        if schema.dtype is not None and len(msg.data) == schema.dtype.itemsize:
-            data: np.ndarray | list = np.frombuffer(msg.data, schema.dtype).copy()
+        if schema.dtype is not None:
+            buf = np.frombuffer(msg.data, np.uint8)
+            data, keep = _fixed(schema.dtype, buf, np.zeros(1, np.int64),
+                                np.array([buf.size], np.int64))
         else:
-            data = [schema.decode(msg.data)]
-        self.parts.setdefault(msg.channel_id, []).append(
-            (np.array([msg.log_time], np.int64), np.array([msg.publish_time], np.int64), data,
-             np.array([msg.sequence], np.uint32)))
+            data, keep = _variable(schema, [bytes(msg.data)])
+        self._add(msg.channel_id, np.array([msg.log_time], np.int64),
+                  np.array([msg.publish_time], np.int64), data,
+                  np.array([msg.sequence], np.uint32), keep)
 
     def result(self) -> dict[str, ChannelData]:
         out = {}
@@ -207,15 +257,18 @@ class _Collector:
             schema = self._msg_schema(cid)
             if schema is None:
                 continue
+            if self.dropped.get(cid):
+                self.problems.append(f"{ch.topic}: {self.dropped[cid]} message(s) that do not "
+                                     f"fit schema {schema.name}; left out")
             parts = self.parts.get(cid, [])
             lt = np.concatenate([p[0] for p in parts]) if parts else np.zeros(0, np.int64)
             pt = np.concatenate([p[1] for p in parts]) if parts else np.zeros(0, np.int64)
             sq = np.concatenate([p[3] for p in parts]) if parts else np.zeros(0, np.uint32)
-            if schema.dtype is not None and all(isinstance(p[2], np.ndarray) for p in parts):
+            if schema.dtype is not None:
                 data: np.ndarray | list = (np.concatenate([p[2] for p in parts]) if parts
                                            else np.zeros(0, schema.dtype))
             else:
-                data = [row for p in parts for row in _rows(p[2])]
+                data = [row for p in parts for row in p[2]]
             order = np.argsort(lt, kind="stable")
             if (np.diff(order) != 1).any():
                 lt, pt, sq = lt[order], pt[order], sq[order]
@@ -224,10 +277,49 @@ class _Collector:
         return out
 
 
-def _rows(data) -> list[dict]:
-    if isinstance(data, np.ndarray):
-        return [{n: data[n][i].tolist() for n in data.dtype.names} for i in range(len(data))]
-    return data
+def _fixed(dtype: np.dtype, buf: np.ndarray, offs: np.ndarray,
+           lens: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The fixed-layout messages at ``offs`` in ``buf`` as one structured array, and which
+    of them fit (a message of another length than the layout's is dropped)."""
+    keep = lens == dtype.itemsize
+    if dtype.itemsize == 0:
+        return np.zeros(int(keep.sum()), dtype), keep
+    rows = buf[offs[keep][:, None] + np.arange(dtype.itemsize)]
+    return rows.copy().view(dtype).ravel(), keep
+
+
+def _variable(schema: MsgSchema, messages: list[bytes]) -> tuple[list[dict], np.ndarray]:
+    """Variable-layout messages decoded one by one, and which of them its schema could
+    decode (the others are dropped)."""
+    keep = np.ones(len(messages), bool)
+    rows = []
+    for j, data in enumerate(messages):
+        try:
+            rows.append(schema.decode(data))
+        except (struct.error, ValueError, OverflowError, MemoryError):
+            keep[j] = False
+    return rows, keep
+
+
+def _unlike_ours(topic: str, schema: MsgSchema) -> str | None:
+    """How ``schema`` falls short of the one servohil writes on ``topic`` (None: it does not)."""
+    ours = our_schema(topic)
+    if ours is None:
+        return None
+    theirs = {f.name: f for f in schema.fields}
+    lack = [f.name for f in ours.fields if f.name not in theirs]
+    differ = [f.name for f in ours.fields if f.name in theirs and theirs[f.name] != f]
+    if lack:
+        return f"lacks {', '.join(lack)} of {ours.name}"
+    if differ:
+        return f"gives {', '.join(differ)} other types than {ours.name}"
+    return None
+
+
+def _line(exc: BaseException) -> str:
+    """An exception as a short single line, for `Log.problems`."""
+    text = " ".join(str(exc).split())[:160]
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 
 def _str(body: bytes, p: int) -> tuple[str, int]:
@@ -256,9 +348,15 @@ def read(path: str | os.PathLike) -> Log:
         library = ""
         dctx = zstandard.ZstdDecompressor()
         try:
-            for rec in StreamReader(f, emit_chunks=True, record_size_limit=None).records:
+            # no record is longer than the file: a damaged length fails here, unallocated
+            for rec in StreamReader(f, emit_chunks=True, record_size_limit=size).records:
                 if isinstance(rec, Chunk):
-                    col.chunk_records(_decompress(dctx, rec))
+                    buf = _decompress(dctx, rec)
+                    if rec.uncompressed_crc and zlib.crc32(buf) != rec.uncompressed_crc:
+                        col.problems.append(f"a chunk before byte {f.tell()}: its CRC does "
+                                            "not match (damaged); left out")
+                    else:
+                        col.chunk_records(buf)
                 elif isinstance(rec, McapSchema):
                     col.schema(rec)
                 elif isinstance(rec, McapChannel):
@@ -271,10 +369,9 @@ def read(path: str | os.PathLike) -> Log:
                     library = rec.library
                 elif isinstance(rec, Footer):
                     finished = True
-        except Exception as exc:  # the cut of an unfinished file, in any record
+        except Exception as exc:  # the cut of an unfinished file, or a damaged record
             truncated = True
-            col.problems.append(f"stopped at byte {f.tell()} of {size}: "
-                                f"{type(exc).__name__}")
+            col.problems.append(f"stopped at byte {f.tell()} of {size}: {_line(exc)}")
     return Log(path, col.result(), metadata, finished, truncated and not finished, library,
                col.problems)
 
@@ -284,10 +381,12 @@ def _decompress(dctx: zstandard.ZstdDecompressor, chunk: Chunk) -> np.ndarray:
         data = dctx.decompress(chunk.data, max_output_size=chunk.uncompressed_size)
     elif chunk.compression == "":
         data = chunk.data
-    else:
+    elif chunk.compression == "lz4":
         import lz4.frame
 
         data = lz4.frame.decompress(chunk.data)
+    else:
+        raise ValueError(f"chunk compression {chunk.compression!r} is not zstd, lz4 or none")
     if len(data) != chunk.uncompressed_size:
         raise ValueError("chunk shorter than its header says")
     return np.frombuffer(data, np.uint8)
