@@ -29,6 +29,7 @@ import gc
 import math
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -62,9 +63,12 @@ class Record:
     compute_s: np.ndarray = field(init=False)  # last TPDO in -> last RPDO out
     cycles: int = 0
     stop_reason: str | None = None
+    interrupted: str | None = None  # what asked the loop to stop (a signal's name)
     late_tpdo: int = 0
+    enabled: list[bool] = field(init=False)  # per drive: its last TPDO said Operation Enabled
 
     def __post_init__(self) -> None:
+        self.enabled = [False] * len(self.axes)
         shape = (self.n, len(self.axes))
         self.counts = np.zeros(shape, dtype=np.int64)
         self.command_permille = np.zeros(shape, dtype=np.int64)
@@ -181,14 +185,22 @@ class _Cycle:
                                                    obj.TARGET_TORQUE: permille}))
 
 
-def _enable(cyc: _Cycle, timeout: float) -> str | None:
-    """Walk every drive to Operation Enabled through RPDO controlwords; a reason on failure."""
+def _enable(cyc: _Cycle, timeout: float, enabled: list[bool],
+            stop_requested: Callable[[], str | None] = lambda: None) -> str | None:
+    """Walk every drive to Operation Enabled through RPDO controlwords (zero torque); a
+    reason on failure.  ``enabled`` follows what the TPDOs say.
+
+    A stop requested meanwhile ends the walk at once (None: the caller sees the request).
+    """
     previous = [cia402.DISABLE_VOLTAGE] * len(cyc.drives)
     states = [cia402.State.NOT_READY_TO_SWITCH_ON] * len(cyc.drives)
     for _ in range(max(1, round(timeout / cyc.ts))):
+        if stop_requested():
+            return None
         _sched, _sent, got = cyc.sync_and_collect()
         for i, fields in got.items():
             states[i] = cia402.state_from_statusword(fields[obj.STATUSWORD])
+            enabled[i] = states[i] == cia402.State.OPERATION_ENABLED
         if all(s == cia402.State.OPERATION_ENABLED for s in states):
             return None
         for i, s in enumerate(states):
@@ -202,9 +214,12 @@ def _enable(cyc: _Cycle, timeout: float) -> str | None:
 def run(port: MasterPort, drives: list[Drive], laws: list[AxisLaw], n: int, ts: float,
         realtime: bool, max_missing: int = 10, enable_timeout: float = 2.0,
         reference: np.ndarray | None = None,
-        log=None) -> Record:
+        log=None, stop_requested: Callable[[], str | None] = lambda: None) -> Record:
     """The enable phase and ``n`` control cycles.  ``log`` (a recorder with ``put`` and
-    ``kick``) gets one small tuple per cycle and a kick once the cycle's RPDOs are out."""
+    ``kick``) gets one small tuple per cycle and a kick once the cycle's RPDOs are out.
+    ``stop_requested`` (e.g. a signal came) is asked before every cycle, the enable
+    phase's included; when it names a reason the loop ends there (`Record.interrupted`)
+    and sends nothing more: the caller stops the drives."""
     rec = Record(n=n, axes=tuple(d.axis for d in drives))
     quanta = [d.torque_quantum for d in drives]
     two_pi = 2.0 * math.pi
@@ -214,10 +229,13 @@ def run(port: MasterPort, drives: list[Drive], laws: list[AxisLaw], n: int, ts: 
     gc.disable()  # the caller has collected and frozen the heap before arming any watchdog
     cyc = _Cycle(port, drives, ts, realtime)
     try:
-        rec.stop_reason = _enable(cyc, enable_timeout)
+        rec.stop_reason = _enable(cyc, enable_timeout, rec.enabled, stop_requested)
         emcy_seen = len(port.emcy)
         port.bootups.clear()  # from here on a boot-up means a drive reset itself
         for k in range(n if rec.stop_reason is None else 0):
+            if (why := stop_requested()) is not None:
+                rec.interrupted = why
+                break
             scheduled, t_sync, got = cyc.sync_and_collect()
             rec.sync_time[k], rec.scheduled[k] = t_sync, scheduled
             t_rx = time.perf_counter()
@@ -237,7 +255,8 @@ def run(port: MasterPort, drives: list[Drive], laws: list[AxisLaw], n: int, ts: 
                     sw = fields[obj.STATUSWORD]
                     rec.statusword[k, i] = sw
                     state = cia402.state_from_statusword(sw)
-                    if state != cia402.State.OPERATION_ENABLED:
+                    rec.enabled[i] = state == cia402.State.OPERATION_ENABLED
+                    if not rec.enabled[i]:
                         rec.stop_reason = (f"node {d.node_id}: drive left Operation Enabled "
                                            f"({state.value}, statusword 0x{sw:04X})")
                         break
@@ -290,7 +309,11 @@ def _safety_breach(safety, theta: float, ref: float | None) -> str | None:
 
 
 def zero_torque(port: MasterPort, drives: list[Drive]) -> None:
-    """One more cycle with zero torque, so the drives stop pushing before they disable."""
+    """One more cycle with zero torque, so the drives stop pushing before they disable.
+
+    Its controlword is Enable Operation: give it only to drives in Operation Enabled
+    (`Record.enabled`); to one still in the enable sequence it would be a step forward.
+    """
     for d in drives:
         port.send(d.rpdo.encode({obj.CONTROLWORD: cia402.ENABLE_OPERATION,
                                  obj.TARGET_TORQUE: 0}))

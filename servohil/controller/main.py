@@ -3,17 +3,27 @@
 Boot the drives, check identity and scaling, configure mode 10 and the watchdogs,
 enable, run the cyclic loop with delay = 1 cycle, then zero torque, quick stop,
 disable and NMT pre-operational.  Exit 0 after a clean run; 1 when the run was cut
-short (a drive faulted or went silent); 2 for bad input or a drive that cannot be used.
+short (a drive faulted or went silent); 2 for bad input or a drive that cannot be used;
+130 after SIGINT and 143 after SIGTERM (128 + the signal's number).
+
+Signals, at any moment: until the drives are started, SIGINT/SIGTERM interrupt at once
+(nothing moves yet; drives already configured still get the stop sequence), though
+never in the middle of an SDO transfer (the stop sequence needs the channel); from the
+enable sequence on they only ask the cyclic loop to end at its next cycle, and the
+stop sequence that follows (zero torque, quick stop, disable, watchdogs disarmed,
+pre-operational) is never interrupted, however many signals come.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import gc
 import json
 import os
 import signal
 import sys
+from collections.abc import Iterator
 
 import numpy as np
 
@@ -51,19 +61,96 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON summary object")
 
 
-class _Stop(Exception):
-    pass
+class _Stop(BaseException):
+    """SIGINT/SIGTERM before the drives were started (BaseException, like
+    KeyboardInterrupt, so that no ``except Exception`` on the way swallows it)."""
 
 
 class _DryRunDone(Exception):
     """The dry run has read everything it reads; nothing is enabled."""
 
 
-def _on_signal(signum, _frame):
-    raise _Stop(signal.Signals(signum).name)
+class _Signals:
+    """SIGINT and SIGTERM for the whole command.
+
+    While ``interrupting``, the first signal raises `_Stop` wherever the main thread
+    is; after that, or after `hold`, a signal is only remembered (`first`), for the
+    cyclic loop to see at its next cycle and for the exit code.
+    """
+
+    NAMES = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.first: str | None = None
+        self.interrupting = True
+        self.deferring = False
+        self._old = {s: signal.signal(s, self._on_signal) for s in self.NAMES}
+
+    def _on_signal(self, signum: int, _frame) -> None:
+        name = signal.Signals(signum).name
+        self.first = self.first or name
+        if self.interrupting and not self.deferring:
+            self.interrupting = False  # once: the stop that follows is not cut short
+            raise _Stop(name)
+
+    @contextlib.contextmanager
+    def deferred(self) -> Iterator[None]:
+        """Run the block to its end; a signal that came meanwhile interrupts right after."""
+        outer, self.deferring = self.deferring, True
+        try:
+            yield
+        finally:
+            self.deferring = outer
+            if not outer and self.first and self.interrupting:
+                self.interrupting = False
+                raise _Stop(self.first)
+
+    def hold(self) -> None:
+        """From now on a signal asks to stop; it never interrupts."""
+        self.interrupting = False
+
+    def requested(self) -> str | None:
+        return self.first
+
+    def restore(self) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
+
+
+class _Port(MasterPort):
+    """A MasterPort whose SDO transfers a signal does not cut in two: a reply left in
+    flight would answer the stop sequence's first request, which would then fail."""
+
+    def __init__(self, bus, node_ids, signals: _Signals) -> None:
+        super().__init__(bus, node_ids)
+        self.signals = signals
+
+    def read(self, node, index, subindex, data_type):
+        with self.signals.deferred():
+            return super().read(node, index, subindex, data_type)
+
+    def write(self, node, index, subindex, data_type, value) -> None:
+        with self.signals.deferred():
+            super().write(node, index, subindex, data_type, value)
+
+
+def exit_code(signal_name: str) -> int:
+    """128 + the signal's number, as a shell reports a process ended by it."""
+    return 128 + int(signal.Signals[signal_name])
 
 
 def main(args: argparse.Namespace) -> int:
+    signals = _Signals()
+    try:
+        return _main(args, signals)
+    except _Stop as stop:  # before the bus was opened: nothing was touched
+        print(f"servohil control: interrupted by {stop}; nothing was enabled", file=sys.stderr)
+        return exit_code(str(stop))
+    finally:
+        signals.restore()
+
+
+def _main(args: argparse.Namespace, signals: _Signals) -> int:
     model = machine.load(args.model)
     reference = references.get(args.reference)
     names = [a for a in ("x", "y") if a in model.axes]
@@ -83,20 +170,20 @@ def main(args: argparse.Namespace) -> int:
     # any watchdog is armed, and keep what is built out of later collections
     gc.collect()
     gc.freeze()
-    log = _open_log(args, model, names, reference, n)
-    bus = open_bus(args.bus)
-    port = MasterPort(bus, [model.axis(a).node_id for a in names])
-    if log is not None:
-        log.echoes_of(port.nodes)
-        port.on_frame = log.put
-        log.event(0, "start", " ".join(sys.argv[1:]))
-    old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    log = bus = port = None
     drives: list[master.Drive] = []
+    touched: list[master.Drive] = []  # configured (watchdogs armed): they get the stop
     rec = None
-    enabled = False
-    interrupted = None
+    cycling = False  # the cyclic phase began: a drive may be enabled
     failure: ServohilError | None = None
     try:
+        log = _open_log(args, model, names, reference, n)
+        bus = open_bus(args.bus)
+        port = _Port(bus, [model.axis(a).node_id for a in names], signals)
+        if log is not None:
+            log.echoes_of(port.nodes)
+            port.on_frame = log.put
+            log.event(0, "start", " ".join(sys.argv[1:]))
         master.boot(port, args.boot_timeout)
         for name in names:
             drives.append(master.inspect(port, model.axis(name).node_id, name))
@@ -108,36 +195,46 @@ def main(args: argparse.Namespace) -> int:
             raise _DryRunDone
         for d, law in zip(drives, laws, strict=True):
             law.quantum = d.torque_quantum if law.quantum else 0.0
+            touched.append(d)
             master.configure(port, d, 1000 if args.clock == "realtime" else 0,
                              HEARTBEAT_TIMEOUT_MS)
         port.heartbeat_period = HEARTBEAT_PERIOD_S
+        signals.hold()  # from the NMT start on, a signal ends the loop at its next cycle
         master.start(port, [d.node_id for d in drives])
-        enabled = True
         for law in laws:
             law.reset(0.0)
         cols = [("x", "y").index(d.axis) for d in drives]
+        cycling = True
         rec = cyclic.run(port, drives, laws, n, TS, args.clock == "realtime", log=log,
-                         reference=reference.at(np.arange(n) * TS)[0][:, cols])
+                         reference=reference.at(np.arange(n) * TS)[0][:, cols],
+                         stop_requested=signals.requested)
     except _DryRunDone:
         pass
-    except _Stop as stop:
-        interrupted = str(stop)
+    except _Stop:
+        pass  # signals.first says which
     except ServohilError as exc:
         failure = exc
         raise
     finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-        if enabled:
-            cyclic.zero_torque(port, drives)
-            problems = master.stop(port, [d.node_id for d in drives])
+        signals.hold()  # the stop sequence runs to its end
+        if touched:
+            if cycling:  # torque zero at the next SYNC, before the quick stop over SDO
+                cyclic.zero_torque(port, touched if rec is None else
+                                   [d for d, on in zip(drives, rec.enabled, strict=True) if on])
+            problems = master.stop(port, [d.node_id for d in touched])
             for p in problems:
                 print(f"servohil control: while stopping: {p}", file=sys.stderr)
-        port.heartbeat_period = None
-        bus.shutdown()
-        if log is not None and failure is not None:
-            log.event(0, "stop", f"error: {failure}", port.syncs)
-            log.close({"error": str(failure)})
+        if port is not None:
+            port.heartbeat_period = None
+        if bus is not None:
+            bus.shutdown()
+        if log is not None and (failure is not None or port is None):
+            log.event(0, "stop", f"error: {failure}" if failure else "interrupted",
+                      port.syncs if port is not None else 0)
+            log.close({"error": str(failure)} if failure else {"stop_reason": "interrupted"})
+    interrupted = signals.first
+    if port is None:  # interrupted while the bus was being opened
+        raise _Stop(interrupted)
     if args.dry_run and interrupted is None:
         if log is not None:
             log.event(0, "stop", "dry run", port.syncs)
@@ -153,7 +250,11 @@ def main(args: argparse.Namespace) -> int:
     if rec is not None and rec.stop_reason:
         print(f"servohil control: stopped: {rec.stop_reason}", file=sys.stderr)
         return 1
-    return 130 if interrupted == "SIGINT" else 0
+    if interrupted:
+        what = "drives stopped" if touched else "nothing was enabled"
+        print(f"servohil control: interrupted by {interrupted}; {what}", file=sys.stderr)
+        return exit_code(interrupted)
+    return 0
 
 
 def _dry_run_report(args, drives: list[master.Drive]) -> int:
