@@ -50,8 +50,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="plant integration sub-steps per period (default 10)")
     parser.add_argument("--fault", action="append", default=None, metavar="KEY=VALUE",
                         help="inject a fault (repeatable): loss=P, burst=SYNC:COUNT, "
-                             "duplicate=P, corrupt=P, sync_loss=SYNC, reset=SYNC, fault=SYNC, "
-                             "seed=S (see servohil/emulator/faults.py)")
+                             "latency=MEAN_US[:JITTER_US], duplicate=P, reorder=P, corrupt=P, "
+                             "sync_loss=SYNC, reset=SYNC, fault=SYNC, seed=S (see "
+                             "servohil/emulator/faults.py)")
     parser.add_argument("--json", action="store_true", help="print one JSON summary at exit")
     parser.add_argument("--exit-after", type=_positive(float), default=None, metavar="S",
                         help="stop after S seconds of wall time")
