@@ -24,6 +24,7 @@ import os
 import signal
 import sys
 from collections.abc import Iterator
+from dataclasses import replace
 
 import numpy as np
 
@@ -53,6 +54,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dob-discretisation", choices=("seed", "exact"), default="exact")
     p.add_argument("--quantize", choices=("round", "shaped"), default="shaped",
                    help="how the controller rounds torque to the bus's per-mille steps")
+    p.add_argument("--torque-limit", type=positive_float, default=None, metavar="NM",
+                   help="cap every axis' torque command at NM [N m]: lowers the model "
+                        "file's [axes.<name>.safety] torque_limit (default there: "
+                        "max_torque), never raises it; for a first run on a real drive")
     p.add_argument("--boot-timeout", type=positive_float, default=10.0)
     p.add_argument("--dry-run", action="store_true",
                    help="boot the drives, read identity, scaling and state back, enable "
@@ -150,8 +155,18 @@ def main(args: argparse.Namespace) -> int:
         signals.restore()
 
 
+def capped(model: machine.Machine, torque_limit: float | None) -> machine.Machine:
+    """``model`` with every axis' safety torque limit lowered to ``torque_limit`` [N m]."""
+    if torque_limit is None:
+        return model
+    axes = {name: replace(a, safety=replace(a.safety,
+                                             torque_limit=min(a.torque_limit, torque_limit)))
+            for name, a in model.axes.items()}
+    return replace(model, axes=axes)
+
+
 def _main(args: argparse.Namespace, signals: _Signals) -> int:
-    model = machine.load(args.model)
+    model = capped(machine.load(args.model), args.torque_limit)
     reference = references.get(args.reference)
     names = [a for a in ("x", "y") if a in model.axes]
     laws = [AxisLaw(model.axis(name),
@@ -239,7 +254,7 @@ def _main(args: argparse.Namespace, signals: _Signals) -> int:
         if log is not None:
             log.event(0, "stop", "dry run", port.syncs)
             log.close({"dry_run": [d.as_dict() for d in drives]})
-        return _dry_run_report(args, drives)
+        return _dry_run_report(args, drives, model)
     summary = _summary(args, model, reference, drives, laws, rec, port)
     if interrupted:
         summary["stop_reason"] = f"interrupted by {interrupted}"
@@ -257,16 +272,24 @@ def _main(args: argparse.Namespace, signals: _Signals) -> int:
     return 0
 
 
-def _dry_run_report(args, drives: list[master.Drive]) -> int:
-    found = [{**d.as_dict(), "cia402": d.state} for d in drives]
+def _dry_run_report(args, drives: list[master.Drive], model: machine.Machine) -> int:
+    """What was read back, and the torque limit an enabled run would command within."""
+    found = []
+    for d in drives:
+        limit = model.axis(d.axis).torque_limit
+        found.append({**d.as_dict(), "cia402": d.state, "torque_limit_nm": limit,
+                      "torque_limit_permille": int(limit / d.torque_quantum)})
     if args.json:
         print(json.dumps({"dry_run": True, "drives": found}, sort_keys=True))
     else:
         for d in found:
             print(f"node {d['node_id']} ({d['axis']}): {d['name']}, device type "
-                  f"{d['device_type']}, modes {d['supported_modes']}, "
-                  f"{d['counts_per_rev']} counts/rev, rated {d['rated_torque_mNm']} mN m, "
-                  f"max {d['max_torque_permille']} per mille, {d['cia402']}")
+                  f"{d['device_type']}, modes {d['supported_modes']}, identity (vendor/product/"
+                  f"revision/serial) {'/'.join(d['identity'])}, {d['counts_per_rev']} "
+                  f"counts/rev, rated {d['rated_torque_mNm']} mN m, max "
+                  f"{d['max_torque_permille']} per mille, "
+                  f"{d['cia402']}; our torque limit {d['torque_limit_nm']:g} N m = "
+                  f"{d['torque_limit_permille']} per mille")
         print("dry run: nothing was enabled")
     return 0
 
@@ -312,7 +335,9 @@ def _summary(args, model, reference, drives, laws, rec, port: MasterPort) -> dic
                        "quantize": args.quantize,
                        "dob": {law.axis.name: law.settings.dob for law in laws},
                        "dob_gain": args.dob_gain,
-                       "dob_discretisation": args.dob_discretisation, "bus": args.bus}
+                       "dob_discretisation": args.dob_discretisation, "bus": args.bus,
+                       "torque_limit_nm": {law.axis.name: law.axis.torque_limit
+                                           for law in laws}}
     return out
 
 
