@@ -16,6 +16,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 
 from servohil.protocol.bus import multicast_spec, open_bus
@@ -102,3 +103,46 @@ def test_sigkill_controller_faults_the_drives(clock, emcy_code, timeout_s, tmp_p
     print(f"{clock}: controller.mcap finished by its writer: {syncs_logged} SYNCs logged, "
           f"{syncs_seen} heard before the kill")
     assert syncs_logged >= syncs_seen - 2
+
+
+@pytest.mark.parametrize("clock", ["realtime", "lockstep"])
+def test_sigkill_emulator_stops_the_controller_within_10_cycles(clock, tmp_path):
+    """The drives fall silent: the controller bridges at most 10 cycles, then stops with
+    a one-line reason, a finished log holding the stop, and a non-zero exit."""
+    spec = multicast_spec(f"test-kill-emu-{os.getpid()}-{next(_runs)}")
+    listener = open_bus(spec)
+    emulator = subprocess.Popen([sys.executable, "-m", "servohil", "emulate", "--bus", spec,
+                                 "--clock", clock, "--no-record"], stdout=subprocess.DEVNULL,
+                                stderr=subprocess.PIPE, text=True, start_new_session=True)
+    controller = None
+    try:
+        time.sleep(0.5)
+        controller = _start("control", "--bus", spec, "--clock", clock, "--duration", "60",
+                            "--log-dir", str(tmp_path), "--json")
+        enabled, end = 0, time.monotonic() + 60
+        while enabled < 400 and time.monotonic() < end:
+            msg = listener.recv(timeout=1.0)
+            if (msg is not None and msg.arbitration_id in (0x181, 0x182)
+                    and int.from_bytes(msg.data[:2], "little") & 0x6F == 0x27):
+                enabled += 1
+        assert enabled >= 400, "the run never got going"
+        os.killpg(emulator.pid, signal.SIGKILL)
+        _, err = controller.communicate(timeout=60)
+    finally:
+        for p in (controller, emulator):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait()
+        listener.shutdown()
+    assert controller.returncode not in (0, None)
+    lines = [ln for ln in err.strip().splitlines() if ln]
+    assert len(lines) == 1 and "no TPDO for 10 cycles" in lines[0], err
+    assert "Traceback" not in err
+    log = reader.read(tmp_path / "controller.mcap")
+    assert log.finished
+    measured = log["/controller/axis/x"]["measured"].astype(bool)
+    tail = len(measured) - int(np.flatnonzero(measured)[-1]) - 1  # unmeasured at the end
+    print(f"{clock}: emulator killed; the controller stopped after {tail} unanswered cycles")
+    assert tail <= 10
+    events = log["/controller/events"].data
+    assert events[-1]["name"] == "stop" and "no TPDO" in events[-1]["detail"]

@@ -191,6 +191,7 @@ def _main(args: argparse.Namespace, signals: _Signals) -> int:
     rec = None
     cycling = False  # the cyclic phase began: a drive may be enabled
     failure: ServohilError | None = None
+    problems: list[str] = []  # met by the stop sequence: reported on the one stderr line
     try:
         log = _open_log(args, model, names, reference, n)
         bus = open_bus(args.bus)
@@ -212,7 +213,7 @@ def _main(args: argparse.Namespace, signals: _Signals) -> int:
             law.quantum = d.torque_quantum if law.quantum else 0.0
             touched.append(d)
             master.configure(port, d, 1000 if args.clock == "realtime" else 0,
-                             HEARTBEAT_TIMEOUT_MS)
+                             HEARTBEAT_TIMEOUT_MS, model.axis(d.axis).safety)
         port.heartbeat_period = HEARTBEAT_PERIOD_S
         signals.hold()  # from the NMT start on, a signal ends the loop at its next cycle
         master.start(port, [d.node_id for d in drives])
@@ -237,8 +238,8 @@ def _main(args: argparse.Namespace, signals: _Signals) -> int:
                 cyclic.zero_torque(port, touched if rec is None else
                                    [d for d, on in zip(drives, rec.enabled, strict=True) if on])
             problems = master.stop(port, [d.node_id for d in touched])
-            for p in problems:
-                print(f"servohil control: while stopping: {p}", file=sys.stderr)
+            if problems and failure is not None:  # one line: the failure, then these
+                failure.args = (f"{failure}; while stopping: {'; '.join(problems)}",)
         if port is not None:
             port.heartbeat_period = None
         if bus is not None:
@@ -256,18 +257,21 @@ def _main(args: argparse.Namespace, signals: _Signals) -> int:
             log.close({"dry_run": [d.as_dict() for d in drives]})
         return _dry_run_report(args, drives, model)
     summary = _summary(args, model, reference, drives, laws, rec, port)
+    if problems:
+        summary["stop_problems"] = problems
     if interrupted:
         summary["stop_reason"] = f"interrupted by {interrupted}"
     if log is not None:
         log.event(0, "stop", summary.get("stop_reason") or "end", port.syncs)
         summary["recording"] = log.close(summary)
     print(json.dumps(summary, sort_keys=True) if args.json else _human(summary))
+    also = f"; while stopping: {'; '.join(problems)}" if problems else ""
     if rec is not None and rec.stop_reason:
-        print(f"servohil control: stopped: {rec.stop_reason}", file=sys.stderr)
+        print(f"servohil control: stopped: {rec.stop_reason}{also}", file=sys.stderr)
         return 1
     if interrupted:
         what = "drives stopped" if touched else "nothing was enabled"
-        print(f"servohil control: interrupted by {interrupted}; {what}", file=sys.stderr)
+        print(f"servohil control: interrupted by {interrupted}; {what}{also}", file=sys.stderr)
         return exit_code(interrupted)
     return 0
 
