@@ -32,6 +32,14 @@ def _start(*args: str) -> subprocess.Popen:
                             stderr=subprocess.PIPE, text=True)
 
 
+def _end(listener, *procs) -> None:
+    for p in procs:
+        if p is not None and p.poll() is None:
+            p.kill()
+            p.wait()
+    listener.shutdown()
+
+
 @pytest.mark.parametrize("clock, emcy_code, timeout_s", [
     ("realtime", 0x8100, SYNC_TIMEOUT_S),
     ("lockstep", 0x8130, HEARTBEAT_TIMEOUT_S),
@@ -76,11 +84,7 @@ def test_sigkill_controller_faults_the_drives(clock, emcy_code, timeout_s, tmp_p
         emulator.send_signal(signal.SIGTERM)
         out, err = emulator.communicate(timeout=30)
     finally:
-        for p in (controller, emulator):
-            if p is not None and p.poll() is None:
-                p.kill()
-                p.wait()
-        listener.shutdown()
+        _end(listener, controller, emulator)
     assert emulator.returncode == 0, err
     assert set(emcy) == {1, 2}, f"no EMCY from both drives: {emcy}"
     summary = json.loads(out)
@@ -129,11 +133,7 @@ def test_sigkill_emulator_stops_the_controller_within_10_cycles(clock, tmp_path)
         os.killpg(emulator.pid, signal.SIGKILL)
         _, err = controller.communicate(timeout=60)
     finally:
-        for p in (controller, emulator):
-            if p is not None and p.poll() is None:
-                p.kill()
-                p.wait()
-        listener.shutdown()
+        _end(listener, controller, emulator)
     assert controller.returncode not in (0, None)
     lines = [ln for ln in err.strip().splitlines() if ln]
     assert len(lines) == 1 and "no TPDO for 10 cycles" in lines[0], err
