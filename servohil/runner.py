@@ -18,6 +18,7 @@ import subprocess
 import sys
 import time
 
+from servohil.argtypes import positive_int
 from servohil.errors import ServohilError
 from servohil.protocol.bus import multicast_spec
 from servohil.telemetry.common import CONTROLLER_FILE, EMULATOR_FILE, new_run_id, run_directory
@@ -45,6 +46,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dob-gain", choices=("poly", "exact"), default="poly")
     p.add_argument("--dob-discretisation", choices=("seed", "exact"), default="exact")
     p.add_argument("--quantize", choices=("round", "shaped"), default="shaped")
+    p.add_argument("--max-missing", type=positive_int, default=None, metavar="N",
+                   help="the controller's bound on TPDOs missing in a row (see servohil "
+                        "control)")
     p.add_argument("--log-dir", default=None,
                    help="where the run's recordings go (default: logs/<run-id>/)")
     p.add_argument("--no-record", action="store_true", help="write no recordings")
@@ -137,6 +141,8 @@ def main(args: argparse.Namespace) -> int:
                       args.dob_discretisation, "--quantize", args.quantize, "--json"]
     if args.dob:
         controller_cmd += ["--dob", args.dob]
+    if args.max_missing:
+        controller_cmd += ["--max-missing", str(args.max_missing)]
     controller_cmd += log_args
     live = None
     if args.rerun or args.rerun_connect or args.rerun_save:

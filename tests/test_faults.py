@@ -104,3 +104,13 @@ def test_bad_fault_spec_is_one_line_exit_2(command, spec, needle):
     assert r.stdout == ""
     assert len(r.stderr.strip().splitlines()) == 1 and needle in r.stderr, r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_max_missing_sets_how_long_a_loss_is_bridged():
+    """A 5-SYNC burst is bridged by default (10) and ends the run with --max-missing 3."""
+    bridged = _run("--fault", "burst=500:5", "--no-record")
+    assert bridged.returncode == 0, bridged.stderr
+    assert json.loads(bridged.stdout)["bridged_tpdo"] == 10  # 5 SYNCs, two drives
+    stopped = _run("--fault", "burst=500:5", "--max-missing", "3", "--no-record")
+    assert stopped.returncode == 1
+    assert "no TPDO for 3 cycles in a row" in stopped.stderr.strip().splitlines()[-1]

@@ -42,6 +42,7 @@ from servohil.protocol import objects as obj
 
 SPIN_S = 3e-4  # wait on the bus until this long before a SYNC, then spin
 LOCKSTEP_TPDO_TIMEOUT_S = 0.5
+MAX_MISSING = 10  # cycles without a drive's TPDO before a safe stop (issue: within 10)
 # EMCYs after which the drive goes on: error reset, and "PDO not processed" (the drive
 # dropped one malformed PDO, CiA 301 7.2.7.1); any other EMCY ends the run
 NOT_FATAL_EMCY = frozenset({0x0000, 0x8210, 0x8220})
@@ -212,7 +213,7 @@ def _enable(cyc: _Cycle, timeout: float, enabled: list[bool],
 
 
 def run(port: MasterPort, drives: list[Drive], laws: list[AxisLaw], n: int, ts: float,
-        realtime: bool, max_missing: int = 10, enable_timeout: float = 2.0,
+        realtime: bool, max_missing: int = MAX_MISSING, enable_timeout: float = 2.0,
         reference: np.ndarray | None = None,
         log=None, stop_requested: Callable[[], str | None] = lambda: None) -> Record:
     """The enable phase and ``n`` control cycles.  ``log`` (a recorder with ``put`` and

@@ -28,7 +28,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from servohil.argtypes import positive_float
+from servohil.argtypes import positive_float, positive_int
 from servohil.controller import cyclic, master, references
 from servohil.controller.busio import MasterPort
 from servohil.controller.law import TS, AxisLaw, settings_for
@@ -58,6 +58,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="cap every axis' torque command at NM [N m]: lowers the model "
                         "file's [axes.<name>.safety] torque_limit (default there: "
                         "max_torque), never raises it; for a first run on a real drive")
+    p.add_argument("--max-missing", type=positive_int, default=cyclic.MAX_MISSING, metavar="N",
+                   help="stop safely after N cycles in a row without a drive's TPDO (fewer "
+                        "are bridged from the observer; default %(default)s)")
     p.add_argument("--boot-timeout", type=positive_float, default=10.0)
     p.add_argument("--dry-run", action="store_true",
                    help="boot the drives, read identity, scaling and state back, enable "
@@ -221,7 +224,8 @@ def _main(args: argparse.Namespace, signals: _Signals) -> int:
             law.reset(0.0)
         cols = [("x", "y").index(d.axis) for d in drives]
         cycling = True
-        rec = cyclic.run(port, drives, laws, n, TS, args.clock == "realtime", log=log,
+        rec = cyclic.run(port, drives, laws, n, TS, args.clock == "realtime",
+                         max_missing=args.max_missing, log=log,
                          reference=reference.at(np.arange(n) * TS)[0][:, cols],
                          stop_requested=signals.requested)
     except _DryRunDone:
