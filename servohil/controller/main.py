@@ -201,7 +201,7 @@ def _main(args: argparse.Namespace, signals: _Signals) -> int:
         port = _Port(bus, [model.axis(a).node_id for a in names], signals)
         if log is not None:
             log.echoes_of(port.nodes)
-            port.on_frame = log.put
+            port.on_frame = log.frame
             log.event(0, "start", " ".join(sys.argv[1:]))
         master.boot(port, args.boot_timeout)
         for name in names:

@@ -31,7 +31,14 @@ from servohil.controller.contour import ContourPath
 from servohil.protocol import cia402, frames
 from servohil.protocol import objects as obj
 from servohil.telemetry import schemas
-from servohil.telemetry.common import TimeBase, bus_time_ns, frame_payload, open_recorder
+from servohil.telemetry.common import (
+    TimeBase,
+    bus_time_ns,
+    frame_message,
+    frame_payload,
+    frame_record,
+    open_recorder,
+)
 
 TWO_PI = 2.0 * math.pi
 CONTOUR_BATCH = 100
@@ -92,6 +99,10 @@ class ControllerLog:
             ids |= {0x200 + n, 0x600 + n}
         self.rec.update(echo_ids=frozenset(ids))
 
+    def frame(self, item: tuple) -> None:
+        """The bus port's hook: (direction, t, syncs, can.Message) → the recorder."""
+        self.put((item[0], item[1], item[2], frame_record(item[3])))
+
     def event(self, node: int, name: str, detail="", syncs: int = 0) -> None:
         self.put(("event", time.perf_counter(), syncs, node, name, str(detail)))
 
@@ -117,14 +128,14 @@ class ControllerLog:
         return ()
 
     def _frame(self, item: tuple):
-        direction, t, syncs, msg = item
+        direction, t, syncs, r = item
         lt = self.tb.at(t, syncs)
-        if direction == "rx" and msg.arbitration_id in self.echo_ids:
+        if direction == "rx" and r[0] in self.echo_ids:
             self.echoes += 1
             return ()
         out = [(self.c_tx if direction == "tx" else self.c_rx, lt,
-                bus_time_ns(msg, lt) if not self.tb.lockstep else lt, frame_payload(msg))]
-        ev = self._frame_event(direction, msg)
+                bus_time_ns(r, lt) if not self.tb.lockstep else lt, frame_payload(r))]
+        ev = self._frame_event(direction, frame_message(r))
         if ev is not None:
             out.append((self.c_event, lt, lt, schemas.EVENT.encode(*ev)))
         return out

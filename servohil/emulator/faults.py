@@ -36,6 +36,7 @@ an event of the drive it concerns, so the log holds it.
 
 from __future__ import annotations
 
+import functools
 import random
 from dataclasses import dataclass
 
@@ -66,8 +67,9 @@ class FaultPlan:
     def __post_init__(self) -> None:
         self.rng = random.Random(self.seed)
 
-    @property
+    @functools.cached_property
     def active(self) -> bool:
+        """Any fault planned (asked at every SYNC: computed once)."""
         return self != FaultPlan(seed=self.seed)
 
     def sync_lost(self, sync: int) -> bool:

@@ -54,16 +54,30 @@ class TimeBase:
         return self.offset_ns + round(t_mono * 1e9)
 
 
-def frame_payload(msg: can.Message) -> bytes:
-    """A python-can message in the CanFrame schema (the fields of can_msgs/Frame)."""
-    return schemas.CAN_FRAME.struct.pack(msg.arbitration_id, msg.is_remote_frame,
-                                         msg.is_extended_id, msg.is_error_frame, msg.dlc,
-                                         bytes(msg.data[:8]))
+FrameRecord = tuple[int, bool, bool, bool, int, bytes, float]
+"""(id, is_rtr, is_extended, is_error, dlc, data, timestamp): a frame as the loops hand it
+to the recorder; it pickles ~10x faster than a can.Message (0.3 against 3.5 µs)."""
 
 
-def bus_time_ns(msg: can.Message, fallback: int) -> int:
+def frame_record(msg: can.Message) -> FrameRecord:
+    return (msg.arbitration_id, msg.is_remote_frame, msg.is_extended_id, msg.is_error_frame,
+            msg.dlc, bytes(msg.data), msg.timestamp)
+
+
+def frame_message(r: FrameRecord) -> can.Message:
+    """The can.Message again (in the writer process, for the frame decoders)."""
+    return can.Message(arbitration_id=r[0], is_remote_frame=r[1], is_extended_id=r[2],
+                       is_error_frame=r[3], dlc=r[4], data=r[5], timestamp=r[6], check=False)
+
+
+def frame_payload(r: FrameRecord) -> bytes:
+    """A frame in the CanFrame schema (the fields of can_msgs/Frame)."""
+    return schemas.CAN_FRAME.struct.pack(r[0], r[1], r[2], r[3], r[4], r[5][:8])
+
+
+def bus_time_ns(r: FrameRecord, fallback: int) -> int:
     """The bus's own timestamp of a frame (python-can, seconds since the epoch) in ns."""
-    ts = msg.timestamp
+    ts = r[6]
     return round(ts * 1e9) if ts and ts > 1e9 else fallback
 
 

@@ -23,11 +23,19 @@ import math
 import struct
 import time
 
+import numpy as np
+
 from servohil.plant import dynamics
 from servohil.plant.effects.base import Terms
 from servohil.protocol import objects as obj
 from servohil.telemetry import schemas
-from servohil.telemetry.common import TimeBase, bus_time_ns, frame_payload, open_recorder
+from servohil.telemetry.common import (
+    TimeBase,
+    bus_time_ns,
+    frame_payload,
+    frame_record,
+    open_recorder,
+)
 
 SYNC = 0x080
 
@@ -97,10 +105,10 @@ class EmulatorLog:
             if direction == "rx" and msg.arbitration_id in emulator._produced:
                 self.echoes += 1  # our own frame, looped back by a multicast bus
                 return
-            put((direction, now, msg))
+            put((direction, now, frame_record(msg)))
 
         def on_sync(now, put=self.put, nodes=emulator._node_list, kick=self.rec.kick):
-            put(("sync", now, tuple((n.node_id, n.syncs, n.plant_time, n.plant.copy(),
+            put(("sync", now, tuple((n.node_id, n.syncs, n.plant_time, n.plant.tolist(),
                                      n.torque_nm, n.torque_permille,
                                      n.values.get_int(*obj.POSITION_ACTUAL)) for n in nodes)))
             kick()
@@ -123,12 +131,12 @@ class EmulatorLog:
     def _translate(self, item: tuple):
         kind = item[0]
         if kind == "rx" or kind == "tx":
-            _, now, msg = item
-            if kind == "rx" and msg.arbitration_id == SYNC:
+            _, now, r = item
+            if kind == "rx" and r[0] == SYNC:
                 self.syncs += 1
             lt = self.tb.at(now, self.syncs)
-            pub = lt if self.tb.lockstep else bus_time_ns(msg, lt)
-            return [(self.c_rx if kind == "rx" else self.c_tx, lt, pub, frame_payload(msg))]
+            pub = lt if self.tb.lockstep else bus_time_ns(r, lt)
+            return [(self.c_rx if kind == "rx" else self.c_tx, lt, pub, frame_payload(r))]
         if kind == "sync":
             return self._truth(item)
         if kind == "event":
@@ -141,7 +149,8 @@ class EmulatorLog:
         _, now, nodes = item
         lt = self.tb.at(now, self.syncs)
         out = []
-        for node_id, syncs, plant_time, state, torque, permille, counts in nodes:
+        for node_id, syncs, plant_time, values, torque, permille, counts in nodes:
+            state = np.asarray(values, dtype=float)
             c_truth, c_eff, effects, _r = self.axes[node_id]
             p, tab = self.params[node_id]
             try:

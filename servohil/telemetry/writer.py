@@ -44,7 +44,6 @@ BATCH_AGE_S = 0.2  # ... or when it is this old (phases of a run without kicks)
 BUFFER_CAP = 256 << 20  # bytes of pickled batches waiting for the pipe; beyond: dropped
 PIPE_SIZE = 1 << 20  # asked of the kernel (F_SETPIPE_SZ); capped by fs.pipe-max-size
 CLOSE_TIMEOUT_S = 120.0  # for the writer process to write its backlog and finish
-WRITER_NICE = 10  # below the loop: a waking loop preempts a busy writer
 _F_SETPIPE_SZ = getattr(fcntl, "F_SETPIPE_SZ", 1031)
 _HEADER = 4  # bytes of batch length before each pickled batch
 
@@ -54,6 +53,19 @@ message's index in the file, so frames of several channels can be merged in file
 Translate = Callable[[tuple], Iterable[Message]]
 
 _live: weakref.WeakSet[Recorder] = weakref.WeakSet()  # their pipe ends close in a new child
+
+
+def _background() -> None:
+    """SCHED_IDLE for the writer process: the scheduler preempts it at once for any
+    normal task that wakes (a loop answering a SYNC).  A merely niced writer is not
+    preempted before its time slice ends under EEVDF, which delayed the loops by up to
+    a slice (measured: SYNC period error p99 ~1.2 ms with nice 10, against ~0.2 ms
+    without recording).  Nice 19 where SCHED_IDLE is not available."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    except (AttributeError, OSError):
+        with contextlib.suppress(OSError):
+            os.nice(19)
 
 
 class Recorder:
@@ -197,8 +209,7 @@ class Recorder:
     def _serve(self, rfd: int, result_fd: int) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):  # the parent decides when to stop
             signal.signal(sig, signal.SIG_IGN)
-        with contextlib.suppress(OSError):
-            os.nice(WRITER_NICE)
+        _background()
         owner = getattr(self.translate, "__self__", None)
         buf = bytearray()
         summary: dict | None = None
