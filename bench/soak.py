@@ -15,9 +15,10 @@ them forks for its recording).  At the end it prints:
   sent before the other had started are told apart: boot-ups), received by the other,
   lost on the way.  For the TPDOs also: due (one per drive per
   SYNC the emulator took), dropped by the injected loss (its ``fault_injected``
-  events), and on the controller's side per control cycle: measured, or bridged; a
-  bridged cycle is an injected loss, a late TPDO (counted by the controller), or one
-  lost on the way, and the remainder of that sum is printed as ``unaccounted`` (0:
+  events) or withheld because the emulator handled the SYNC late (``tpdo_withheld``),
+  and on the controller's side per control cycle: measured, or bridged; a bridged cycle
+  is an injected loss, a withheld or late TPDO (counted by the controller; one that
+  arrived before its SYNC went out is refused, ``tpdo_late``), or one lost on the way, and the remainder of that sum is printed as ``unaccounted`` (0:
   every frame accounted for).
 """
 
@@ -174,10 +175,11 @@ def _frames(log_dir: str, summary: dict) -> dict:
     return out
 
 
-def _emulator_tpdos(emu) -> tuple[dict[int, list[tuple[int, bytes]]], dict[int, list[int]]]:
-    """Per drive, in the order sent: (SYNC number answered, data) of every TPDO, and the
-    SYNC numbers whose TPDO the injected loss dropped.  File order dates both: the
-    emulator logs each SYNC as it takes it, then that SYNC's events and TPDOs."""
+def _emulator_tpdos(emu) -> tuple[dict, dict, dict]:
+    """Per drive, in the order sent: (SYNC number answered, data) of every TPDO; the SYNC
+    numbers whose TPDO the injected loss dropped; and those whose TPDO the emulator
+    withheld because it handled the SYNC too late (``tpdo_withheld`` events).  File order
+    dates them: the emulator logs each SYNC as it takes it, then its events and TPDOs."""
     rx, tx, ev = emu["/can/rx"], emu["/can/tx"], emu["/emulator/events"]
     items = [(int(q), 0, 0, b"") for q, cob in zip(rx.sequence, rx["id"], strict=True)
              if cob == 0x080]
@@ -188,17 +190,23 @@ def _emulator_tpdos(emu) -> tuple[dict[int, list[tuple[int, bytes]]], dict[int, 
               for q, d in zip(ev.sequence, ev.data, strict=True)
               if d["name"] == "fault_injected" and d["detail"].startswith("TPDO")
               and "loss" in d["detail"]]
+    items += [(int(q), 3, int(d["node"]), b"")
+              for q, d in zip(ev.sequence, ev.data, strict=True)
+              if d["name"] == "tpdo_withheld"]
     sent: dict[int, list[tuple[int, bytes]]] = {}
     lost: dict[int, list[int]] = {}
+    withheld: dict[int, list[int]] = {}
     sync = 0
     for _q, kind, node, data in sorted(items):
         if kind == 0:
             sync += 1
         elif kind == 1:
             sent.setdefault(node, []).append((sync, data))
-        else:
+        elif kind == 2:
             lost.setdefault(node, []).append(sync)
-    return sent, lost
+        else:
+            withheld.setdefault(node, []).append(sync)
+    return sent, lost, withheld
 
 
 def _controller_use(ctl, answered: dict[int, list[int]], first: int, cycles: int) -> dict:
@@ -207,20 +215,31 @@ def _controller_use(ctl, answered: dict[int, list[int]], first: int, cycles: int
     RPDOs is the cycle's measurement, a further one is ignored, one after them (while
     idle) is late.  ``answered`` (from the emulator's log: the SYNC each TPDO answered,
     in order) tells a measurement on time from a stale one (an older SYNC's TPDO)."""
-    tx, rx = ctl["/can/tx"], ctl["/can/rx"]
+    tx, rx, ev = ctl["/can/tx"], ctl["/can/rx"], ctl["/controller/events"]
     items = [(int(q), 0 if cob == 0x080 else 1, int(cob) & 0x7F)
              for q, cob in zip(tx.sequence, tx["id"], strict=True)
              if cob == 0x080 or int(cob) & 0x780 == 0x200]
     items += [(int(q), 2, int(cob) & 0x7F)
               for q, cob in zip(rx.sequence, rx["id"], strict=True)
               if int(cob) & 0x780 == 0x180]
+    marks = [(int(q), 3, int(d["node"])) for q, d in zip(ev.sequence, ev.data, strict=True)
+             if d["name"] == "tpdo_late"]
+    # the controller's tpdo_late event follows the TPDO it refused (one that arrived
+    # before the cycle's SYNC went out): mark that reception
+    refused: set[int] = set()
+    last_rx: dict[int, int] = {}
+    for q, kind, node in sorted(items + marks):
+        if kind == 2:
+            last_rx[node] = q
+        elif kind == 3 and node in last_rx:
+            refused.add(last_rx.pop(node))
     fate: dict[tuple[int, int], str] = {}  # (node, SYNC answered) -> what became of it
     used: dict[tuple[int, int], int] = {}  # (node, the cycle's SYNC) -> SYNC answered
     count: Counter = Counter()
     stale: Counter = Counter()  # SYNCs behind -> measurements
     index: Counter = Counter()
     sync, collecting, got = 0, False, set()
-    for _q, kind, node in sorted(items):
+    for q, kind, node in sorted(items):
         if kind == 0:
             sync, collecting, got = sync + 1, True, set()
             continue
@@ -232,6 +251,8 @@ def _controller_use(ctl, answered: dict[int, list[int]], first: int, cycles: int
         index[node] += 1
         if not first <= sync < first + cycles:
             what = "outside the control cycles"
+        elif q in refused:
+            what = "late (arrived before its SYNC went out)"
         elif collecting and node not in got:
             got.add(node)
             used[(node, sync)] = j
@@ -251,7 +272,7 @@ def _tpdo_accounting(ctl, emu, summary: dict) -> dict:
     """Every TPDO: owed by the emulator (one per drive per SYNC it took), sent or dropped
     by the injected loss, received unchanged and in order, and what the controller did
     with it; every control cycle's slot: measured (on time or stale) or bridged, and why."""
-    sent, lost = _emulator_tpdos(emu)
+    sent, lost, withheld = _emulator_tpdos(emu)
     rx = ctl["/can/rx"]
     ids = np.asarray(rx["id"], dtype=np.int64)
     data = np.asarray(rx["data"])
@@ -259,13 +280,14 @@ def _tpdo_accounting(ctl, emu, summary: dict) -> dict:
     first = int(ctl[axes[0]]["sync_index"][0]) + 1  # the SYNC number of cycle 0
     cycles = len(ctl[axes[0]])
     per_drive = {}
-    for node in sorted(set(sent) | set(lost)):
-        answers = [j for j, _ in sent.get(node, [])] + lost.get(node, [])
+    for node in sorted(set(sent) | set(lost) | set(withheld)):
+        answers = [j for j, _ in sent.get(node, [])] + lost.get(node, []) + withheld.get(node, [])
         span = max(answers) - min(answers) + 1 if answers else 0
         got = [bytes(d) for d in data[ids == 0x180 + node]]
         per_drive[str(node)] = {
             "syncs": span, "sent": len(sent.get(node, [])),
             "injected_loss": len(lost.get(node, [])),
+            "withheld_late": len(withheld.get(node, [])),
             "unaccounted_at_emulator": abs(span - len(answers))
             + len(answers) - len(set(answers)),
             "received": len(got),
@@ -277,6 +299,7 @@ def _tpdo_accounting(ctl, emu, summary: dict) -> dict:
     for i, a in enumerate(axes):
         node = int((nodes.get(a.rsplit("/", 1)[1]) or {}).get("node_id", i + 1))
         lost_at = set(lost.get(node, []))
+        withheld_at = set(withheld.get(node, []))
         for k, measured in enumerate(np.asarray(ctl[a]["measured"], bool).tolist()):
             j = first + k
             mismatch += measured != ((node, j) in use["used"])
@@ -285,10 +308,13 @@ def _tpdo_accounting(ctl, emu, summary: dict) -> dict:
                       else "measured stale"] += 1
             elif j in lost_at:
                 slots["bridged: injected loss"] += 1
+            elif j in withheld_at:
+                slots["bridged: withheld by the emulator (SYNC handled late)"] += 1
             else:
                 slots[f"bridged: its TPDO was {use['fate'].get((node, j), 'never seen')}"] += 1
     late = int(summary.get("late_tpdo", 0))
-    seen_late = use["count"]["late (dropped while idle)"]
+    seen_late = (use["count"]["late (dropped while idle)"]
+                 + use["count"]["late (arrived before its SYNC went out)"])
     return {"per_drive": per_drive, "control_cycles": cycles,
             "slots": dict(sorted(slots.items())), "received": dict(sorted(use["count"].items())),
             "stale_by_syncs": {str(k): v for k, v in sorted(use["stale"].items())},
@@ -327,7 +353,8 @@ def _report(r: dict) -> str:
         t = f["tpdo"]
         for node, n in t["per_drive"].items():
             lines.append(f"  node {node} TPDOs: {n['syncs']} SYNCs = sent {n['sent']} + "
-                         f"injected loss {n['injected_loss']} (unaccounted "
+                         f"injected loss {n['injected_loss']}, withheld late "
+                         f"{n['withheld_late']} (unaccounted "
                          f"{n['unaccounted_at_emulator']}); received {n['received']}, "
                          f"unchanged and in order: {n['received_unchanged_in_order']}")
         lines.append("  TPDOs received, what the controller did with them: " + ", ".join(

@@ -15,6 +15,10 @@ Enabled through the controlword in RPDO1 (CiA 402 6.3: fault reset on a rising b
 shutdown, switch on, enable operation), with zero torque; SYNC therefore runs from the
 moment the drives are operational, as their SYNC watchdog expects.
 
+A TPDO counts for cycle k only if it arrived after SYNC k went out (realtime: by the bus's
+receive timestamp, where it is on the wall clock); an earlier one answered a previous SYNC
+late and is counted as late, never taken for a fresh position.
+
 An isolated missing TPDO is bridged with the observer's own prediction (counted);
 ``max_missing`` in a row, a drive leaving Operation Enabled, an unexpected boot-up, an
 EMCY other than the informational ones (error reset, PDO length), or a position outside
@@ -133,8 +137,10 @@ def next_controlword(state: cia402.State, previous: int) -> int:
 class _Cycle:
     """The SYNC schedule and the TPDO collection shared by the enable and control phases."""
 
-    def __init__(self, port: MasterPort, drives: list[Drive], ts: float, realtime: bool):
+    def __init__(self, port: MasterPort, drives: list[Drive], ts: float, realtime: bool,
+                 log=None):
         self.port, self.drives, self.ts, self.realtime = port, drives, ts, realtime
+        self.log = log
         self.by_cob = {d.tpdo.cob_id: i for i, d in enumerate(drives)}
         self.sync = frames.encode_sync()
         self.t0 = time.perf_counter() + 2 * ts
@@ -151,6 +157,7 @@ class _Cycle:
             self._idle_until(scheduled)
         elif self.missed_last:
             self.late_tpdo += self.port.drain()
+        wall = time.time()
         t_sync = time.perf_counter()
         self.port.send(self.sync)
         got: dict[int, dict] = {}
@@ -164,6 +171,12 @@ class _Cycle:
                 break
             i = self.by_cob.get(msg.arbitration_id)
             if i is None or i in got:
+                continue
+            if self.realtime and 0.0 < wall - msg.timestamp < 1.0:
+                self.late_tpdo += 1  # received before this SYNC went out: a late answer
+                if self.log is not None:
+                    self.log.event(msg.arbitration_id & 0x7F, "tpdo_late",
+                                   "received before the SYNC went out", self.port.syncs)
                 continue
             try:
                 got[i] = self.drives[i].tpdo.decode(msg)
@@ -228,7 +241,7 @@ def run(port: MasterPort, drives: list[Drive], laws: list[AxisLaw], n: int, ts: 
     if realtime:
         _realtime_setup()
     gc.disable()  # the caller has collected and frozen the heap before arming any watchdog
-    cyc = _Cycle(port, drives, ts, realtime)
+    cyc = _Cycle(port, drives, ts, realtime, log)
     try:
         rec.stop_reason = _enable(cyc, enable_timeout, rec.enabled, stop_requested)
         emcy_seen = len(port.emcy)

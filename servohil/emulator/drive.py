@@ -467,6 +467,8 @@ class DriveNode:
         if self._plant_wall is None:
             return
         elapsed = now - self._plant_wall
+        if elapsed < 0.0 and self.clock.realtime:  # stamped before the last step: no step
+            return
         cycle = self.values.get_int(*obj.COMMUNICATION_CYCLE_PERIOD)
         dt, nsub = self.clock.interval(cycle, elapsed)
         if self.clock.realtime and elapsed > MAX_REALTIME_STEP_S:

@@ -9,6 +9,13 @@ The loop blocks in `bus.recv(timeout)` until the next timer (heartbeat, watchdog
 most MAX_WAIT_S, never polling with timeout 0. On SYNC it samples every node and sends the
 TPDOs first, then applies the RPDOs, so the SYNC -> TPDO turnaround stays short.
 
+Realtime: the SYNC's instant is the bus's receive timestamp of the frame (python-can's,
+from the kernel), not the moment this process got round to it, so a scheduling delay here
+moves neither the latched position nor the torque step in plant time.  A SYNC handled
+later than `LATE_ANSWER` of a period after it arrived gets no TPDO: the answer would reach
+the master after its next SYNC and be taken for that one's (a stale position).  Such
+answers are counted (``tpdo_withheld_late``); the master sees a missing TPDO and bridges.
+
 Injected faults (faults.py) act on the SYNC and its TPDOs.  TPDOs held back by the
 ``latency`` fault wait in a queue ordered by due time; the loop's timeout is bounded by
 the first due time as by the nodes' timers, and `poll` sends what is due, so holding a
@@ -52,6 +59,7 @@ from servohil.protocol.frames import (
     decode_sdo_request,
     decode_sync,
 )
+from servohil.protocol.objects import COMMUNICATION_CYCLE_PERIOD
 
 from .clock import Clock
 from .drive import DriveNode, Ignored, Out
@@ -61,6 +69,9 @@ from .faults import FaultPlan
 MAX_WAIT_S = 0.005
 """Longest single wait in recv (the loop re-checks stop requests and timers this often)."""
 TURNAROUND_BINS_US = 10_000
+LATE_ANSWER = 0.7
+"""Fraction of the period after which a SYNC's TPDOs are withheld (realtime): the master
+waits 0.9 of it, and the answer still has to cross the bus."""
 
 FrameHook = Callable[[str, can.Message, float], None]
 """on_frame(direction "rx"/"tx", message, monotonic time)"""
@@ -173,9 +184,26 @@ class Emulator:
         if self.faults.active and self._inject_at_sync(now):
             return
         self.syncs += 1
+        t = now
+        stamped = False
+        if self.clock.realtime:
+            age = time.time() - msg.timestamp
+            if 0.0 <= age < 1.0:  # a receive timestamp on the wall clock (else: unknown)
+                t, stamped = now - age, True
         out: Out = []
         for node in self._node_list:
-            out += node.sync_sample(now)
+            out += node.sync_sample(t)
+        if stamped and self._late(msg):
+            kept = []
+            for kind, m in out:
+                if kind != "tpdo":
+                    kept.append((kind, m))
+                    continue
+                self.sent["tpdo_withheld_late"] += 1
+                node = self.nodes.get(m.arbitration_id & 0x7F, self._node_list[0])
+                node.events.record(now, "tpdo_withheld",
+                                   f"SYNC handled {(now - t) * 1e3:.2f} ms after it arrived")
+            out = kept
         if self.faults.active:
             out = self._inject_in_tpdos(out, now)
         self._send(out, now)  # all TPDOs together: one wake-up of the master, not one per node
@@ -183,9 +211,15 @@ class Emulator:
         self._turnaround[min(int(took * 1e6), TURNAROUND_BINS_US)] += 1
         self._turnaround_max = max(self._turnaround_max, took)
         for node in self._node_list:
-            self._send(node.sync_apply(now), now)
+            self._send(node.sync_apply(t), now)
         if self.on_sync is not None:
             self.on_sync(now)
+
+    def _late(self, sync: can.Message) -> bool:
+        """The SYNC arrived more than `LATE_ANSWER` of a period ago (asked just before the
+        TPDOs would go out)."""
+        cycle = self._node_list[0].values.get_int(*COMMUNICATION_CYCLE_PERIOD)
+        return time.time() - sync.timestamp > LATE_ANSWER * self.clock.nominal(cycle)
 
     # --- fault injection (faults.py) -----------------------------------------------------
 
