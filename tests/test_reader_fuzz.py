@@ -240,8 +240,9 @@ COMMANDS = [("export", "--format", "csv", "--out", "OUT"),
             ("replay", "--through-model", "model", "--horizon", "5")]
 
 
-def _command(tmp_path: Path, data: bytes, command: tuple[str, ...], capsys) -> None:
-    """One command on ``data``: exit 0, or 2 with a one-line error; never an exception."""
+def _command(tmp_path: Path, data: bytes, command: tuple[str, ...], capsys) -> str:
+    """One command on ``data``: exit 0, or 2 with a one-line error; never an exception.
+    Returns what it wrote on stderr."""
     path = _write(tmp_path / "case.mcap", data)
     argv = [command[0], str(path), *(str(tmp_path / "out") if a == "OUT" else a
                                      for a in command[1:])]
@@ -251,6 +252,7 @@ def _command(tmp_path: Path, data: bytes, command: tuple[str, ...], capsys) -> N
     assert rc in (0, 2), err
     if rc == 2:
         assert len(err.strip().splitlines()) == 1 and err.startswith("servohil: error: ")
+    return err
 
 
 @pytest.mark.parametrize("name", ["foreign", "unchunked"])
@@ -290,10 +292,10 @@ def test_commands_on_a_damaged_log(tmp_path, logs, capsys, data):
     _command(tmp_path, bytes(full), data.draw(st.sampled_from(COMMANDS)), capsys)
 
 
-@pytest.mark.xfail(strict=True, raises=ValueError,
-                   reason="replay.through_model takes float() of the run's period_ns "
-                          "metadata unchecked (and analysis/logs.py likewise)")
-def test_replay_on_a_log_whose_metadata_is_not_ours(tmp_path, logs, capsys):
+@pytest.mark.parametrize("command", [COMMANDS[2], ("diagnose", "--model", "model")])
+def test_a_log_whose_metadata_is_not_ours(tmp_path, logs, capsys, command):
+    """run.period_ns that is not a number: one line naming it, exit 2."""
     data = logs["controller"]
     i = data.index(b"period_ns") + len(b"period_ns") + 4
-    _command(tmp_path, data[:i] + b"10x0000" + data[i + 7:], COMMANDS[2], capsys)
+    err = _command(tmp_path, data[:i] + b"10x0000" + data[i + 7:], command, capsys)
+    assert "period_ns" in err

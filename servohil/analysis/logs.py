@@ -66,8 +66,7 @@ def measurement_from_log(path, model: machine_mod.Machine | None = None) -> Meas
             raise ServohilError(f"{file}: a log of another machine: axis {name} is node {node} "
                                 f"there, node {model.axis(name).node_id} in {model.source}")
         axes[name] = _axis(ch, model.axis(name), names)
-    period = log.meta("run", "period_ns")
-    ts = float(period) * 1e-9 if period else 1e-3
+    ts = log.cycle_s()
     timing = {}
     if "/controller/timing" in log:
         t = log["/controller/timing"]

@@ -20,6 +20,7 @@ does not parse ends the reading (``truncated``).  Each is named in `Log.problems
 from __future__ import annotations
 
 import json
+import math
 import os
 import struct
 import zlib
@@ -102,6 +103,21 @@ class Log:
 
     def __contains__(self, topic: str) -> bool:
         return topic in self.channels
+
+    def cycle_s(self) -> float:
+        """The control period the run was recorded at (metadata ``run.period_ns``; 1 ms
+        when absent); LogError when it is there but not a positive number."""
+        raw = self.meta("run", "period_ns")
+        if raw is None:
+            return 1e-3
+        try:
+            ts = float(raw) * 1e-9
+        except (TypeError, ValueError):
+            ts = math.nan
+        if not (math.isfinite(ts) and ts > 0):
+            raise LogError(f"{self.path}: metadata run.period_ns is {raw!r}, not a positive "
+                           "number of ns")
+        return ts
 
     def meta(self, name: str, key: str, default=None):
         """A metadata value, JSON-decoded when it is JSON."""

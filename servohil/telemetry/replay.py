@@ -100,8 +100,7 @@ def through_model(log: str, model_name: str, horizon: int = 50, stride: int = 10
     if horizon < 1 or stride < 1:
         raise ServohilError("--horizon and --stride must be >= 1")
     ctl = reader.read(pick_file(log, "controller"))
-    period = ctl.meta("run", "period_ns")
-    ts = float(period) * 1e-9 if period else 1e-3  # the cycle the run was recorded at
+    ts = ctl.cycle_s()  # the cycle the run was recorded at
     model = machine.load(model_name)
     out: dict = {"file": ctl.path, "model": model.source, "horizon_cycles": horizon,
                  "axes": {}, "truncated": ctl.truncated}
