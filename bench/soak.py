@@ -13,13 +13,13 @@ them forks for its recording).  At the end it prints:
 - the exit code of the run (the controller's), its stop reason, and any traceback;
 - the frames of both directions from the two logs, by class: sent by one side (those
   sent before the other had started are told apart: boot-ups), received by the other,
-  lost on the way.  For the TPDOs also: due (one per drive per
-  SYNC the emulator took), dropped by the injected loss (its ``fault_injected``
-  events) or withheld because the emulator handled the SYNC late (``tpdo_withheld``),
-  and on the controller's side per control cycle: measured, or bridged; a bridged cycle
-  is an injected loss, a withheld or late TPDO (counted by the controller; one that
-  arrived before its SYNC went out is refused, ``tpdo_late``), or one lost on the way, and the remainder of that sum is printed as ``unaccounted`` (0:
-  every frame accounted for).
+  lost on the way.  For the TPDOs also: due (one per drive per SYNC the emulator took),
+  dropped by the injected loss (its ``fault_injected`` events) or withheld because the
+  emulator handled the SYNC late (``tpdo_withheld``); and on the controller's side per
+  control cycle: measured, or bridged.  A bridged cycle is an injected loss, a withheld
+  or late TPDO (counted by the controller; one that arrived before its SYNC went out is
+  refused, ``tpdo_late``), or one lost on the way; the remainder of that sum is printed
+  as ``unaccounted`` (0: every frame accounted for).
 """
 
 from __future__ import annotations
