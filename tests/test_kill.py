@@ -21,6 +21,7 @@ import pytest
 
 from servohil.protocol.bus import multicast_spec, open_bus
 from servohil.telemetry import reader
+from servohil.telemetry.writer import KICK_PERIOD_S
 
 _runs = itertools.count()
 HEARTBEAT_TIMEOUT_S = 0.2
@@ -100,13 +101,13 @@ def test_sigkill_controller_faults_the_drives(clock, emcy_code, timeout_s, tmp_p
         assert n["final_torque_permille"] == 0
         assert any(e[1] == "fault" for e in n["events"])
     # the controller's writer process outlived it and finished its file: all but the
-    # batch of the cycle it was killed in (the listener may have missed SYNCs: >=)
+    # last batch, at most KICK_PERIOD_S (20 ms) of wall time, 60 cycles at lockstep's 3x
     log = reader.read(tmp_path / "controller.mcap")
     assert log.finished and log.meta("recording", "ended") == "abandoned"
     syncs_logged = int((log["/can/tx"]["id"] == 0x080).sum())
     print(f"{clock}: controller.mcap finished by its writer: {syncs_logged} SYNCs logged, "
           f"{syncs_seen} heard before the kill")
-    assert syncs_logged >= syncs_seen - 2
+    assert syncs_logged >= syncs_seen - round(KICK_PERIOD_S / 1e-3 * 3) - 2
 
 
 @pytest.mark.parametrize("clock", ["realtime", "lockstep"])

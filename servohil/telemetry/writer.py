@@ -7,7 +7,8 @@ recording).  The writer process has its own interpreter, so translating, encodin
 compressing cost the loop nothing but a core's share.
 
 The loop's side is `put` (one ``list.append``) and `kick` (the loop has finished its
-cycle and will idle: the batch so far is pickled and written to a non-blocking pipe).
+cycle and will idle: every `KICK_PERIOD_S` the batch so far is pickled and written to a
+non-blocking pipe).
 A batch the pipe cannot take waits in a bounded buffer (`BUFFER_CAP` bytes); beyond it
 batches are dropped and counted, never waited for.  The writer process (forked in
 `start`, so it inherits the ``translate`` callable and everything it refers to) turns
@@ -17,7 +18,7 @@ after the fork travels as `update` items.
 Crash safety: chunks reach the disk every `FLUSH_PERIOD_S` (`McapFile.flush`).  If the
 recording process dies without `close` (SIGKILL), the writer process sees the pipe's
 end, writes what it holds and finishes the file, noting ``"ended": "abandoned"`` in
-the ``recording`` metadata; what is lost is the last unsent batch (one cycle).  If both
+the ``recording`` metadata; what is lost is the last unsent batch (≤ `KICK_PERIOD_S`).  If both
 die, the file is unfinished and readable up to its last chunk (< 1 s lost).
 """
 
@@ -39,8 +40,10 @@ from servohil.telemetry.mcap_file import McapFile
 from servohil.telemetry.schemas import MESSAGE_ENCODING, SCHEMA_ENCODING, MsgSchema
 
 FLUSH_PERIOD_S = 0.5
-BATCH = 256  # items: a batch goes out at this size even without a kick
-BATCH_AGE_S = 0.2  # ... or when it is this old (phases of a run without kicks)
+KICK_PERIOD_S = 0.02  # a kick sends the batch once it is this old: ~50 pipe writes and
+# writer wake-ups a second instead of 1000 (each wake-up costs the loop's CPU an IPI)
+BATCH = 4096  # items: put sends at this size even without a kick (phases without kicks)
+BATCH_AGE_S = 0.2  # ... or when the batch is this old
 BUFFER_CAP = 256 << 20  # bytes of pickled batches waiting for the pipe; beyond: dropped
 PIPE_SIZE = 1 << 20  # asked of the kernel (F_SETPIPE_SZ); capped by fs.pipe-max-size
 CLOSE_TIMEOUT_S = 120.0  # for the writer process to write its backlog and finish
@@ -165,9 +168,16 @@ class Recorder:
         items = self._items
         items.append(item)
         if len(items) >= BATCH or (self._pid and time.monotonic() - self._since > BATCH_AGE_S):
-            self.kick()
+            self.send()
 
     def kick(self) -> None:
+        """The loop is idle: send the batch if it is `KICK_PERIOD_S` old (never blocks)."""
+        if time.monotonic() - self._since >= KICK_PERIOD_S:
+            self.send()
+        elif self._out:
+            self._push()
+
+    def send(self) -> None:
         """Hand the items so far to the writer process (never blocks)."""
         if not self._pid or self.closed:
             return
@@ -308,7 +318,7 @@ class Recorder:
                  for k, v in summary.items()})
         if not self.closed:
             self._items.append(("__close__", flat, self.dropped))
-            self.kick()
+            self.send()
             if self._out and not self.closed:
                 os.set_blocking(self._fd, True)
                 with contextlib.suppress(OSError):
