@@ -94,6 +94,8 @@ def _soak(args: argparse.Namespace) -> tuple[dict, dict, str, int]:
            str(args.duration), "--fault", f"loss={args.loss}", "--json"]
     if args.log_dir:
         cmd += ["--log-dir", args.log_dir]
+    if args.max_missing:
+        cmd += ["--max-missing", str(args.max_missing)]
     t0 = time.monotonic()
     run = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     samples: dict[str, list[tuple[float, int]]] = {r: [] for r in ROLES}
@@ -378,6 +380,9 @@ def main() -> None:
                     "reference RSS sample")
     ap.add_argument("--interval", type=float, default=5.0, help="seconds between samples")
     ap.add_argument("--log-dir", default=None, help="the run's logs (default logs/<run-id>)")
+    ap.add_argument("--max-missing", type=int, default=None,
+                    help="the controller's bound on TPDOs missing in a row (default its "
+                         "own, 10): a virtual machine's multi-ms stalls can exceed it")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     args = ap.parse_args()
     t0 = time.monotonic()
