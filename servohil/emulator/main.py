@@ -96,6 +96,10 @@ def main(args: argparse.Namespace) -> int:
                     for sig in (signal.SIGTERM, signal.SIGINT)}
         gc.collect()
         gc.freeze()  # start-up objects out of the collector's way: shorter pauses
+        # and no collection in the loop at all: it makes no cyclic garbage (a full
+        # collection after a 10 s recorded run found 0 objects), while the collector's
+        # runs every ~512 SYNCs delayed TPDOs into missed cycles
+        gc.disable()
         try:
             emulator.run(exit_after=args.exit_after, idle_exit=args.idle_exit)
         finally:
