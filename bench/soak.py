@@ -96,6 +96,8 @@ def _soak(args: argparse.Namespace) -> tuple[dict, dict, str, int]:
         cmd += ["--log-dir", args.log_dir]
     if args.max_missing:
         cmd += ["--max-missing", str(args.max_missing)]
+    if args.timeout_periods:
+        cmd += ["--timeout-periods", str(args.timeout_periods)]
     t0 = time.monotonic()
     run = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     samples: dict[str, list[tuple[float, int]]] = {r: [] for r in ROLES}
@@ -383,6 +385,9 @@ def main() -> None:
     ap.add_argument("--max-missing", type=int, default=None,
                     help="the controller's bound on TPDOs missing in a row (default its "
                          "own, 10): a virtual machine's multi-ms stalls can exceed it")
+    ap.add_argument("--timeout-periods", type=int, default=None,
+                    help="the emulated drives' SYNC watchdog in periods (default 20 = 20 ms; "
+                         "a virtual machine stalls longer now and then)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     args = ap.parse_args()
     t0 = time.monotonic()

@@ -46,6 +46,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dob-gain", choices=("poly", "exact"), default="poly")
     p.add_argument("--dob-discretisation", choices=("seed", "exact"), default="exact")
     p.add_argument("--quantize", choices=("round", "shaped"), default="shaped")
+    p.add_argument("--timeout-periods", type=positive_int, default=None, metavar="N",
+                   help="the emulated drives' SYNC/RPDO watchdog in periods (0x2100; see "
+                        "servohil emulate)")
     p.add_argument("--max-missing", type=positive_int, default=None, metavar="N",
                    help="the controller's bound on TPDOs missing in a row (see servohil "
                         "control)")
@@ -135,6 +138,8 @@ def main(args: argparse.Namespace) -> int:
                     "--json", *log_args]
     for fault in args.fault or []:
         emulator_cmd += ["--fault", fault]
+    if args.timeout_periods:
+        emulator_cmd += ["--timeout-periods", str(args.timeout_periods)]
     controller_cmd = [*py, "control", "--bus", spec, "--model", args.model, "--reference",
                       args.reference, "--duration", repr(args.duration), "--clock", args.clock,
                       "--dob-gain", args.dob_gain, "--dob-discretisation",

@@ -167,3 +167,16 @@ def test_bad_input_is_one_line_exit_2(args):
     assert out == ""
     assert len(err.strip().splitlines()) == 1, err
     assert "Traceback" not in err
+
+
+def test_timeout_periods_sets_the_drives_0x2100(process, master):
+    """--timeout-periods is the drives' 0x2100 as read back over SDO (expedited upload)."""
+    proc = process("--clock", "lockstep", "--timeout-periods", "150", "--no-record")
+    boot(master)
+    for node in (1, 2):
+        master.send(encode_sdo_request(node, bytes([0x40, 0x00, 0x21, 0x00, 0, 0, 0, 0])))
+        reply = wait_for(master, lambda m, n=node: m.arbitration_id == 0x580 + n)
+        assert reply.data[0] & 0xE0 == 0x40  # upload response, not an abort
+        assert int.from_bytes(reply.data[4:8], "little") == 150
+    rc, _, err = finish(proc)
+    assert rc == 0, err

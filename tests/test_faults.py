@@ -11,10 +11,13 @@ trajectory is the unfaulted run's to the bit.  A bad --fault spec is one line, e
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
 import pytest
+
+from servohil.telemetry import reader
 
 MATRIX = [
     # fault (at SYNC n: the enable phase's few SYNCs come first, so control cycle < n),
@@ -54,13 +57,37 @@ def _trajectory(out: dict) -> tuple:
             {k: (n["theta_rad"], n["omega_rad_s"], n["position_counts"]) for k, n in nodes.items()})
 
 
+def _left_behind(bus: str) -> list[str]:
+    """Processes still on the run's bus (its spec is in their command lines)."""
+    found = []
+    for pid in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                cmd = f.read().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if bus in cmd:
+            found.append(f"{pid}: {cmd}")
+    return found
+
+
 @pytest.mark.parametrize("fault, reason, window", MATRIX, ids=[m[0] for m in MATRIX])
 def test_fault_matrix(fault, reason, window, tmp_path, request):
     r = _run("--fault", fault, "--log-dir", str(tmp_path))
     out = json.loads(r.stdout)
+    assert not _left_behind(out["bus"])
     events = [e for n in out["emulator"]["nodes"].values() for e in n["events"]
               if e[1] == "fault_injected"]
     assert events, "the injection is an event"
+    emu, ctl = (reader.read(tmp_path / f) for f in ("emulator.mcap", "controller.mcap"))
+    assert emu.finished and ctl.finished
+    logged = [d for d in emu["/emulator/events"].data if d["name"] == "fault_injected"]
+    assert len(logged) == len(events)  # the log holds every injection
+    stop = ctl["/controller/events"].data[-1]
+    assert stop["name"] == "stop"
+    print(f"\nMATRIX | {fault} | {reason or 'bridged, run completes'} | exit {r.returncode}, "
+          f"{out['timing']['cycles']} cycles, bridged {out['bridged_tpdo']}, late "
+          f"{out['late_tpdo']}, {len(logged)} fault events logged, stop: {stop['detail']}")
     for n in out["emulator"]["nodes"].values():
         assert n["final_torque_permille"] == 0  # nothing pushes after the run
     if reason is None:
@@ -85,8 +112,7 @@ def test_fault_matrix(fault, reason, window, tmp_path, request):
     assert reason in out["stop_reason"]
     assert len(r.stderr.strip().splitlines()) == 1 and reason in r.stderr
     assert window[0] <= out["timing"]["cycles"] <= window[1]
-    assert (tmp_path / "controller.mcap").stat().st_size > 0
-    assert (tmp_path / "emulator.mcap").stat().st_size > 0
+    assert reason in stop["detail"]
 
 
 @pytest.mark.parametrize("command", ["run", "emulate"])

@@ -14,6 +14,7 @@ import sys
 from servohil.emulator import faults
 from servohil.errors import ServohilError
 from servohil.plant import machine
+from servohil.protocol import objects as obj
 from servohil.protocol.bus import DEFAULT_BUS_SPEC, open_bus
 
 from .clock import CLOCKS, make_clock
@@ -58,6 +59,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="stop after S seconds of wall time")
     parser.add_argument("--idle-exit", type=_positive(float), default=None, metavar="S",
                         help="stop when no frame arrived for S seconds")
+    parser.add_argument("--timeout-periods", type=_positive(int), default=None, metavar="N",
+                        help="the drives' 0x2100 (SYNC/RPDO loss tolerated for N periods "
+                             "of 0x1006 before the 0x6007 reaction; default from the EDS, "
+                             "20), as a drive's setup tool would set it")
     from servohil.telemetry.common import add_log_arguments
 
     add_log_arguments(parser)
@@ -90,6 +95,9 @@ def main(args: argparse.Namespace) -> int:
     bus = open_bus(args.bus)
     try:
         emulator = Emulator(bus, plant, clock, faults=plan)
+        if args.timeout_periods is not None:
+            for node in emulator.nodes.values():
+                node.values.put(obj.COMMUNICATION_TIMEOUT_PERIODS, args.timeout_periods)
         if log is not None:
             log.attach(emulator)
         previous = {sig: signal.signal(sig, lambda *_: emulator.stop())

@@ -86,6 +86,7 @@ class Recorder:
         self.counts = counts  # called in the writer process at the end: extra stats
         self.cap = buffer_cap
         self.dropped = 0  # items
+        self.backlog_max = 0  # bytes that waited for the pipe at most
         self.written = 0  # messages (known in the parent only after close)
         self.errors: list[str] = []
         self._items: list = []
@@ -199,6 +200,7 @@ class Recorder:
         return len(self._out)
 
     def _push(self) -> None:
+        self.backlog_max = max(self.backlog_max, len(self._out))
         try:
             n = os.write(self._fd, self._out)
         except BlockingIOError:
@@ -339,6 +341,7 @@ class Recorder:
             stats["dropped"] = self.dropped
             stats["errors"] = list(self.errors) + list(result.get("errors", []))
         stats.pop("ended", None)
+        stats["backlog_max_bytes"] = self.backlog_max
         self.written = stats["messages"]
         self._stats = stats
         return stats
