@@ -83,6 +83,11 @@ class Record:
         self.sync_time = np.zeros(self.n)
         self.scheduled = np.zeros(self.n)
         self.compute_s = np.zeros(self.n)
+        # np.zeros maps pages lazily: write them now, so the loop takes no page faults
+        # (and the process's memory does not grow through the run as the record fills)
+        for a in (self.counts, self.command_permille, self.fhat, self.statusword,
+                  self.bridged, self.sync_time, self.scheduled, self.compute_s):
+            a.fill(0)
 
     def timing(self, ts: float, realtime: bool) -> dict:
         """period_error_us, compute_us (p50/p99/p99.9/max), missed cycles and their indices."""

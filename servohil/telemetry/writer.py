@@ -180,7 +180,11 @@ class Recorder:
 
     def send(self) -> None:
         """Hand the items so far to the writer process (never blocks)."""
-        if not self._pid or self.closed:
+        if not self._pid:
+            return
+        if self.closed:  # the writer process is gone (or the file closed): count, forget
+            self.dropped += len(self._items)
+            self._items = []
             return
         self._since = time.monotonic()
         if self._items:
