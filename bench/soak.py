@@ -8,8 +8,10 @@ reads the resident memory (VmRSS in /proc/PID/status) of the emulator and the
 controller, found as the run's children in /proc (and of the writer process each of
 them forks for its recording).  At the end it prints:
 
-- RSS of each process after the warm-up and at the end, the growth in %, and whether
-  it is ≤ 5 % (issue 6's bound; the recording writers are shown, not judged);
+- RSS of each process after the warm-up and at the last sample while the loop runs
+  (within the run's duration of its start), the growth in %, and whether it is ≤ 5 %
+  (issue 6's bound; the recording writers are shown, not judged); and the peak, the
+  end-of-run summary's transient arrays included;
 - the exit code of the run (the controller's), its stop reason, and any traceback;
 - the frames of both directions from the two logs, by class: sent by one side (those
   sent before the other had started are told apart: boot-ups), received by the other,
@@ -129,18 +131,23 @@ def _soak(args: argparse.Namespace) -> tuple[dict, dict, str, int]:
     return {r: s for r, s in samples.items() if s}, summary, err, run.returncode
 
 
-def _memory(samples: dict, warmup: float) -> dict:
+def _memory(samples: dict, warmup: float, duration: float) -> dict:
+    """RSS after the warm-up and at the last sample within ``duration`` of the start (the
+    control loop still running: the run's start-up comes first), the growth between; and
+    the largest sample, the end-of-run summary included (its arrays are transient)."""
     out = {}
     for role, s in samples.items():
         t = np.array([x[0] for x in s])
         rss = np.array([x[1] for x in s])
         after = np.flatnonzero(t >= warmup)
-        if not after.size:
+        during = np.flatnonzero(t <= duration)
+        if not after.size or during[-1] < after[0]:
             out[role] = {"samples": len(s), "note": "ended before the warm-up"}
             continue
-        warm, end = int(rss[after[0]]), int(rss[-1])
+        warm, end = int(rss[after[0]]), int(rss[during[-1]])
         out[role] = {"samples": len(s), "warm_t_s": float(t[after[0]]), "warm_kib": warm,
-                     "end_t_s": float(t[-1]), "end_kib": end, "max_kib": int(rss.max()),
+                     "end_t_s": float(t[during[-1]]), "end_kib": end,
+                     "max_kib": int(rss.max()), "max_t_s": float(t[int(rss.argmax())]),
                      "growth_percent": 100.0 * (end - warm) / warm}
     return out
 
@@ -339,7 +346,8 @@ def _report(r: dict) -> str:
                   if m["growth_percent"] <= GROWTH_LIMIT_PERCENT else " TOO MUCH")
         lines.append(f"  {role:18s} RSS {m['warm_kib'] / 1024:7.1f} MiB at "
                      f"{m['warm_t_s']:4.0f} s -> {m['end_kib'] / 1024:7.1f} MiB at "
-                     f"{m['end_t_s']:4.0f} s: {m['growth_percent']:+.2f} %{judged}")
+                     f"{m['end_t_s']:4.0f} s: {m['growth_percent']:+.2f} %{judged}; "
+                     f"peak {m['max_kib'] / 1024:.1f} MiB at {m['max_t_s']:.0f} s")
     lines.append(f"  memory growth <= {GROWTH_LIMIT_PERCENT:g} % after warm-up: "
                  f"{'yes' if r['memory_ok'] else 'NO'}")
     lines.append(f"  exit code {r['exit_code']}, stop reason {r['stop_reason']}, "
@@ -393,7 +401,7 @@ def main() -> None:
     t0 = time.monotonic()
     samples, summary, err, code = _soak(args)
     wall = time.monotonic() - t0
-    memory = _memory(samples, args.warmup)
+    memory = _memory(samples, args.warmup, args.duration)
     judged = [m for role, m in memory.items() if "writer" not in role]
     result = {"duration_s": args.duration, "loss": args.loss, "wall_s": wall,
               "exit_code": code, "stop_reason": summary.get("stop_reason"),

@@ -213,7 +213,7 @@ class Emulator:
         for node in self._node_list:
             self._send(node.sync_apply(t), now)
         if self.on_sync is not None:
-            self.on_sync(now)
+            self.on_sync(t)  # the truth is the plant at the SYNC's instant
 
     def _late(self, sync: can.Message) -> bool:
         """The SYNC arrived more than `LATE_ANSWER` of a period ago (asked just before the
