@@ -58,6 +58,12 @@ Translate = Callable[[tuple], Iterable[Message]]
 _live: weakref.WeakSet[Recorder] = weakref.WeakSet()  # their pipe ends close in a new child
 
 
+def _flat(data: dict, default=None) -> dict[str, str]:
+    """A metadata record's values: strings as they are, anything else as JSON."""
+    return {k: v if isinstance(v, str) else json.dumps(v, sort_keys=True, default=default)
+            for k, v in data.items()}
+
+
 def _background() -> None:
     """SCHED_IDLE for the writer process: the scheduler preempts it at once for any
     normal task that wakes (a loop answering a SYNC).  A merely niced writer is not
@@ -117,8 +123,7 @@ class Recorder:
 
     def metadata(self, name: str, data: dict) -> None:
         """An MCAP metadata record; non-string values are stored as JSON."""
-        flat = {k: v if isinstance(v, str) else json.dumps(v, sort_keys=True)
-                for k, v in data.items()}
+        flat = _flat(data)
         if self._pid:
             self.put(("__meta__", name, flat))
         else:
@@ -275,9 +280,7 @@ class Recorder:
         try:
             if summary is not None:
                 self._writer.add_metadata("summary", summary)
-            self._writer.add_metadata("recording", {k: v if isinstance(v, str) else
-                                                    json.dumps(v, sort_keys=True)
-                                                    for k, v in stats.items()})
+            self._writer.add_metadata("recording", _flat(stats))
             self._writer.finish()
             self._file.close()
         except (OSError, ValueError) as exc:
@@ -319,9 +322,7 @@ class Recorder:
             self.closed = True
             self._stats = self.stats()
             return self._stats
-        flat = (None if summary is None else
-                {k: v if isinstance(v, str) else json.dumps(v, sort_keys=True, default=str)
-                 for k, v in summary.items()})
+        flat = None if summary is None else _flat(summary, default=str)
         if not self.closed:
             self._items.append(("__close__", flat, self.dropped))
             self.send()
