@@ -200,7 +200,7 @@ class Emulator:
                     kept.append((kind, m))
                     continue
                 self.sent["tpdo_withheld_late"] += 1
-                node = self.nodes.get(m.arbitration_id & 0x7F, self._node_list[0])
+                node = self._producer(m)
                 node.events.record(now, "tpdo_withheld",
                                    f"SYNC handled {(now - t) * 1e3:.2f} ms after it arrived")
             out = kept
@@ -214,6 +214,10 @@ class Emulator:
             self._send(node.sync_apply(t), now)
         if self.on_sync is not None:
             self.on_sync(t)  # the truth is the plant at the SYNC's instant
+
+    def _producer(self, tpdo: can.Message) -> DriveNode:
+        """The node that produced ``tpdo`` (by the node id in its COB-ID)."""
+        return self.nodes.get(tpdo.arbitration_id & 0x7F, self._node_list[0])
 
     def _late(self, sync: can.Message) -> bool:
         """The SYNC arrived more than `LATE_ANSWER` of a period ago (asked just before the
@@ -251,7 +255,7 @@ class Emulator:
             if kind != "tpdo":
                 result.append((kind, msg))
                 continue
-            node = self.nodes.get(msg.arbitration_id & 0x7F, self._node_list[0])
+            node = self._producer(msg)
             why = f.tpdo_lost(sync)
             if why:
                 node.events.record(now, "fault_injected", f"TPDO {why}")
