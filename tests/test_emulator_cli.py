@@ -6,6 +6,7 @@ asserted: no wall-clock limits in tests).
 """
 
 import json
+import os
 import signal
 import statistics
 import subprocess
@@ -16,6 +17,7 @@ import uuid
 import pytest
 from test_emulator_support import rpdo, tpdo_fields
 
+from servohil import realtime
 from servohil.protocol import objects as obj
 from servohil.protocol.bus import multicast_spec, open_bus
 from servohil.protocol.cia402 import State, state_from_statusword
@@ -180,3 +182,25 @@ def test_timeout_periods_sets_the_drives_0x2100(process, master):
         assert int.from_bytes(reply.data[4:8], "little") == 150
     rc, _, err = finish(proc)
     assert rc == 0, err
+
+
+def _fifo_permitted() -> bool:
+    probe = subprocess.run([sys.executable, "-c", "from servohil import realtime; "
+                            "print(realtime.fifo())"], capture_output=True, text=True)
+    return probe.stdout.strip() == "True"
+
+
+@pytest.mark.parametrize("clock", ["realtime", "lockstep"])
+def test_realtime_drives_run_at_fifo_priority_where_permitted(process, master, clock):
+    """Realtime: the drives' loop asks for SCHED_FIFO, as the master's does (without it
+    the drives answered 68-183 SYNCs of 30 000 too late to use); lockstep keeps its
+    normal policy (nothing there runs against a clock)."""
+    proc = process("--clock", clock)
+    boot(master)  # the boot-up is sent once the loop runs, after the policy was set
+    policy = os.sched_getscheduler(proc.pid)
+    fifo = clock == "realtime" and _fifo_permitted()
+    assert policy == (os.SCHED_FIFO if fifo else os.SCHED_OTHER)
+    if fifo:
+        assert os.sched_getparam(proc.pid).sched_priority == realtime.FIFO_PRIORITY
+    code, _out, err = finish(proc)
+    assert code == 0, err

@@ -28,16 +28,15 @@ reason; the caller then stops the drives safely.
 
 from __future__ import annotations
 
-import contextlib
 import gc
 import math
-import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from servohil import realtime as realtime_sched
 from servohil.controller.busio import MasterPort
 from servohil.controller.law import AxisLaw
 from servohil.controller.master import Drive
@@ -113,12 +112,6 @@ class Record:
                 "missed_cycle_indices": missed[:1000].tolist(),
                 "wall_s": float(wall), "speed_vs_realtime": float((n - 1) * ts / wall)
                 if wall > 0 else None}
-
-
-def _realtime_setup() -> None:
-    """SCHED_FIFO where permitted; silently normal priority where not."""
-    with contextlib.suppress(AttributeError, OSError):
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
 
 
 _TOWARD_ENABLED = {
@@ -244,7 +237,7 @@ def run(port: MasterPort, drives: list[Drive], laws: list[AxisLaw], n: int, ts: 
     two_pi = 2.0 * math.pi
     missing_run = [0] * len(drives)
     if realtime:
-        _realtime_setup()
+        realtime_sched.fifo()
     gc.disable()  # the caller has collected and frozen the heap before arming any watchdog
     cyc = _Cycle(port, drives, ts, realtime, log)
     try:

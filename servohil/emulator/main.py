@@ -11,6 +11,7 @@ import json
 import signal
 import sys
 
+from servohil import realtime
 from servohil.emulator import faults
 from servohil.errors import ServohilError
 from servohil.plant import machine
@@ -108,6 +109,8 @@ def main(args: argparse.Namespace) -> int:
         # collection after a 10 s recorded run found 0 objects), while the collector's
         # runs every ~512 SYNCs delayed TPDOs into missed cycles
         gc.disable()
+        if clock.realtime:
+            realtime.fifo()  # the drives must answer every SYNC in time, as the master must send it
         try:
             emulator.run(exit_after=args.exit_after, idle_exit=args.idle_exit)
         finally:
