@@ -119,7 +119,9 @@ def test_sigterm_exits_0_with_json_summary_after_a_session(process, master):
     assert summary["syncs"] == 300
     assert summary["frames"]["received"]["sync"] == 300
     assert summary["frames"]["sent"]["tpdo"] == 600
-    assert summary["frames"]["received"]["echo"] >= 600  # its own frames, looped back
+    # its own frames, looped back by multicast, are dropped by the kernel before they arrive
+    assert summary["frames"]["echo_filter"] is True
+    assert summary["frames"]["received"].get("echo", 0) == 0
     assert summary["frames"]["bad"] == {}
     assert summary["plant_time_s"] == pytest.approx(0.299)
     node = summary["nodes"]["1"]

@@ -1,7 +1,8 @@
 """The master's side of the bus: counted sends, filtered receives, blocking SDO transfers.
 
-On the multicast bus every process hears its own frames; the master keeps only what a
-CANopen master consumes (TPDO 0x180+id, SDO responses 0x580+id, EMCY 0x080+id,
+On the multicast bus every process hears its own frames: the kernel drops the echoes of
+the COB-IDs the master sends (`echo_filter`, `MasterPort.own`); the master keeps only
+what a CANopen master consumes (TPDO 0x180+id, SDO responses 0x580+id, EMCY 0x080+id,
 heartbeat/boot-up 0x700+id of its drives) and counts the rest by class, so a
 foreign or malformed frame is never fatal.
 """
@@ -15,7 +16,7 @@ from collections.abc import Callable, Iterable
 import can
 
 from servohil.errors import ServohilError
-from servohil.protocol import frames
+from servohil.protocol import echo_filter, frames
 from servohil.protocol.emcy import decode_emcy
 from servohil.protocol.od import DataType, Value
 from servohil.protocol.sdo import abort_payload
@@ -57,6 +58,18 @@ class MasterPort:
         self.syncs = 0  # SYNCs sent: the lockstep time base of the recording
         self.on_frame: Callable[[tuple], None] | None = None
         """Raw-frame hook, given ("tx"|"rx", perf_counter, syncs, message) per frame."""
+        self.own: frozenset[int] = frozenset()
+        self.echo_filter = False
+        self.sends_also(())
+
+    def sends_also(self, cob_ids: Iterable[int]) -> None:
+        """Add COB-IDs to those this master sends (its own, never consumed): on a multicast
+        bus the kernel drops their echoes (`echo_filter`)."""
+        own = {frames.NMT_COB_ID, frames.SYNC_COB_ID, frames.HEARTBEAT_BASE + MASTER_NODE_ID}
+        for n in self.nodes:
+            own |= {0x200 + n, 0x600 + n}
+        self.own = frozenset(own | self.own | set(cob_ids))
+        self.echo_filter = echo_filter.drop_own(self.bus, self.own)
 
     def beat(self) -> None:
         """Send the master's heartbeat (0x77F, operational) when it is due."""

@@ -200,13 +200,15 @@ def _main(args: argparse.Namespace, signals: _Signals) -> int:
         bus = open_bus(args.bus)
         port = _Port(bus, [model.axis(a).node_id for a in names], signals)
         if log is not None:
-            log.echoes_of(port.nodes)
+            log.echoes_of(port.own)
             port.on_frame = log.frame
             log.event(0, "start", " ".join(sys.argv[1:]))
         master.boot(port, args.boot_timeout)
         for name in names:
             drives.append(master.inspect(port, model.axis(name).node_id, name))
+        port.sends_also(d.rpdo.cob_id for d in drives if d.rpdo is not None)
         if log is not None:
+            log.echoes_of(port.own)
             log.drives(drives, port.nodes)
         if args.dry_run:
             for d in drives:
@@ -336,7 +338,8 @@ def _summary(args, model, reference, drives, laws, rec, port: MasterPort) -> dic
         out["late_tpdo"] = rec.late_tpdo
         out["bridged_tpdo"] = int(rec.bridged[: rec.cycles].sum())
     out["frames"] = {"sent": dict(port.sent), "received": dict(port.received),
-                     "ignored": dict(port.ignored), "bad": dict(port.bad)}
+                     "ignored": dict(port.ignored), "bad": dict(port.bad),
+                     "echo_filter": port.echo_filter}
     out["emcy"] = [[node, f"0x{code:04X}"] for _t, node, code in port.emcy]
     out["settings"] = {"model": model.source, "reference": reference.name,
                        "duration_s": args.duration, "clock": args.clock, "delay_cycles": 1,

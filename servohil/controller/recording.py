@@ -26,7 +26,6 @@ import time
 
 import numpy as np
 
-from servohil.controller.busio import MASTER_NODE_ID
 from servohil.controller.contour import ContourPath
 from servohil.protocol import cia402, frames
 from servohil.protocol import objects as obj
@@ -92,12 +91,10 @@ class ControllerLog:
         for d in drives:
             self.event(d.node_id, "drive", d.as_dict())
 
-    def echoes_of(self, node_ids) -> None:
-        """COB-IDs this master produces: on a multicast bus their receptions are echoes."""
-        ids = {frames.NMT_COB_ID, frames.SYNC_COB_ID, frames.HEARTBEAT_BASE + MASTER_NODE_ID}
-        for n in node_ids:
-            ids |= {0x200 + n, 0x600 + n}
-        self.rec.update(echo_ids=frozenset(ids))
+    def echoes_of(self, cob_ids) -> None:
+        """COB-IDs this master produces (`MasterPort.own`): on a multicast bus whatever of
+        them passes the kernel's echo filter is an echo, counted, not logged."""
+        self.rec.update(echo_ids=frozenset(cob_ids))
 
     def frame(self, item: tuple) -> None:
         """The bus port's hook: (direction, t, syncs, can.Message) → the recorder."""

@@ -1,9 +1,10 @@
 """The emulator's bus loop: one thread, one bus, the drive nodes of one machine.
 
 Frames are routed by COB-ID to what the nodes consume (NMT 0x000, SYNC 0x080, RPDO1,
-SDO 0x600+id, the heartbeats of configured producers); the node's own frames that a
-multicast bus loops back are counted as echoes; everything else, and any frame a decoder
-refuses, is counted as bad by reason and dropped: no frame stops the loop.
+SDO 0x600+id, the heartbeats of configured producers); the nodes' own frames that a
+multicast bus loops back are dropped by the kernel (`echo_filter`), and counted as echoes
+where one gets through; everything else, and any frame a decoder refuses, is counted as
+bad by reason and dropped: no frame stops the loop.
 
 The loop blocks in `bus.recv(timeout)` until the next timer (heartbeat, watchdog) or at
 most MAX_WAIT_S, never polling with timeout 0. On SYNC it samples every node and sends the
@@ -47,6 +48,7 @@ import numpy as np
 
 from servohil.plant import dynamics
 from servohil.plant.machine import Machine
+from servohil.protocol import echo_filter
 from servohil.protocol.emcy import EmcyCode
 from servohil.protocol.frames import (
     NMT_COB_ID,
@@ -137,6 +139,7 @@ class Emulator:
             routes.setdefault(cob_id, ("heartbeat", partial(self._on_heartbeat, tuple(nodes))))
         self._routes = routes
         self._produced = frozenset(produced - routes.keys())
+        self.echo_filter = echo_filter.drop_own(self.bus, self._produced)
 
     def handle(self, msg: can.Message, now: float) -> None:
         """Take one received frame (never raises for a frame)."""
@@ -446,6 +449,7 @@ class Emulator:
                 "received": dict(self.received),
                 "sent": dict(self.sent),
                 "bad": dict(self.bad),
+                "echo_filter": self.echo_filter,
             },
             "syncs": self.syncs,
             "clock": self.clock.name,

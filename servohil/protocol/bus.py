@@ -7,7 +7,8 @@ multicast group or hop limit that could leave the host.
 
 Multicast loops every frame back to every member of the group, the sender included
 (python-can cannot turn that off: receive_own_messages=True raises), so a process receives
-its own frames and must filter them, e.g. by accepting only the COB-IDs it consumes.
+its own frames and must filter them, e.g. by accepting only the COB-IDs it consumes;
+`echo_filter.drop_own` has the kernel drop them before they wake the process.
 
 Concurrent runs must not share a group and port: `run_channel` picks one per run, and
 `multicast_spec` turns it into a spec. Linux delivers a multicast datagram to every socket
