@@ -2,7 +2,6 @@
 
 - `drive`: one drive node's logic (NMT, SDO, PDO, SYNC, watchdogs, EMCY, its plant), no I/O
 - `clock`: plant time per SYNC interval, lockstep or realtime
-- `pdo_codec`: struct-compiled PDO packing for the SYNC path
 - `events`: the per-node event log (summary now, MCAP later)
 - `process`: the single-threaded bus loop that routes frames to the nodes
 - `main`: the `servohil emulate` command

@@ -82,7 +82,6 @@ from servohil.protocol.sdo_abort import AbortCode, SdoAbort
 
 from .clock import MAX_REALTIME_STEP_S, Clock
 from .events import EventLog
-from .pdo_codec import PdoCodec
 
 Out = list[tuple[str, can.Message]]
 """Frames for the process to send: (frame class for the counters, message)."""
@@ -163,8 +162,8 @@ class DriveNode:
         """Called when the COB-IDs the node consumes change (RPDO remap, 0x1016)."""
         self.rpdo_layout: PdoLayout | None = None
         self.tpdo_layout: PdoLayout | None = None
-        self._rpdo_codec: PdoCodec | None = None
-        self._tpdo_codec: PdoCodec | None = None
+        self._rpdo_live: PdoLayout | None = None  # the layouts while valid
+        self._tpdo_live: PdoLayout | None = None
         self._statusword_of: tuple[State, bool] | None = None
         self._out: Out = []
         self._now = 0.0
@@ -206,11 +205,11 @@ class DriveNode:
                 layout: PdoLayout | None = PdoLayout.from_values(self.values, channel)
             except ValueError:
                 layout = None
-            codec = PdoCodec(layout) if layout is not None and layout.valid else None
+            live = layout if layout is not None and layout.valid else None
             if channel is RPDO1:
-                self.rpdo_layout, self._rpdo_codec = layout, codec
+                self.rpdo_layout, self._rpdo_live = layout, live
             else:
-                self.tpdo_layout, self._tpdo_codec = layout, codec
+                self.tpdo_layout, self._tpdo_live = layout, live
 
     def _configure_heartbeat(self, now: float) -> None:
         ms = self.values.get_int(*obj.PRODUCER_HEARTBEAT_TIME)
@@ -384,11 +383,11 @@ class DriveNode:
         """Keep RPDO1 for the next SYNC (CiA 301: a synchronous RPDO acts at the next SYNC)."""
         if self.nmt is not NmtState.OPERATIONAL:
             raise Ignored("rpdo_not_operational")
-        codec = self._rpdo_codec
-        if codec is None:
+        layout = self._rpdo_live
+        if layout is None:
             raise Ignored("rpdo_disabled")
         try:
-            self._pending = codec.decode(msg)
+            self._pending = layout.decode(msg)
         except PdoLengthError as exc:
             self._emcy(now, exc.emcy_code, self.values.get_int(*obj.ERROR_REGISTER))
             raise Ignored("rpdo_length", self._flush()) from None
@@ -416,14 +415,15 @@ class DriveNode:
         v.put(obj.VELOCITY_ACTUAL, clamp_i32(round(self.plant[1] * self.cpr / TWO_PI)))
         if self.state is State.OPERATION_ENABLED:
             self._check_position_limits(position, now)  # before the TPDO: it shows Fault
-        codec = self._tpdo_codec
-        if self.nmt is NmtState.OPERATIONAL and codec is not None:
-            self._transmit_tpdo(codec)
+        layout = self._tpdo_live
+        if self.nmt is NmtState.OPERATIONAL and layout is not None:
+            self._transmit_tpdo(layout)
         return self._flush()
 
-    def _transmit_tpdo(self, codec: PdoCodec) -> None:
+    def _transmit_tpdo(self, layout: PdoLayout) -> None:
         kind = self.values.get_int(TPDO1.communication_index, 2)
-        msg = codec.encode(self.values)
+        get = self.values.get
+        msg = layout.encode_values([get(*key) for key in layout.keys])
         if kind == 0:  # synchronous acyclic: on SYNC when the data changed
             if msg.data == self._tpdo_last:
                 return

@@ -7,8 +7,10 @@ holds the CiA 301 rules an SDO server applies before it stores a PDO parameter.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import struct
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from dataclasses import fields as dataclass_fields
 from enum import Enum
 
 import can
@@ -86,6 +88,12 @@ class PdoLengthError(FrameError):
         self.emcy_code = emcy_code
 
 
+_STRUCT_CODES = {  # struct's own range checks are the types' bounds (BOOLEAN's are not)
+    DataType.INTEGER8: "b", DataType.UNSIGNED8: "B", DataType.INTEGER16: "h",
+    DataType.UNSIGNED16: "H", DataType.INTEGER32: "i", DataType.UNSIGNED32: "I",
+}
+
+
 @dataclass(frozen=True)
 class PdoLayout:
     """The current frame layout of one PDO: COB-ID, validity and mapped objects in order."""
@@ -117,6 +125,22 @@ class PdoLayout:
             data_types=tuple(values.od[obj.key].data_type for obj in objects),
         )
 
+    def __post_init__(self) -> None:
+        codes = [_STRUCT_CODES.get(t) for t in self.data_types]
+        fast = None if None in codes else struct.Struct("<" + "".join(codes))  # type: ignore[arg-type]
+        if fast is not None and fast.size > 8:
+            fast = None  # no CAN frame carries it: the checked way says so
+        object.__setattr__(self, "_struct", fast)
+        object.__setattr__(self, "_keys", tuple(obj.key for obj in self.objects))
+
+    def __getstate__(self) -> dict:  # the compiled struct does not pickle: it is rebuilt
+        return {f.name: getattr(self, f.name) for f in dataclass_fields(self)}
+
+    def __setstate__(self, state: dict) -> None:
+        for name, value in state.items():
+            object.__setattr__(self, name, value)
+        self.__post_init__()
+
     @property
     def length(self) -> int:
         """Frame length in bytes."""
@@ -124,10 +148,31 @@ class PdoLayout:
 
     @property
     def keys(self) -> tuple[Key, ...]:
-        return tuple(obj.key for obj in self.objects)
+        return self._keys
 
     def encode(self, fields: Mapping[Key, int]) -> can.Message:
-        """The PDO frame carrying `fields` (one value per mapped key; ValueError if missing)."""
+        """The PDO frame carrying `fields` (one value per mapped key; ValueError if missing).
+
+        The 1 kHz paths take one compiled `struct` call; anything it refuses (a missing key,
+        a value out of its type's range, a float) goes the checked way, which names it.
+        """
+        try:
+            values = [fields[k] for k in self._keys]
+        except KeyError:
+            return self._encode_checked(fields)
+        return self.encode_values(values)
+
+    def encode_values(self, values: Sequence[int]) -> can.Message:
+        """`encode` of the values in mapping order."""
+        fast = self._struct
+        if fast is not None:
+            try:
+                return message(self.cob_id, fast.pack(*values))
+            except struct.error:
+                pass
+        return self._encode_checked(dict(zip(self._keys, values, strict=True)))
+
+    def _encode_checked(self, fields: Mapping[Key, int]) -> can.Message:
         data = bytearray()
         for obj, data_type in zip(self.objects, self.data_types, strict=True):
             if obj.key not in fields:
@@ -140,7 +185,19 @@ class PdoLayout:
         return message(self.cob_id, bytes(data))
 
     def decode(self, msg: object) -> dict[Key, int]:
-        """The mapped values in a PDO frame, else FrameError (PdoLengthError for length)."""
+        """The mapped values in a PDO frame, else FrameError (PdoLengthError for length).
+
+        A well-formed frame of this PDO is one `struct` call; any other goes the checked
+        way, which raises the error that names what is wrong."""
+        fast = self._struct
+        if (fast is not None and type(msg) is can.Message and self.valid
+                and type(msg.arbitration_id) is int and msg.arbitration_id == self.cob_id
+                and type(msg.data) is bytearray and msg.dlc == len(msg.data) == fast.size
+                and not (msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame)):
+            return dict(zip(self._keys, fast.unpack(msg.data), strict=True))
+        return self._decode_checked(msg)
+
+    def _decode_checked(self, msg: object) -> dict[Key, int]:
         cob_id, data = frame_payload(msg)
         if cob_id != self.cob_id:
             raise FrameError(
