@@ -124,8 +124,12 @@ def drop_own(bus: can.BusABC, cob_ids: Iterable[int]) -> bool:
     """On a `udp_multicast` bus, have the kernel drop frames with these COB-IDs (the ones
     this process sends); whether a filter is now attached.  Other buses: nothing to do
     (socketcan and real hardware do not return a process its own frames)."""
+    try:
+        from can.interfaces.udp_multicast import UdpMulticastBus
+    except ImportError:
+        return False
     sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
-    if not isinstance(bus, can.interfaces.udp_multicast.UdpMulticastBus) or sock is None:
+    if not isinstance(bus, UdpMulticastBus) or sock is None:
         return False
     with contextlib.suppress(OSError):
         attach(sock, program(cob_ids))
