@@ -4,6 +4,7 @@ import itertools
 import math
 
 import can
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -351,3 +352,34 @@ def test_random_frames_never_stop_the_emulator(frames):
     assert emu.bad["internal_error"] == 0
     assert script.read(1, 0x1000) == 0x00020192
     assert script.read(2, *obj.RATED_TORQUE) == 640
+
+
+def test_lockstep_integration_ahead_is_bit_for_bit_the_integration_at_the_sync():
+    """`integrate_ahead` (the next period integrated while the master computes) gives the
+    states and TPDOs of integrating at the SYNC, also when the torque changes between
+    SYNCs (a new RPDO, a lower 0x6072, a quick stop) and the result must be thrown away."""
+    runs = []
+    for ahead in (True, False):
+        emu, bus = make_emulator()
+        if not ahead:
+            for node in emu.nodes.values():
+                node.integrate_ahead = lambda: None
+        s = Script(emu, bus)
+        s.enable(1, 300)
+        s.enable(2, -200)
+        frames, states = [], []
+        for k in range(60):
+            if k % 7 == 0:
+                s.send(rpdo(1, 0x0F, 300 + 40 * k))
+            if k % 11 == 0:
+                s.send(rpdo(2, 0x0F, -200 - 30 * k))
+            if k == 25:
+                s.write(1, *obj.MAX_TORQUE, 500)  # between SYNCs: the torque is clamped
+            if k == 40:
+                s.send(rpdo(2, 0x0B, 0))  # quick stop
+            frames.append([(m.arbitration_id, bytes(m.data)) for m in s.sync()])
+            states.append(np.concatenate([n.plant for n in emu.nodes.values()]))
+        runs.append((frames, np.array(states)))
+    assert runs[0][0] == runs[1][0]
+    assert np.array_equal(runs[0][1], runs[1][1])
+    assert runs[0][1][-1, 0] != runs[0][1][0, 0]  # it moved

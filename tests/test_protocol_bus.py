@@ -155,3 +155,21 @@ def test_python_can_environment_cannot_send_off_host(monkeypatch):
     monkeypatch.setenv("CAN_CHANNEL", "ff15::1")
     with pytest.raises(ServohilError, match="not interface-local"):
         open_bus(None)
+
+
+def test_spin_recv_polls_for_a_frame_without_blocking_and_gives_up():
+    import threading
+
+    from servohil.protocol.bus import spin_recv
+
+    channel = f"spin-{uuid.uuid4()}"
+    with can.Bus(interface="virtual", channel=channel) as a, \
+            can.Bus(interface="virtual", channel=channel) as b:
+        assert spin_recv(a, 0.01) is None
+        b.send(frame(0x181, b"\x01"))
+        assert spin_recv(a, 0.0).arbitration_id == 0x181  # already waiting: even with 0
+        later = threading.Timer(0.005, lambda: b.send(frame(0x182, b"\x02")))
+        later.start()
+        got = spin_recv(a, RECV_TIMEOUT)  # arrives while it polls
+        later.join()
+        assert got is not None and got.arbitration_id == 0x182

@@ -282,3 +282,31 @@ def test_sigint_finalises_the_log(tmp_path):
     events = log["/controller/events"].data
     assert events[-1]["name"] == "stop" and "SIGINT" in events[-1]["detail"]
     assert json.loads(out)["recording"]["dropped"] == 0
+
+
+def test_a_writer_that_falls_behind_is_flagged_until_it_catches_up(tmp_path):
+    """`Recorder.lags`, which makes lockstep loops block instead of polling so that their
+    SCHED_IDLE writer gets a core: set while the writer process is held (SIGSTOP) and
+    batches pile up, clear once it has read them; nothing is lost."""
+    from servohil.telemetry import schemas
+    from servohil.telemetry.writer import LAG_BYTES, Recorder
+
+    rec = Recorder(str(tmp_path / "lag.mcap"), "servohil test")
+    cid = rec.channel("/controller/events", schemas.EVENT)
+    rec.start()
+    count = 4 * LAG_BYTES // 200
+    os.kill(rec._pid, signal.SIGSTOP)
+    try:
+        for i in range(count):  # distinct payloads: pickle stores a repeated one once
+            rec.put((cid, i, i, schemas.EVENT.encode(1, "lag", f"{i:0200d}")))
+        rec.send()
+        assert rec.lags
+    finally:
+        os.kill(rec._pid, signal.SIGCONT)
+    deadline = time.monotonic() + 60
+    while rec.lags and time.monotonic() < deadline:
+        time.sleep(0.05)
+        rec.send()  # what is left goes to the pipe; the flag is taken afresh
+    assert not rec.lags
+    stats = rec.close()
+    assert stats["dropped"] == 0 and stats["messages"] == count

@@ -17,6 +17,7 @@ import can
 
 from servohil.errors import ServohilError
 from servohil.protocol import echo_filter, frames
+from servohil.protocol.bus import spin_recv
 from servohil.protocol.emcy import decode_emcy
 from servohil.protocol.od import DataType, Value
 from servohil.protocol.sdo import abort_payload
@@ -34,9 +35,11 @@ def cob_class(cob_id: int) -> str:
         return "nmt"
     if cob_id == 0x080:
         return "sync"
-    base = cob_id & 0x780
-    return {0x080: "emcy", 0x180: "tpdo1", 0x200: "rpdo1", 0x280: "tpdo2", 0x300: "rpdo2",
-            0x580: "sdo_tx", 0x600: "sdo_rx", 0x700: "heartbeat"}.get(base, "other")
+    return _FUNCTION.get(cob_id & 0x780, "other")
+
+
+_FUNCTION = {0x080: "emcy", 0x180: "tpdo1", 0x200: "rpdo1", 0x280: "tpdo2", 0x300: "rpdo2",
+             0x580: "sdo_tx", 0x600: "sdo_rx", 0x700: "heartbeat"}
 
 
 class MasterPort:
@@ -89,10 +92,12 @@ class MasterPort:
         if self.on_frame is not None:
             self.on_frame(("tx", time.perf_counter(), self.syncs, msg))
 
-    def recv(self, timeout: float, want: tuple[str, ...] = ("tpdo1",)) -> can.Message | None:
+    def recv(self, timeout: float, want: tuple[str, ...] = ("tpdo1",),
+             spin: float = 0.0) -> can.Message | None:
         """Next consumed frame of a class in ``want``, or None when ``timeout`` passes.
 
-        SDO responses, EMCY and heartbeats are always book-kept as they pass.
+        SDO responses, EMCY and heartbeats are always book-kept as they pass.  ``spin``:
+        poll the bus without blocking for up to this long first (`spin_recv`).
         """
         deadline = time.monotonic() + timeout
         while True:
@@ -100,7 +105,9 @@ class MasterPort:
             now = time.monotonic()
             left = deadline - now
             wait = left if self.heartbeat_period is None else min(left, self._next_beat - now)
-            msg = self.bus.recv(timeout=max(wait, 0.0))
+            msg = spin_recv(self.bus, min(spin, wait)) if spin > 0.0 else None
+            if msg is None:
+                msg = self.bus.recv(timeout=max(wait, 0.0))
             if msg is not None and self._consume(msg) in want:
                 return msg
             if msg is None and wait >= left:

@@ -1,14 +1,18 @@
 """The cyclic phase of the master: SYNC, TPDOs in, control law, RPDOs out, every 1 ms.
 
 Per cycle k: SYNC goes out; each drive answers with TPDO1 (statusword, position latched
-at this SYNC); the control law computes the torque for cycle k + 1 (delay 1: the drive
-applies an RPDO at the next SYNC); RPDO1 carries controlword and target torque in
-per-mille of the drive's 0x6076.
+at this SYNC); as each TPDO comes in, that axis' control law computes the torque for
+cycle k + 1 (delay 1: the drive applies an RPDO at the next SYNC) and its RPDO1 goes
+out, carrying controlword and target torque in per-mille of the drive's 0x6076; an axis
+whose drive has not answered when the wait is over is bridged.  Serving each axis on
+arrival overlaps one axis' computation with the other drive's answer.
 
 Clocks: ``realtime`` sends SYNC k at t0 + k·Ts (wait on the bus, then spin the last few
 hundred µs; GC disabled in the loop; SCHED_FIFO where permitted); ``lockstep`` sends
 the next SYNC as soon as every TPDO of the cycle is in and the RPDOs are out, so runs
 go faster than real time and the emulator's plant advances exactly one period per SYNC.
+Lockstep polls for the TPDOs for up to `LOCKSTEP_SPIN_S` before it blocks (a woken
+process is slow here), except while the recording's writer lags (`Recorder.lags`).
 
 Before the control cycles, the same SYNC schedule walks every drive to Operation
 Enabled through the controlword in RPDO1 (CiA 402 6.3: fault reset on a rising bit 7,
@@ -31,7 +35,7 @@ from __future__ import annotations
 import gc
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -42,6 +46,7 @@ from servohil.controller.law import AxisLaw
 from servohil.controller.master import Drive
 from servohil.protocol import cia402, frames
 from servohil.protocol import objects as obj
+from servohil.protocol.bus import LOCKSTEP_SPIN_S
 
 SPIN_S = 3e-4  # wait on the bus until this long before a SYNC, then spin
 LOCKSTEP_TPDO_TIMEOUT_S = 0.5
@@ -144,29 +149,44 @@ class _Cycle:
         self.t0 = time.perf_counter() + 2 * ts
         self.slot = 0
         self.wait = 0.9 * ts if realtime else LOCKSTEP_TPDO_TIMEOUT_S
+        self.spin = 0.0 if realtime else LOCKSTEP_SPIN_S
+        self.recorder = getattr(log, "rec", None)  # while it lags, no polling
         self.late_tpdo = 0
         self.missed_last = False
 
     def sync_and_collect(self) -> tuple[float, float, dict[int, dict]]:
         """(scheduled, sent) times of this cycle's SYNC and the TPDOs that answered it."""
+        scheduled, t_sync = self.send_sync()
+        return scheduled, t_sync, dict(self.answers())
+
+    def send_sync(self) -> tuple[float, float]:
+        """SYNC of the next slot (realtime: at its time): (scheduled, sent) times."""
         scheduled = self.t0 + self.slot * self.ts
         self.slot += 1
         if self.realtime:
             self._idle_until(scheduled)
         elif self.missed_last:
             self.late_tpdo += self.port.drain()
-        wall = time.time()
-        t_sync = time.perf_counter()
+        self._wall = time.time()
+        self._t_sync = time.perf_counter()
+        self._got: set[int] = set()
         self.port.send(self.sync)
-        got: dict[int, dict] = {}
-        end = t_sync + self.wait
+        return scheduled, self._t_sync
+
+    def answers(self) -> Iterator[tuple[int, dict]]:
+        """(drive index, TPDO fields) of each drive that answers this SYNC, as they come in,
+        until every drive has or the wait is over (`silent` names the others)."""
+        got, wall = self._got, self._wall
+        end = self._t_sync + self.wait
+        self.missed_last = True
         while len(got) < len(self.drives):
             left = end - time.perf_counter()
             if left <= 0:
-                break
-            msg = self.port.recv(left)
+                return
+            lags = self.recorder is not None and self.recorder.lags
+            msg = self.port.recv(left, spin=0.0 if lags else self.spin)
             if msg is None:
-                break
+                return
             i = self.by_cob.get(msg.arbitration_id)
             if i is None or i in got:
                 continue
@@ -177,11 +197,18 @@ class _Cycle:
                                    "received before the SYNC went out", self.port.syncs)
                 continue
             try:
-                got[i] = self.drives[i].tpdo.decode(msg)
+                fields = self.drives[i].tpdo.decode(msg)
             except frames.FrameError as exc:
                 self.port.bad[f"tpdo1: {exc}"] += 1
-        self.missed_last = len(got) < len(self.drives)
-        return scheduled, t_sync, got
+                continue
+            got.add(i)
+            if len(got) == len(self.drives):
+                self.missed_last = False
+            yield i, fields
+
+    def silent(self) -> list[int]:
+        """The drives that have not answered this cycle's SYNC (so far)."""
+        return [i for i in range(len(self.drives)) if i not in self._got]
 
     def _idle_until(self, t: float) -> None:
         """Book-keep frames while waiting (a TPDO now is a late answer), then spin to t."""
@@ -240,6 +267,43 @@ def run(port: MasterPort, drives: list[Drive], laws: list[AxisLaw], n: int, ts: 
         realtime_sched.fifo()
     gc.disable()  # the caller has collected and frozen the heap before arming any watchdog
     cyc = _Cycle(port, drives, ts, realtime, log)
+
+    def axis(k: int, i: int, fields: dict | None, logged: list) -> str | None:
+        """Cycle k of drive i from its TPDO (None: bridged): RPDO out; a stop reason."""
+        d, law = drives[i], laws[i]
+        if fields is None:
+            missing_run[i] += 1
+            rec.bridged[k, i] = True
+            if missing_run[i] >= max_missing:
+                return (f"node {d.node_id}: no TPDO for {max_missing} cycles in a row "
+                        "(drive or emulator gone?)")
+            theta = float(law.xhat[0])  # bridge: the observer's own prediction
+        else:
+            missing_run[i] = 0
+            sw = fields[obj.STATUSWORD]
+            rec.statusword[k, i] = sw
+            state = cia402.state_from_statusword(sw)
+            rec.enabled[i] = state == cia402.State.OPERATION_ENABLED
+            if not rec.enabled[i]:
+                return (f"node {d.node_id}: drive left Operation Enabled "
+                        f"({state.value}, statusword 0x{sw:04X})")
+            counts = fields[obj.POSITION_ACTUAL]
+            rec.counts[k, i] = counts
+            theta = counts * two_pi / d.counts_per_rev
+            limit = _safety_breach(law.axis.safety, theta,
+                                   None if reference is None else reference[k, i])
+            if limit:
+                return f"node {d.node_id}: {limit}"
+        torque = law.step(theta, k)
+        permille = round(torque / quanta[i])
+        rec.command_permille[k, i] = permille
+        rec.fhat[k, i] = law.out[1]
+        cyc.rpdo(i, cia402.ENABLE_OPERATION, permille)
+        if log is not None:
+            logged[i] = (int(rec.counts[k, i]), fields is not None, permille,
+                         *law.out.tolist(), int(rec.statusword[k, i]))
+        return None
+
     try:
         rec.stop_reason = _enable(cyc, enable_timeout, rec.enabled, stop_requested)
         emcy_seen = len(port.emcy)
@@ -248,49 +312,26 @@ def run(port: MasterPort, drives: list[Drive], laws: list[AxisLaw], n: int, ts: 
             if (why := stop_requested()) is not None:
                 rec.interrupted = why
                 break
-            scheduled, t_sync, got = cyc.sync_and_collect()
+            scheduled, t_sync = cyc.send_sync()
             rec.sync_time[k], rec.scheduled[k] = t_sync, scheduled
-            t_rx = time.perf_counter()
-            logged = []
-            for i, (d, law) in enumerate(zip(drives, laws, strict=True)):
-                fields = got.get(i)
-                if fields is None:
-                    missing_run[i] += 1
-                    rec.bridged[k, i] = True
-                    if missing_run[i] >= max_missing:
-                        rec.stop_reason = (f"node {d.node_id}: no TPDO for {max_missing} "
-                                           "cycles in a row (drive or emulator gone?)")
+            logged: list = [None] * len(drives)
+            compute = 0.0
+            for i, fields in cyc.answers():  # each axis as soon as its TPDO is in
+                t_rx = time.perf_counter()
+                rec.stop_reason = axis(k, i, fields, logged)
+                compute += time.perf_counter() - t_rx
+                if rec.stop_reason:
+                    break
+            else:  # the wait is over: bridge the drives that did not answer
+                for i in cyc.silent():
+                    t_rx = time.perf_counter()
+                    rec.stop_reason = axis(k, i, None, logged)
+                    compute += time.perf_counter() - t_rx
+                    if rec.stop_reason:
                         break
-                    theta = float(law.xhat[0])  # bridge: the observer's own prediction
-                else:
-                    missing_run[i] = 0
-                    sw = fields[obj.STATUSWORD]
-                    rec.statusword[k, i] = sw
-                    state = cia402.state_from_statusword(sw)
-                    rec.enabled[i] = state == cia402.State.OPERATION_ENABLED
-                    if not rec.enabled[i]:
-                        rec.stop_reason = (f"node {d.node_id}: drive left Operation Enabled "
-                                           f"({state.value}, statusword 0x{sw:04X})")
-                        break
-                    counts = fields[obj.POSITION_ACTUAL]
-                    rec.counts[k, i] = counts
-                    theta = counts * two_pi / d.counts_per_rev
-                    limit = _safety_breach(law.axis.safety, theta,
-                                           None if reference is None else reference[k, i])
-                    if limit:
-                        rec.stop_reason = f"node {d.node_id}: {limit}"
-                        break
-                torque = law.step(theta, k)
-                permille = round(torque / quanta[i])
-                rec.command_permille[k, i] = permille
-                rec.fhat[k, i] = law.out[1]
-                cyc.rpdo(i, cia402.ENABLE_OPERATION, permille)
-                if log is not None:
-                    logged.append((int(rec.counts[k, i]), fields is not None, permille,
-                                   *law.out.tolist(), int(rec.statusword[k, i])))
-            rec.compute_s[k] = time.perf_counter() - t_rx
+            rec.compute_s[k] = compute
             rec.cycles = k + 1
-            if log is not None and len(logged) == len(drives):
+            if log is not None and None not in logged:
                 log.put(("cycle", k, port.syncs, t_sync, scheduled, rec.compute_s[k],
                          tuple(logged)))
                 log.kick()

@@ -152,6 +152,8 @@ class DriveNode:
         self.plant = dynamics.initial_state()
         """dynamics state ([θ, ω, z, table side, time, commands]): at rest at 0, survives
         NMT resets."""
+        self._ahead: tuple[tuple[float, float, int], object, tuple[int, int]] | None = None
+        """`integrate_ahead`'s ((torque, dt, substeps), state one period on, its reading)."""
         self.plant_time = 0.0
         self.nmt: NmtState | None = None
         self.state = State.SWITCH_ON_DISABLED  # transitions 0 and 1 done at power-on
@@ -405,14 +407,15 @@ class DriveNode:
         self._sync_last = now
         if self._comm_error == "sync":
             self._clear_comm_error(now)
+        reading = None
         if self._plant_wall is None:
             self._plant_wall = now  # first SYNC: the interval starts here
         else:
-            self._advance_to(now)
+            reading = self._advance_to(now)
+        position, velocity = reading or self._reading(self.plant)
         v = self.values
-        position = wrap_i32(dynamics.read_encoder(self.plant, self.p, self.cog))
         v.put(obj.POSITION_ACTUAL, position)
-        v.put(obj.VELOCITY_ACTUAL, clamp_i32(round(self.plant[1] * self.cpr / TWO_PI)))
+        v.put(obj.VELOCITY_ACTUAL, velocity)
         if self.state is State.OPERATION_ENABLED:
             self._check_position_limits(position, now)  # before the TPDO: it shows Fault
         layout = self._tpdo_live
@@ -462,21 +465,49 @@ class DriveNode:
         """All of one SYNC for this node (sample, then apply)."""
         return self.sync_sample(now) + self.sync_apply(now)
 
-    def _advance_to(self, now: float) -> None:
-        """Integrate the plant from the last SYNC (realtime: or torque change) up to `now`."""
+    def _reading(self, state) -> tuple[int, int]:
+        """(0x6064 position, 0x606C velocity) the drive reads off a plant state."""
+        return (wrap_i32(dynamics.read_encoder(state, self.p, self.cog)),
+                clamp_i32(round(state[1] * self.cpr / TWO_PI)))
+
+    def _advance_to(self, now: float) -> tuple[int, int] | None:
+        """Integrate the plant from the last SYNC (realtime: or torque change) up to `now`;
+        the reading of the new state when `integrate_ahead` had it ready."""
         if self._plant_wall is None:
-            return
+            return None
         elapsed = now - self._plant_wall
         if elapsed < 0.0 and self.clock.realtime:  # stamped before the last step: no step
-            return
+            return None
         cycle = self.values.get_int(*obj.COMMUNICATION_CYCLE_PERIOD)
         dt, nsub = self.clock.interval(cycle, elapsed)
         if self.clock.realtime and elapsed > MAX_REALTIME_STEP_S:
             self.events.record(now, "plant_gap", round(elapsed, 6))
+        ahead, self._ahead = self._ahead, None
+        reading = None
         if dt > 0.0:
-            dynamics.advance(self.plant, self.torque_nm, dt, nsub, self.p, self.cog)
+            if ahead is not None and ahead[0] == (self.torque_nm, dt, nsub):
+                self.plant[:] = ahead[1]
+                reading = ahead[2]
+            else:
+                dynamics.advance(self.plant, self.torque_nm, dt, nsub, self.p, self.cog)
             self.plant_time += dt
         self._plant_wall = now
+        return reading
+
+    def integrate_ahead(self) -> None:
+        """Lockstep: integrate the next period and read the encoder now, while the master
+        computes, off the SYNC -> TPDO path.  The plant's only input over the period is the
+        torque (the interval is the nominal period whatever the wall time), so
+        `_advance_to` takes the result when torque and interval are still the ones used,
+        and integrates itself otherwise: the same arithmetic either way, bit for bit."""
+        if self.clock.realtime or self.nmt is None or self._plant_wall is None:
+            return
+        dt, nsub = self.clock.interval(self.values.get_int(*obj.COMMUNICATION_CYCLE_PERIOD),
+                                       0.0)
+        if dt > 0.0:
+            state = self.plant.copy()
+            dynamics.advance(state, self.torque_nm, dt, nsub, self.p, self.cog)
+            self._ahead = ((self.torque_nm, dt, nsub), state, self._reading(state))
 
     # --- torque ---------------------------------------------------------------------------
 

@@ -7,8 +7,11 @@ where one gets through; everything else, and any frame a decoder refuses, is cou
 bad by reason and dropped: no frame stops the loop.
 
 The loop blocks in `bus.recv(timeout)` until the next timer (heartbeat, watchdog) or at
-most MAX_WAIT_S, never polling with timeout 0. On SYNC it samples every node and sends the
-TPDOs first, then applies the RPDOs, so the SYNC -> TPDO turnaround stays short.
+most MAX_WAIT_S; lockstep first polls for up to `LOCKSTEP_SPIN_S` (the master answers at
+once, and a woken process is slow here), except while the recording's writer lags.  On
+SYNC it samples every node and sends the TPDOs first (lockstep: each as soon as its node
+has latched), then applies the RPDOs, so the SYNC -> TPDO turnaround stays short;
+lockstep then integrates the next period ahead (`DriveNode.integrate_ahead`).
 
 Realtime: the SYNC's instant is the bus's receive timestamp of the frame (python-can's,
 from the kernel), not the moment this process got round to it, so a scheduling delay here
@@ -49,6 +52,7 @@ import numpy as np
 from servohil.plant import dynamics
 from servohil.plant.machine import Machine
 from servohil.protocol import echo_filter
+from servohil.protocol.bus import LOCKSTEP_SPIN_S, spin_recv
 from servohil.protocol.emcy import EmcyCode
 from servohil.protocol.frames import (
     NMT_COB_ID,
@@ -101,6 +105,8 @@ class Emulator:
         self.bad: Counter[str] = Counter()
         self.syncs = 0
         self.on_frame: FrameHook | None = None
+        self.recorder = None
+        """The recording's `Recorder`, if any: while it `lags`, lockstep blocks, never polls."""
         self.on_sync: Callable[[float], None] | None = None
         """Called with the SYNC's receipt time once every node has sampled and applied."""
         self.started = threading.Event()
@@ -193,6 +199,13 @@ class Emulator:
             age = time.time() - msg.timestamp
             if 0.0 <= age < 1.0:  # a receive timestamp on the wall clock (else: unknown)
                 t, stamped = now - age, True
+        if not self.clock.realtime and not self.faults.active:
+            # lockstep: each TPDO goes out as soon as its node has latched, so the master
+            # takes the first in while the next node samples
+            for node in self._node_list:
+                self._send(node.sync_sample(t), now)
+            self._after_tpdos(t, now)
+            return
         out: Out = []
         for node in self._node_list:
             out += node.sync_sample(t)
@@ -210,6 +223,11 @@ class Emulator:
         if self.faults.active:
             out = self._inject_in_tpdos(out, now)
         self._send(out, now)  # all TPDOs together: one wake-up of the master, not one per node
+        self._after_tpdos(t, now)
+
+    def _after_tpdos(self, t: float, now: float) -> None:
+        """The rest of a SYNC at instant ``t`` (received at ``now``): the turnaround so far,
+        then the RPDO data applied, the truth recorded, the next period integrated."""
         took = time.monotonic() - now
         self._turnaround[min(int(took * 1e6), TURNAROUND_BINS_US)] += 1
         self._turnaround_max = max(self._turnaround_max, took)
@@ -217,6 +235,9 @@ class Emulator:
             self._send(node.sync_apply(t), now)
         if self.on_sync is not None:
             self.on_sync(t)  # the truth is the plant at the SYNC's instant
+        if not self.clock.realtime:
+            for node in self._node_list:
+                node.integrate_ahead()
 
     def _producer(self, tpdo: can.Message) -> DriveNode:
         """The node that produced ``tpdo`` (by the node id in its COB-ID)."""
@@ -361,6 +382,7 @@ class Emulator:
         stop_at = start + exit_after if exit_after is not None else math.inf
         failures = 0
         now = start
+        spin = 0.0 if self.clock.realtime else LOCKSTEP_SPIN_S  # the master answers at once
         while not self._stop.is_set():
             now = time.monotonic()
             if now >= stop_at or (idle_exit is not None and now - self._last_rx >= idle_exit):
@@ -373,7 +395,11 @@ class Emulator:
                 self.poll(time.monotonic())
                 continue
             try:
-                msg = self.bus.recv(min(MAX_WAIT_S, deadline - now, stop_at - now))
+                wait = min(MAX_WAIT_S, deadline - now, stop_at - now)
+                polls = spin and (self.recorder is None or not self.recorder.lags)
+                msg = spin_recv(self.bus, min(spin, wait)) if polls else None
+                if msg is None:
+                    msg = self.bus.recv(wait)
                 failures = 0
             except Exception:  # an undecodable datagram, a bus hiccup
                 self.bad["undecodable"] += 1

@@ -21,6 +21,7 @@ import hashlib
 import ipaddress
 import secrets
 import socket
+import time
 
 import can
 
@@ -162,3 +163,22 @@ def _free_udp_port() -> int:
     with socket.socket(socket.AF_INET6, socket.SOCK_DGRAM) as probe:
         probe.bind(("::1", 0))
         return int(probe.getsockname()[1])
+
+
+LOCKSTEP_SPIN_S = 2e-4
+"""How long a lockstep loop polls for the other side's answer before it blocks: longer
+than a turnaround (~0.1 ms), short enough to let go of a core soon when the other side
+is away.  Measured (10 s lockstep runs, no recording): 0 gave 3.9x real time, 0.2 ms
+4.8x, 0.5 ms 4.9x."""
+
+
+def spin_recv(bus: can.BusABC, spin: float) -> can.Message | None:
+    """A frame that arrives within ``spin`` seconds, polled for without blocking; None
+    otherwise.  For lockstep, where each loop waits for the other's answer: a blocked
+    process on this VM takes tens of µs to wake (the other side's send pays for the
+    wake-up too), a polling one none.  Never for long: a poller holds its core."""
+    end = time.perf_counter() + spin
+    while True:
+        msg = bus.recv(0.0)
+        if msg is not None or time.perf_counter() >= end:
+            return msg

@@ -115,6 +115,7 @@ class EmulatorLog:
 
         emulator.on_frame = on_frame
         emulator.on_sync = on_sync
+        emulator.recorder = self.rec
         for node in emulator._node_list:
             node.events.listeners.append(self._on_event)
 

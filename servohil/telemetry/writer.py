@@ -31,7 +31,9 @@ import os
 import pickle
 import select
 import signal
+import struct
 import sys
+import termios
 import time
 import weakref
 from collections.abc import Callable, Iterable
@@ -45,6 +47,7 @@ KICK_PERIOD_S = 0.02  # a kick sends the batch once it is this old: ~50 pipe wri
 BATCH = 4096  # items: put sends at this size even without a kick (phases without kicks)
 BATCH_AGE_S = 0.2  # ... or when the batch is this old
 BUFFER_CAP = 256 << 20  # bytes of pickled batches waiting for the pipe; beyond: dropped
+LAG_BYTES = 256 << 10  # this much not yet taken by the writer process: it `lags`
 PIPE_SIZE = 1 << 20  # asked of the kernel (F_SETPIPE_SZ); capped by fs.pipe-max-size
 CLOSE_TIMEOUT_S = 120.0  # for the writer process to write its backlog and finish
 _F_SETPIPE_SZ = getattr(fcntl, "F_SETPIPE_SZ", 1031)
@@ -62,6 +65,14 @@ def _flat(data: dict, default=None) -> dict[str, str]:
     """A metadata record's values: strings as they are, anything else as JSON."""
     return {k: v if isinstance(v, str) else json.dumps(v, sort_keys=True, default=default)
             for k, v in data.items()}
+
+
+def _unread(fd: int) -> int:
+    """Bytes in the pipe the writer process has not read yet."""
+    try:
+        return struct.unpack("i", fcntl.ioctl(fd, termios.FIONREAD, b"\0\0\0\0"))[0]
+    except OSError:
+        return 0
 
 
 def _background() -> None:
@@ -93,6 +104,11 @@ class Recorder:
         self.cap = buffer_cap
         self.dropped = 0  # items
         self.backlog_max = 0  # bytes that waited for the pipe at most
+        self.lags = False
+        """The writer process is `LAG_BYTES` behind (as of the last batch sent).  A lockstep
+        loop that polls for its peer then blocks instead, so the writer gets the core: a
+        SCHED_IDLE writer runs only where no loop does, and polling loops left it none
+        (a SIGKILL test found its log 1.8 s behind, against the ≤ 1 s promised)."""
         self.written = 0  # messages (known in the parent only after close)
         self.errors: list[str] = []
         self._items: list = []
@@ -212,12 +228,14 @@ class Recorder:
         self.backlog_max = max(self.backlog_max, len(self._out))
         try:
             n = os.write(self._fd, self._out)
-        except BlockingIOError:
+        except BlockingIOError:  # the pipe is full
+            self.lags = True
             return
         except OSError as exc:  # the writer process is gone: nothing can be recorded
             self._lost(f"writer process: {exc.strerror or exc}")
             return
         del self._out[:n]
+        self.lags = len(self._out) + _unread(self._fd) > LAG_BYTES
 
     def _lost(self, why: str) -> None:
         if len(self.errors) < 10:
