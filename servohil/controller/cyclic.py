@@ -69,7 +69,7 @@ class Record:
     bridged: np.ndarray = field(init=False)
     sync_time: np.ndarray = field(init=False)  # perf_counter at SYNC send [s]
     scheduled: np.ndarray = field(init=False)
-    compute_s: np.ndarray = field(init=False)  # last TPDO in -> last RPDO out
+    compute_s: np.ndarray = field(init=False)  # per cycle: each axis' TPDO in -> RPDO out
     cycles: int = 0
     stop_reason: str | None = None
     interrupted: str | None = None  # what asked the loop to stop (a signal's name)
@@ -300,8 +300,8 @@ def run(port: MasterPort, drives: list[Drive], laws: list[AxisLaw], n: int, ts: 
         rec.fhat[k, i] = law.out[1]
         cyc.rpdo(i, cia402.ENABLE_OPERATION, permille)
         if log is not None:
-            logged[i] = (int(rec.counts[k, i]), fields is not None, permille,
-                         *law.out.tolist(), int(rec.statusword[k, i]))
+            logged[i] = ((0, False, permille, *law.out.tolist(), 0) if fields is None
+                         else (counts, True, permille, *law.out.tolist(), sw))
         return None
 
     try:

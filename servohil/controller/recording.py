@@ -132,6 +132,8 @@ class ControllerLog:
             return ()
         out = [(self.c_tx if direction == "tx" else self.c_rx, lt,
                 bus_time_ns(r, lt) if not self.tb.lockstep else lt, frame_payload(r))]
+        if direction == "tx" and r[0] != frames.NMT_COB_ID:
+            return out  # of what the master sends, only NMT makes an event
         ev = self._frame_event(direction, frame_message(r))
         if ev is not None:
             out.append((self.c_event, lt, lt, schemas.EVENT.encode(*ev)))
