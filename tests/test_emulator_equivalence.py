@@ -7,10 +7,11 @@ a lockstep run over the bus reproduce `servohil simulate --delay 1`.
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from test_emulator_support import Script, make_emulator, rpdo
 
+from servohil.emulator.drive import wrap_i32
 from servohil.plant import dynamics
 from servohil.protocol import objects as obj
 
@@ -47,7 +48,7 @@ def reference(node, enable_syncs: int, torques: list[int], dt: float, substeps: 
     scale = (node.values.get_int(*obj.RATED_TORQUE) / 1000.0) / 1000.0
     applied = [0.0] * enable_syncs + [max(-limit, min(limit, u)) * scale for u in torques]
     states = dynamics.simulate_open_loop(np.zeros(3), applied, dt, substeps, node.p, node.cog)
-    counts = [dynamics.encoder_counts(s[0], node.p) for s in states]
+    counts = [wrap_i32(dynamics.encoder_counts(s[0], node.p)) for s in states]  # 0x6064
     return counts[enable_syncs - 1:], states
 
 
@@ -66,6 +67,7 @@ def test_known_torque_sequence_gives_the_kernels_positions_exactly():
 
 
 @settings(max_examples=25, deadline=None)
+@example(torques=[32, -1128] + [0] * 9, cycle_us=2000, substeps=1)  # diverges past int32
 @given(torques=st.lists(st.integers(-3500, 3500), min_size=1, max_size=60),
        cycle_us=st.sampled_from([0, 500, 2000]), substeps=st.sampled_from([1, 10, 20]))
 def test_any_sequence_cycle_and_substeps(torques, cycle_us, substeps):
@@ -77,8 +79,6 @@ def test_any_sequence_cycle_and_substeps(torques, cycle_us, substeps):
 
 
 def test_position_wraps_as_int32():
-    from servohil.emulator.drive import wrap_i32
-
     assert wrap_i32(2**31) == -(2**31)
     assert wrap_i32(-(2**31) - 1) == 2**31 - 1
     assert wrap_i32(12345) == 12345
