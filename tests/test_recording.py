@@ -310,3 +310,36 @@ def test_a_writer_that_falls_behind_is_flagged_until_it_catches_up(tmp_path):
     assert not rec.lags
     stats = rec.close()
     assert stats["dropped"] == 0 and stats["messages"] == count
+
+
+def test_a_closing_recorder_finishes_its_file_while_the_machine_is_busy(tmp_path):
+    """The writer runs at SCHED_IDLE while the loop runs, so it gets no core while other
+    work keeps both busy; `close` lifts it to the normal policy, or the file would wait
+    for the other work to end (a lockstep run's emulator, under two CPU hogs, did not
+    finish within the 10 s `servohil run` gives it)."""
+    from servohil.telemetry import schemas
+    from servohil.telemetry.writer import Recorder
+
+    rec = Recorder(str(tmp_path / "busy.mcap"), "servohil test")
+    cid = rec.channel("/controller/events", schemas.EVENT)
+    rec.start()
+    deadline = time.monotonic() + 30
+    while os.sched_getscheduler(rec._pid) != os.SCHED_IDLE and time.monotonic() < deadline:
+        time.sleep(0.01)  # the writer sets its own policy first thing: let it
+    assert os.sched_getscheduler(rec._pid) == os.SCHED_IDLE
+    count = 200_000  # ~0.5 s of the writer's CPU: at SCHED_IDLE's weight, minutes
+    os.kill(rec._pid, signal.SIGSTOP)  # a backlog for the writer to work off while busy
+    for i in range(count):
+        rec.put((cid, i, i, schemas.EVENT.encode(1, "busy", f"{i:0100d}")))
+    rec.send()
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"])
+            for _ in range(os.cpu_count() or 2)]
+    try:
+        os.kill(rec._pid, signal.SIGCONT)
+        stats = rec.close()
+    finally:
+        for h in hogs:
+            h.kill()
+            h.wait()
+    assert stats["errors"] == [] and stats["messages"] == count
+    assert reader.read(tmp_path / "busy.mcap").finished

@@ -30,6 +30,9 @@ def test_lockstep_run_equals_simulate_with_delay_1(reference):
     lost = r["frames"]["lost"]
     assert not any(lost["controller_to_emulator"].values())
     assert not any(lost["emulator_to_controller"].values())
+    ctl, emu = r["frames"]["controller"], r["frames"]["emulator"]
+    assert ctl["echo_filter"] and emu["echo_filter"]  # the kernel drops each side's own
+    assert not {"sync", "rpdo1"} & set(ctl["ignored"]) and "echo" not in emu["received"]
     for node in r["emulator"]["nodes"].values():
         assert node["final_torque_permille"] == 0
         assert node["cia402"] == "Switch On Disabled"

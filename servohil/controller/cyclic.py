@@ -153,6 +153,8 @@ class _Cycle:
         self.recorder = getattr(log, "rec", None)  # while it lags, no polling
         self.late_tpdo = 0
         self.missed_last = False
+        self._wall = self._t_sync = 0.0  # of the last SYNC sent
+        self._got: set[int] = set()  # the drives that answered it
 
     def sync_and_collect(self) -> tuple[float, float, dict[int, dict]]:
         """(scheduled, sent) times of this cycle's SYNC and the TPDOs that answered it."""
@@ -169,7 +171,7 @@ class _Cycle:
             self.late_tpdo += self.port.drain()
         self._wall = time.time()
         self._t_sync = time.perf_counter()
-        self._got: set[int] = set()
+        self._got = set()
         self.port.send(self.sync)
         return scheduled, self._t_sync
 

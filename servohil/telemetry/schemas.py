@@ -202,7 +202,7 @@ uint32 cycle
 uint32 sync_index
 float64 period_error_us  # SYNC sent - its 1 kHz slot (realtime); NaN in lockstep
 float64 period_us  # since the previous cycle's SYNC
-float64 compute_us  # TPDOs in -> last RPDO out
+float64 compute_us  # per axis TPDO in -> its RPDO out, summed over the axes
 bool bridged  # some axis had no TPDO this cycle
 """)
 

@@ -340,6 +340,11 @@ class Recorder:
             self.closed = True
             self._stats = self.stats()
             return self._stats
+        # the loop is over: nothing left to protect from the writer, and a SCHED_IDLE
+        # writer gets no core at all while anything else on the machine is busy (under two
+        # CPU hogs a lockstep run's emulator did not finish its file within 10 s)
+        with contextlib.suppress(AttributeError, OSError):
+            os.sched_setscheduler(self._pid, os.SCHED_OTHER, os.sched_param(0))
         flat = None if summary is None else _flat(summary, default=str)
         if not self.closed:
             self._items.append(("__close__", flat, self.dropped))
