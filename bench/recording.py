@@ -1,6 +1,6 @@
 """What recording costs: realtime loop timing with and without it, log size, load time.
 
-Run: ``.venv/bin/python bench/recording.py [--realtime-s 20] [--pairs 3] [--minutes 10]``.
+Run: ``.venv/bin/python bench/recording.py [--realtime-s 20] [--pairs 5] [--minutes 10]``.
 
 1. ``servohil run --clock realtime`` alternately with and without recording (pairs, so a
    change in the machine's load hits both alike); prints the SYNC period error and the
@@ -81,7 +81,7 @@ def _ten_minutes(src: str, dst: str, minutes: float) -> int:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--realtime-s", type=float, default=20.0)
-    ap.add_argument("--pairs", type=int, default=3)
+    ap.add_argument("--pairs", type=int, default=5)
     ap.add_argument("--minutes", type=float, default=10.0)
     args = ap.parse_args()
     out: dict = {}
