@@ -222,9 +222,10 @@ def _emulator_tpdos(emu) -> tuple[dict, dict, dict]:
 
 def _controller_use(ctl, answered: dict[int, list[int]], first: int, cycles: int) -> dict:
     """What the controller did with every TPDO it received, replayed in file order (the
-    order it did it): the first TPDO of a drive after a SYNC and before that cycle's
-    RPDOs is the cycle's measurement, a further one is ignored, one after them (while
-    idle) is late.  ``answered`` (from the emulator's log: the SYNC each TPDO answered,
+    order it did it): the first TPDO of a drive after a SYNC and before that cycle's RPDO
+    to the same drive (it serves each axis as its TPDO arrives) is the cycle's
+    measurement, a further one is ignored, one after that RPDO (the drive was served or
+    bridged) is late.  ``answered`` (from the emulator's log: the SYNC each TPDO answered,
     in order) tells a measurement on time from a stale one (an older SYNC's TPDO)."""
     tx, rx, ev = ctl["/can/tx"], ctl["/can/rx"], ctl["/controller/events"]
     items = [(int(q), 0 if cob == 0x080 else 1, int(cob) & 0x7F)
@@ -249,14 +250,16 @@ def _controller_use(ctl, answered: dict[int, list[int]], first: int, cycles: int
     count: Counter = Counter()
     stale: Counter = Counter()  # SYNCs behind -> measurements
     index: Counter = Counter()
-    sync, collecting, got = 0, False, set()
+    sync, open_, got = 0, set(), set()  # open_: drives not yet served this cycle
+    nodes = set(answered)
     for q, kind, node in sorted(items):
         if kind == 0:
-            sync, collecting, got = sync + 1, True, set()
+            sync, open_, got = sync + 1, set(nodes), set()
             continue
         if kind == 1:
-            collecting = False
+            open_.discard(node)
             continue
+        collecting = node in open_
         mine = answered.get(node, [])
         j = mine[index[node]] if index[node] < len(mine) else -1
         index[node] += 1
