@@ -7,14 +7,20 @@ no other, and both preempt at once everything else, the SCHED_IDLE writer proces
 included.  Measured on this 2-core VM (30 s realtime runs, recording on): with only the
 controller at FIFO, the emulator answered 68–183 SYNCs of 30 000 more than 0.7 ms late
 (withheld TPDOs, missed cycles); with the emulator at FIFO too, 0–1.
+
+The SYNC schedule keeps clear of the kernel's scheduler tick (`off_tick`).
 """
 
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 
 FIFO_PRIORITY = 10
+TICK_GRID_S = 1e-3
+TICK_PHASE_S = 5e-4
+"""Where a realtime SYNC falls: this far past a whole millisecond of CLOCK_MONOTONIC."""
 
 
 def fifo() -> bool:
@@ -23,3 +29,19 @@ def fifo() -> bool:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(FIFO_PRIORITY))
         return True
     return False
+
+
+def off_tick(t: float) -> float:
+    """The first instant at or after ``t`` (``time.perf_counter``, which is CLOCK_MONOTONIC
+    on Linux) that lies `TICK_PHASE_S` past a whole millisecond.
+
+    Linux fires its scheduler tick at whole multiples of 1/HZ of CLOCK_MONOTONIC on every
+    CPU (``tick_init_jiffy_update`` aligns it), and here one takes 7–12 µs (a VM exit).
+    A SYNC due just after a tick boundary is late by most of that, and since both run on
+    one clock, for the whole run: one realtime run in ~24 had 25 % of its cycles 7–12 µs
+    late, every 4th (HZ=250), each due 1.7 µs past a 4 ms boundary.  Half a millisecond
+    off the grid the tick comes while the loop idles or computes, for HZ 100, 250 and
+    1000 alike (HZ=300 ticks at thirds of a millisecond, still 167 µs away).
+    """
+    k = math.ceil((t - TICK_PHASE_S) / TICK_GRID_S)
+    return k * TICK_GRID_S + TICK_PHASE_S

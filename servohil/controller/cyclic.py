@@ -8,7 +8,8 @@ whose drive has not answered when the wait is over is bridged.  Serving each axi
 arrival overlaps one axis' computation with the other drive's answer.
 
 Clocks: ``realtime`` sends SYNC k at t0 + k·Ts (wait on the bus, then spin the last few
-hundred µs; GC disabled in the loop; SCHED_FIFO where permitted); ``lockstep`` sends
+hundred µs; GC disabled in the loop; SCHED_FIFO where permitted; t0 half a millisecond
+off the kernel tick's grid, `realtime.off_tick`); ``lockstep`` sends
 the next SYNC as soon as every TPDO of the cycle is in and the RPDOs are out, so runs
 go faster than real time and the emulator's plant advances exactly one period per SYNC.
 Lockstep polls for the TPDOs for up to `LOCKSTEP_SPIN_S` before it blocks (a woken
@@ -146,7 +147,7 @@ class _Cycle:
         self.log = log
         self.by_cob = {d.tpdo.cob_id: i for i, d in enumerate(drives)}
         self.sync = frames.encode_sync()
-        self.t0 = time.perf_counter() + 2 * ts
+        self.t0 = realtime_sched.off_tick(time.perf_counter() + 2 * ts)
         self.slot = 0
         self.wait = 0.9 * ts if realtime else LOCKSTEP_TPDO_TIMEOUT_S
         self.spin = 0.0 if realtime else LOCKSTEP_SPIN_S
