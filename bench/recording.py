@@ -1,13 +1,24 @@
 """What recording costs: realtime loop timing with and without it, log size, load time.
 
-Run: ``.venv/bin/python bench/recording.py [--realtime-s 20] [--pairs 5] [--minutes 10]``.
+Run: ``.venv/bin/python bench/recording.py [--realtime-s 10] [--pairs 10] [--minutes 10]
+[--no-host-control]``.
 
-1. ``servohil run --clock realtime`` alternately with and without recording (pairs, so a
-   change in the machine's load hits both alike); prints the SYNC period error and the
-   compute time per cycle (p50/p99), the missed cycles, and the ratio of the p99s
-   (target ≤ 1.1), plus the messages dropped (target 0).
-2. Bytes per second of log: both files of the recorded realtime runs over their length.
-3. Load time of a 10-minute two-axis log into arrays (target ≤ 5 s): a 10 s lockstep run
+1. ``servohil run --clock realtime`` with and without recording, in pairs whose order is
+   drawn at random (``--seed``), so neither a change in the machine's load nor anything
+   periodic favours one side; prints, per side, the median over its runs of the SYNC
+   period error p50/p99 and of the compute time per cycle, the missed cycles, the ratio
+   of the p99s (target ≤ 1.1), and the messages dropped (target 0).
+2. The host's tick: on this VM a 1 kHz interruption from outside (~7 µs each) drifts
+   ~9.5 µs/s against the guest's clock (`host_tick.py` measures it).  Inside the SYNC's
+   spin window it slows the spin (per-second p99 0.5-1.4 µs instead of 0.4-0.8); at the
+   deadline, for 1-2 s every ~105 s, most SYNCs are 5-20 µs late, recording or not.
+   Which of those a run meets decides its p99 more than recording does, so each run
+   starts only when the interruption will keep clear of the spin for the run's length
+   (`host_tick.Tracker`; ``--no-host-control`` starts at once).  Its phase is taken
+   again after the run, and the p99s are given over all runs and over the runs it kept
+   clear of.
+3. Bytes per second of log: both files of the recorded realtime runs over their length.
+4. Load time of a 10-minute two-axis log into arrays (target ≤ 5 s): a 10 s lockstep run
    is recorded, and its controller log repeated (60 copies, timestamps shifted, written
    through the same writer and chunking) into a 10-minute file, read with
    `servohil.telemetry.reader.read`.
@@ -18,12 +29,16 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import random
 import subprocess
 import sys
 import tempfile
 import time
 
 import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from host_tick import Tracker  # a sibling script, not a package
 
 
 def _run(clock: str, seconds: float, log_dir: str | None) -> dict:
@@ -37,13 +52,17 @@ def _run(clock: str, seconds: float, log_dir: str | None) -> dict:
 
 
 def _timing(runs: list[dict]) -> dict:
+    if not runs:
+        return {}
     t = [r["timing"] for r in runs]
-    return {"period_error_p50_us": float(np.median([x["period_error_us"]["p50"] for x in t])),
+    return {"runs": len(runs),
+            "period_error_p50_us": float(np.median([x["period_error_us"]["p50"] for x in t])),
             "period_error_p99_us": float(np.median([x["period_error_us"]["p99"] for x in t])),
             "compute_p50_us": float(np.median([x["compute_us"]["p50"] for x in t])),
             "compute_p99_us": float(np.median([x["compute_us"]["p99"] for x in t])),
             "missed_cycles": int(sum(x["missed_cycles"] for x in t)),
-            "cycles": int(sum(x["cycles"] for x in t))}
+            "cycles": int(sum(x["cycles"] for x in t)),
+            "period_error_p99_us_each": sorted(x["period_error_us"]["p99"] for x in t)}
 
 
 def _ten_minutes(src: str, dst: str, minutes: float) -> int:
@@ -80,31 +99,67 @@ def _ten_minutes(src: str, dst: str, minutes: float) -> int:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--realtime-s", type=float, default=20.0)
-    ap.add_argument("--pairs", type=int, default=5)
+    ap.add_argument("--realtime-s", type=float, default=10.0)
+    ap.add_argument("--pairs", type=int, default=10)
     ap.add_argument("--minutes", type=float, default=10.0)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--no-host-control", action="store_true",
+                    help="start every run at once, wherever the host's tick is")
     args = ap.parse_args()
+    rng = random.Random(args.seed)
+    host = Tracker()
+    need = args.realtime_s + 5.0  # a run's wall time, start-up included (grows if longer)
+    waited = 0.0
     out: dict = {}
     with tempfile.TemporaryDirectory() as tmp:
-        with_rec, without, sizes, dropped = [], [], [], 0
+        runs: dict[str, list[tuple[dict, bool]]] = {"without": [], "with": []}
+        sizes, dropped = [], 0
         for i in range(args.pairs):
-            without.append(_run("realtime", args.realtime_s, None))
-            d = os.path.join(tmp, f"rt{i}")
-            r = _run("realtime", args.realtime_s, d)
-            with_rec.append(r)
-            dropped += r.get("recording", {}).get("dropped", 0)
-            sizes.append(sum(os.path.getsize(os.path.join(d, f)) for f in os.listdir(d)))
-        a, b = _timing(without), _timing(with_rec)
-        ratio = b["period_error_p99_us"] / a["period_error_p99_us"]
-        cratio = b["compute_p99_us"] / a["compute_p99_us"]
-        print(f"realtime, {args.pairs} pairs of {args.realtime_s:g} s (medians):")
-        for name, t in (("without recording", a), ("with recording   ", b)):
-            print(f"  {name}: SYNC period error p50 {t['period_error_p50_us']:.1f} us, "
-                  f"p99 {t['period_error_p99_us']:.1f} us; compute p50 "
-                  f"{t['compute_p50_us']:.1f} us, p99 {t['compute_p99_us']:.1f} us; missed "
-                  f"{t['missed_cycles']} of {t['cycles']}")
-        print(f"  p99 ratio with/without: period error {ratio:.2f}, compute {cratio:.2f} "
-              f"(target <= 1.1); messages dropped {dropped} (target 0)")
+            for arm in rng.sample(["without", "with"], 2):
+                d = os.path.join(tmp, f"rt{i}") if arm == "with" else None
+                t0 = time.monotonic()
+                before = host.take() if args.no_host_control else host.wait_clear(need)
+                t1 = time.monotonic()
+                r = _run("realtime", args.realtime_s, d)
+                need = max(need, time.monotonic() - t1 + 1.0)
+                waited += t1 - t0
+                runs[arm].append((r, not host.stayed_clear(before, host.take())))
+                if d is not None:
+                    dropped += r.get("recording", {}).get("dropped", 0)
+                    sizes.append(sum(os.path.getsize(os.path.join(d, f))
+                                     for f in os.listdir(d)))
+        print(f"realtime, {args.pairs} pairs of {args.realtime_s:g} s in random order "
+              f"(seed {args.seed}), "
+              + ("each started at once" if args.no_host_control else
+                 f"each started when the host's tick would keep clear of the SYNC spin "
+                 f"(waited {waited:.0f} s in all)")
+              + "; medians over runs:")
+        for subset in ("all runs", "runs clear of the host tick"):
+            keep = {arm: [r for r, crossed in rs if subset == "all runs" or not crossed]
+                    for arm, rs in runs.items()}
+            a, b = _timing(keep["without"]), _timing(keep["with"])
+            print(f"  {subset}:")
+            for name, t in (("without recording", a), ("with recording   ", b)):
+                if not t:
+                    print(f"    {name}: no run")
+                    continue
+                print(f"    {name}: {t['runs']} runs; SYNC period error p50 "
+                      f"{t['period_error_p50_us']:.2f} us, p99 {t['period_error_p99_us']:.2f}"
+                      f" us; compute p50 {t['compute_p50_us']:.1f} us, p99 "
+                      f"{t['compute_p99_us']:.1f} us; missed {t['missed_cycles']} of "
+                      f"{t['cycles']}; each run's p99: "
+                      + " ".join(f"{x:.2f}" for x in t["period_error_p99_us_each"]))
+            if a and b:
+                ratio = b["period_error_p99_us"] / a["period_error_p99_us"]
+                cratio = b["compute_p99_us"] / a["compute_p99_us"]
+                print(f"    p99 ratio with/without: period error {ratio:.2f} (target <= 1.1),"
+                      f" compute {cratio:.2f}")
+                out[subset] = {"without": a, "with": b, "p99_ratio_period_error": ratio,
+                               "p99_ratio_compute": cratio}
+        crossings = {arm: sum(c for _r, c in rs) for arm, rs in runs.items()}
+        print(f"  runs the host's tick came into the SYNC spin or its deadline: "
+              f"{crossings['without']} without recording, {crossings['with']} with "
+              f"(drift {host.rate or 0:+.1f} us/s); messages dropped {dropped} (target 0)")
         rate = np.mean(sizes) / args.realtime_s
         print(f"log size: {rate / 1e3:.1f} kB/s for both files of a two-axis run "
               f"({rate * 600 / 1e6:.0f} MB per 10 minutes)")
@@ -122,9 +177,9 @@ def main() -> None:
         print(f"load: {args.minutes:g}-minute two-axis controller log ({copies} copies of a "
               f"10 s run, {os.path.getsize(big) / 1e6:.0f} MB, {n} messages) into arrays in "
               f"{took:.2f} s (target <= 5 s)")
-        out = {"without": a, "with": b, "p99_ratio_period_error": ratio,
-               "p99_ratio_compute": cratio, "dropped": dropped, "bytes_per_s": rate,
-               "load_s": took, "load_messages": n, "load_bytes": os.path.getsize(big)}
+        out.update({"host_tick_crossings": crossings, "dropped": dropped,
+                    "bytes_per_s": rate, "load_s": took, "load_messages": n,
+                    "load_bytes": os.path.getsize(big)})
     print(json.dumps(out))
 
 
