@@ -12,17 +12,17 @@ then the drift of each recurring phase against CLOCK_MONOTONIC (a straight-line 
 how long a gap takes, and, for a phase that drifts, how often it passes the realtime
 SYNC's deadline (`servohil.realtime.TICK_PHASE_S`) and for how long each pass lasts.
 
-On this VM (measured 2026-12-16): the guest's own tick (HZ=250) at whole multiples of
-4 ms, 7-12 µs each, at a fixed phase; and a 1 kHz interruption on both vCPUs (the host's
-tick), ~7 µs each, whose phase drifts ~9.5 µs/s against the guest's clock.  While it
+On this VM (measured 2026-12-16): a 1 kHz interruption on both vCPUs (the host's tick),
+~7 µs each, whose phase drifts ~9.5 µs/s against the guest's clock.  While it
 passes the SYNC deadline, most SYNCs go out 5-20 µs late.  `Tracker` follows it so that
-`recording.py` can start each of its runs where it keeps clear.
+`recording.py` can start each of its runs where it keeps clear.  (The guest's own tick,
+HZ=250 here, 7-12 µs at whole multiples of 4 ms, comes in a quarter of the milliseconds
+only, so it is not listed; the SYNC schedule keeps off its grid, `realtime.off_tick`.)
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
 import subprocess
@@ -32,7 +32,7 @@ import time
 import numpy as np
 
 from servohil.controller.cyclic import SPIN_S
-from servohil.realtime import TICK_PHASE_S
+from servohil.realtime import TICK_PHASE_S, fifo
 
 WINDOW_S = 0.05
 GAP_NS = 3_000
@@ -73,13 +73,6 @@ def recurring(g: np.ndarray, window_s: float = WINDOW_S, share: float = 0.5) -> 
     return out
 
 
-def fifo() -> bool:
-    with contextlib.suppress(AttributeError, OSError):
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
-        return True
-    return False
-
-
 def track(seconds: float, every: float) -> list[tuple[float, list[float], np.ndarray]]:
     """(time s, recurring phases µs, gaps) per window."""
     rows = []
@@ -92,6 +85,11 @@ def track(seconds: float, every: float) -> list[tuple[float, list[float], np.nda
     return rows
 
 
+def _arc(a: float, b: float) -> float:
+    """From phase a to phase b [µs] the shorter way round (signed)."""
+    return (b - a + 500.0) % 1000.0 - 500.0
+
+
 def drift(rows) -> list[dict]:
     """Each recurring phase followed from window to window (nearest within 100 µs):
     its drift [µs/s] by a straight-line fit over the unwrapped phase, and its gap length."""
@@ -100,8 +98,7 @@ def drift(rows) -> list[dict]:
         for p in phases:
             best = None
             for tr in tracks:
-                q = tr[-1][1] % 1000
-                d = (p - q + 500) % 1000 - 500
+                d = _arc(tr[-1][1], p)
                 if abs(d) < 100 and (best is None or abs(d) < best[1]):
                     best = (tr, abs(d), d)
             if best is None:
@@ -123,11 +120,6 @@ def drift(rows) -> list[dict]:
                     "gap_us_p50": float(np.median(gl)) if len(gl) else float("nan"),
                     "gap_us_max": float(gl.max()) if len(gl) else float("nan")})
     return out
-
-
-def _arc(a: float, b: float) -> float:
-    """From phase a to phase b [µs] the shorter way round (signed)."""
-    return (b - a + 500.0) % 1000.0 - 500.0
 
 
 class Tracker:
