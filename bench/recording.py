@@ -136,7 +136,7 @@ def main() -> None:
                  f"(waited {waited:.0f} s in all)")
               + "; medians over runs:")
         for subset in ("all runs", "runs clear of the host tick"):
-            keep = {arm: [r for r, crossed in rs if subset == "all runs" or not crossed]
+            keep = {arm: [r for r, dirty in rs if subset == "all runs" or not dirty]
                     for arm, rs in runs.items()}
             a, b = _timing(keep["without"]), _timing(keep["with"])
             print(f"  {subset}:")
@@ -157,9 +157,9 @@ def main() -> None:
                       f" compute {cratio:.2f}")
                 out[subset] = {"without": a, "with": b, "p99_ratio_period_error": ratio,
                                "p99_ratio_compute": cratio}
-        crossings = {arm: sum(c for _r, c in rs) for arm, rs in runs.items()}
+        not_clear = {arm: sum(c for _r, c in rs) for arm, rs in runs.items()}
         print(f"  runs the host's tick came into the SYNC spin or its deadline: "
-              f"{crossings['without']} without recording, {crossings['with']} with "
+              f"{not_clear['without']} without recording, {not_clear['with']} with "
               f"(drift {host.rate or 0:+.1f} us/s); messages dropped {dropped} (target 0)")
         rate = np.mean(sizes) / args.realtime_s
         print(f"log size: {rate / 1e3:.1f} kB/s for both files of a two-axis run "
@@ -178,7 +178,7 @@ def main() -> None:
         print(f"load: {args.minutes:g}-minute two-axis controller log ({copies} copies of a "
               f"10 s run, {os.path.getsize(big) / 1e6:.0f} MB, {n} messages) into arrays in "
               f"{took:.2f} s (target <= 5 s)")
-        out.update({"host_tick_crossings": crossings, "dropped": dropped,
+        out.update({"runs_host_tick_not_clear": not_clear, "dropped": dropped,
                     "bytes_per_s": rate, "load_s": took, "load_messages": n,
                     "load_bytes": os.path.getsize(big)})
     print(json.dumps(out))
