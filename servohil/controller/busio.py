@@ -17,7 +17,7 @@ import can
 
 from servohil.errors import ServohilError
 from servohil.protocol import echo_filter, frames
-from servohil.protocol.bus import spin_recv
+from servohil.protocol.bus import recv_polling
 from servohil.protocol.emcy import decode_emcy
 from servohil.protocol.od import DataType, Value
 from servohil.protocol.sdo import abort_payload
@@ -105,9 +105,7 @@ class MasterPort:
             now = time.monotonic()
             left = deadline - now
             wait = left if self.heartbeat_period is None else min(left, self._next_beat - now)
-            msg = spin_recv(self.bus, min(spin, wait)) if spin > 0.0 else None
-            if msg is None:
-                msg = self.bus.recv(timeout=max(wait, 0.0))
+            msg = recv_polling(self.bus, max(wait, 0.0), spin)
             if msg is not None and self._consume(msg) in want:
                 return msg
             if msg is None and wait >= left:

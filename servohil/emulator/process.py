@@ -52,7 +52,7 @@ import numpy as np
 from servohil.plant import dynamics
 from servohil.plant.machine import Machine
 from servohil.protocol import echo_filter
-from servohil.protocol.bus import LOCKSTEP_SPIN_S, spin_recv
+from servohil.protocol.bus import LOCKSTEP_SPIN_S, recv_polling
 from servohil.protocol.emcy import EmcyCode
 from servohil.protocol.frames import (
     NMT_COB_ID,
@@ -396,10 +396,8 @@ class Emulator:
                 continue
             try:
                 wait = min(MAX_WAIT_S, deadline - now, stop_at - now)
-                polls = spin and (self.recorder is None or not self.recorder.lags)
-                msg = spin_recv(self.bus, min(spin, wait)) if polls else None
-                if msg is None:
-                    msg = self.bus.recv(wait)
+                polls = self.recorder is None or not self.recorder.lags
+                msg = recv_polling(self.bus, wait, spin if polls else 0.0)
                 failures = 0
             except Exception:  # an undecodable datagram, a bus hiccup
                 self.bad["undecodable"] += 1

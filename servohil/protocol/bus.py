@@ -182,3 +182,9 @@ def spin_recv(bus: can.BusABC, spin: float) -> can.Message | None:
         msg = bus.recv(0.0)
         if msg is not None or time.perf_counter() >= end:
             return msg
+
+
+def recv_polling(bus: can.BusABC, timeout: float, spin: float) -> can.Message | None:
+    """``bus.recv(timeout)``, polled for first for up to ``spin`` (`spin_recv`; 0: not)."""
+    msg = spin_recv(bus, min(spin, timeout)) if spin > 0.0 else None
+    return msg if msg is not None else bus.recv(timeout)
