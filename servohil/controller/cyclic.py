@@ -213,6 +213,13 @@ class _Cycle:
         """The drives that have not answered this cycle's SYNC (so far)."""
         return [i for i in range(len(self.drives)) if i not in self._got]
 
+    def each_drive(self) -> Iterator[tuple[int, dict | None]]:
+        """`answers` as they come in, then (index, None) for each drive still `silent` once
+        the wait is over: every drive once per cycle, the answering ones first."""
+        yield from self.answers()
+        for i in self.silent():
+            yield i, None
+
     def _idle_until(self, t: float) -> None:
         """Book-keep frames while waiting (a TPDO now is a late answer), then spin to t."""
         while (left := t - time.perf_counter() - SPIN_S) > 0:
@@ -319,19 +326,12 @@ def run(port: MasterPort, drives: list[Drive], laws: list[AxisLaw], n: int, ts: 
             rec.sync_time[k], rec.scheduled[k] = t_sync, scheduled
             logged: list = [None] * len(drives)
             compute = 0.0
-            for i, fields in cyc.answers():  # each axis as soon as its TPDO is in
+            for i, fields in cyc.each_drive():  # each axis as its TPDO is in, then bridged
                 t_rx = time.perf_counter()
                 rec.stop_reason = axis(k, i, fields, logged)
                 compute += time.perf_counter() - t_rx
                 if rec.stop_reason:
                     break
-            else:  # the wait is over: bridge the drives that did not answer
-                for i in cyc.silent():
-                    t_rx = time.perf_counter()
-                    rec.stop_reason = axis(k, i, None, logged)
-                    compute += time.perf_counter() - t_rx
-                    if rec.stop_reason:
-                        break
             rec.compute_s[k] = compute
             rec.cycles = k + 1
             if log is not None and None not in logged:
