@@ -1,7 +1,7 @@
 """Time and peak memory of `diagnose` on a long two-axis log (issue 5: 10 min in <= 30 s).
 
 Run: ``.venv/bin/python bench/diagnose.py [--duration S] [--iterate N]``.  The log is the
-offline loop (counts and commands only, as `Measurement.from_log` gives them) of a plant
+offline loop (counts and commands only, as `logs.measurement_from_log` gives them) of a plant
 with a load torque on X and cogging on Y against the shipped model, on a ±3 rad sweep;
 the kernels are compiled on a short run first.  Peak memory is the process' maximum
 resident set (ru_maxrss) before and after.

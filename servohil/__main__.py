@@ -1,5 +1,5 @@
 """`python -m servohil` is the `servohil` console script."""
 
-from servohil.cli import main
+from servohil.commands.cli import main
 
 raise SystemExit(main())

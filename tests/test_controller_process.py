@@ -16,7 +16,7 @@ import time
 import canopen
 import pytest
 
-from servohil.controller import main as controller_main
+from servohil.commands import control
 from servohil.errors import ServohilError
 from servohil.protocol.od import EDS_PATH
 
@@ -109,7 +109,7 @@ def _wait_for(condition, seconds: float = 5.0) -> None:
 
 def _args(channel: str, *extra: str) -> argparse.Namespace:
     p = argparse.ArgumentParser()
-    controller_main.add_arguments(p)
+    control.add_arguments(p)
     return p.parse_args(["--bus", f"virtual:{channel}", "--clock", "lockstep", "--duration",
                          "0.2", "--json", "--boot-timeout", "3", *extra])
 
@@ -117,7 +117,7 @@ def _args(channel: str, *extra: str) -> argparse.Namespace:
 def test_controller_boots_enables_and_runs_against_canopen_local_nodes(glue_bus, capsys):
     network, channel = glue_bus
     drives = [GlueDrive(network, 1), GlueDrive(network, 2)]
-    rc = controller_main.main(_args(channel))
+    rc = control.main(_args(channel))
     out = capsys.readouterr()
     assert rc == 0, out.err
     import json
@@ -147,14 +147,14 @@ def test_controller_refuses_a_drive_without_cst(glue_bus):
     network, channel = glue_bus
     drives = [GlueDrive(network, 1, cst=False), GlueDrive(network, 2)]
     with pytest.raises(ServohilError, match="cyclic synchronous torque"):
-        controller_main.main(_args(channel))
+        control.main(_args(channel))
     assert drives[0].controlwords == []  # never enabled
 
 
 def test_controller_reports_missing_drives(glue_bus):
     _network, channel = glue_bus
     with pytest.raises(ServohilError, match=r"no boot-up from node\(s\) \[1, 2\]"):
-        controller_main.main(_args(channel, "--boot-timeout", "0.3"))
+        control.main(_args(channel, "--boot-timeout", "0.3"))
 
 
 def test_dry_run_reads_drives_and_enables_nothing(glue_bus, capsys):
@@ -162,7 +162,7 @@ def test_dry_run_reads_drives_and_enables_nothing(glue_bus, capsys):
 
     network, channel = glue_bus
     drives = [GlueDrive(network, 1), GlueDrive(network, 2)]
-    rc = controller_main.main(_args(channel, "--dry-run"))
+    rc = control.main(_args(channel, "--dry-run"))
     out = json.loads(capsys.readouterr().out)
     assert rc == 0 and out["dry_run"] is True
     assert [d["cia402"] for d in out["drives"]] == ["Switch On Disabled"] * 2
@@ -179,7 +179,7 @@ def test_unexpected_boot_up_stops_the_run(glue_bus, capsys):
     network, channel = glue_bus
     GlueDrive(network, 1, reboot_after=150)
     GlueDrive(network, 2)
-    rc = controller_main.main(_args(channel, "--duration", "2"))
+    rc = control.main(_args(channel, "--duration", "2"))
     out = json.loads(capsys.readouterr().out)
     assert rc == 1
     assert out["stop_reason"] == "node(s) [1]: unexpected boot-up (the drive reset itself)"
@@ -198,7 +198,7 @@ def test_following_error_limit_stops_the_run(glue_bus, capsys, tmp_path):
     model.write_text(text)
     network, channel = glue_bus
     drives = [GlueDrive(network, 1), GlueDrive(network, 2)]
-    rc = controller_main.main(_args(channel, "--model", str(model), "--duration", "2"))
+    rc = control.main(_args(channel, "--model", str(model), "--duration", "2"))
     out = json.loads(capsys.readouterr().out)
     assert rc == 1
     assert out["stop_reason"].startswith("node 1: following error ")

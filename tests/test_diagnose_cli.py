@@ -11,8 +11,8 @@ import sys
 import numpy as np
 import pytest
 
-from servohil.analysis.measurement import Measurement
-from servohil.cli import main
+from servohil.analysis.logs import measurement_from_log
+from servohil.commands.cli import main
 from servohil.plant import machine
 
 
@@ -41,7 +41,7 @@ def _diagnose(capsys, *argv):
 
 
 def test_from_log_reads_only_the_controller(run_dir):
-    meas = Measurement.from_log(run_dir)
+    meas = measurement_from_log(run_dir)
     assert meas.source.endswith("controller.mcap")
     assert set(meas.axes) == {"x", "y"} and meas.n >= 4900
     assert meas.model.axis("x").node_id == 1  # the recorded model

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from servohil.cli import main
+from servohil.commands.cli import main
 from servohil.plant import machine
 
 DURATION = 5.0

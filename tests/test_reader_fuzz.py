@@ -22,7 +22,7 @@ from mcap.records import Channel, Chunk, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
-from servohil import cli
+from servohil.commands import cli
 from servohil.telemetry import reader
 from servohil.telemetry.mcap_file import McapFile
 from servohil.telemetry.reader import MAGIC, LogError

@@ -25,7 +25,7 @@ import test_controller_process as glue
 from test_controller_process import GlueDrive, _args, _wait_for
 from test_recording import _end, _pair
 
-from servohil.controller import main as controller_main
+from servohil.commands import control
 
 glue_bus = glue.glue_bus  # the fixture: a canopen network on a virtual bus
 OPERATION_ENABLED = 0x0027
@@ -110,7 +110,7 @@ def _check_safe(drives: list[GlueDrive], configured: bool) -> None:
 def test_a_signal_at_any_moment_stops_safely(glue_bus, capsys, moment, sig):
     network, channel = glue_bus
     drives = [SignallingDrive(network, 1, moment, sig), GlueDrive(network, 2)]
-    rc = controller_main.main(_args(channel, "--duration", "5"))
+    rc = control.main(_args(channel, "--duration", "5"))
     out = capsys.readouterr()
     assert rc == 128 + sig, out.err
     assert out.err.strip() == (f"servohil control: interrupted by {sig.name}; "
@@ -127,7 +127,7 @@ def test_a_signal_at_any_moment_stops_safely(glue_bus, capsys, moment, sig):
 def test_a_second_signal_does_not_cut_the_stop_short(glue_bus, capsys, moment, sig):
     network, channel = glue_bus
     drives = [SignallingDrive(network, 1, moment, sig, times=2), GlueDrive(network, 2)]
-    rc = controller_main.main(_args(channel, "--duration", "5"))
+    rc = control.main(_args(channel, "--duration", "5"))
     out = capsys.readouterr()
     assert rc == 128 + sig, out.err
     assert drives[0].left == 0  # the second signal came, during the quick stop
@@ -144,7 +144,7 @@ def test_a_signal_before_the_bus_is_opened(capsys, monkeypatch):
         time.sleep(0)  # let the handler run
 
     monkeypatch.setattr(law.AxisLaw, "plan", interrupted)
-    rc = controller_main.main(_args("servohil-test-signals-unused", "--no-record"))
+    rc = control.main(_args("servohil-test-signals-unused", "--no-record"))
     err = capsys.readouterr().err
     assert rc == 143
     assert err.strip() == "servohil control: interrupted by SIGTERM; nothing was enabled"

@@ -14,8 +14,7 @@ import pytest
 import test_controller_process as glue
 from test_controller_process import GlueDrive, _args
 
-from servohil import cli
-from servohil.controller import main as controller_main
+from servohil.commands import cli, control
 from servohil.plant import machine
 
 glue_bus = glue.glue_bus  # the fixture: a canopen network on a virtual bus
@@ -24,12 +23,12 @@ QUANTUM_NM = 0.64e-3  # one per mille of the EDS's rated torque 0x6076 = 640 mN 
 
 def test_the_cap_lowers_the_model_file_limit_never_raises_it():
     model = machine.load("model")
-    assert controller_main.capped(model, None) is model
-    low = controller_main.capped(model, 0.1)
+    assert control.capped(model, None) is model
+    low = control.capped(model, 0.1)
     assert {a.torque_limit for a in low.axes.values()} == {0.1}
     text = machine.dumps(model).replace(
         "[axes.y]", "[axes.x.safety]\ntorque_limit = 0.05\n\n[axes.y]", 1)
-    tight = controller_main.capped(machine.parse(text, source="tight"), 1.0)
+    tight = control.capped(machine.parse(text, source="tight"), 1.0)
     assert tight.axis("x").torque_limit == 0.05  # the file's lower limit stands
     assert tight.axis("y").torque_limit == 1.0  # below max_torque 1.9
 
@@ -38,7 +37,7 @@ def test_the_cap_lowers_the_model_file_limit_never_raises_it():
 def test_dry_run_reports_the_torque_limit(glue_bus, capsys, extra, limit_nm):
     network, channel = glue_bus
     drives = [GlueDrive(network, 1), GlueDrive(network, 2)]
-    assert controller_main.main(_args(channel, "--dry-run", *extra)) == 0
+    assert control.main(_args(channel, "--dry-run", *extra)) == 0
     out = json.loads(capsys.readouterr().out)
     for d in out["drives"]:
         assert d["torque_limit_nm"] == limit_nm
@@ -50,7 +49,7 @@ def test_a_run_never_commands_more_than_the_cap(glue_bus, capsys):
     """The control law feeds forward the model's friction, 3.5-8.6 mN m: above the cap."""
     network, channel = glue_bus
     drives = [GlueDrive(network, 1), GlueDrive(network, 2)]
-    rc = controller_main.main(_args(channel, "--duration", "0.5", "--torque-limit", "0.002"))
+    rc = control.main(_args(channel, "--duration", "0.5", "--torque-limit", "0.002"))
     out = json.loads(capsys.readouterr().out)
     assert rc in (0, 1)  # a following-error stop is fine; the torque is what is checked
     assert out["settings"]["torque_limit_nm"] == {"x": 0.002, "y": 0.002}

@@ -50,7 +50,7 @@ def _predict(theta, omega, z, u, starts, horizon, ts, nsub, p, tab, out):
             m0 = max(0, k - dynamics.HISTORY + 1)
             for m in range(m0, k):
                 state[dynamics.TIME] = m * ts
-                dynamics._push_command(state, u[m])
+                dynamics.push_command(state, u[m])
         state[dynamics.TIME] = k * ts
         state[0] = state[3] = theta[k]
         state[1] = state[4] = omega[k]

@@ -1,4 +1,4 @@
-"""A `Measurement` from the controller's recording (controller/recording.py).
+"""A `Measurement` from the controller's recording (telemetry/controller_log.py).
 
 Read: ``/controller/axis/<x|y>`` (cycle, position_counts, measured, command_permille,
 command_torque_nm, reference_rad), ``/controller/timing`` and the ``run`` and

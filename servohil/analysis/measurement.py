@@ -75,10 +75,3 @@ class Measurement:
         axes = {name: AxisMeasurement(a.data["counts"], a.data["command"], a.ref, delay)
                 for name, a in run.axes.items()}
         return cls(axes, ts, model, source="simulate")
-
-    @classmethod
-    def from_log(cls, path, model: Machine | None = None) -> Measurement:
-        """From the controller's recording (a run directory or its .mcap); see `logs`."""
-        from servohil.analysis.logs import measurement_from_log
-
-        return measurement_from_log(path, model)

@@ -163,7 +163,8 @@ def _command_at(state, tau):
 
 
 @njit(cache=True)
-def _push_command(state, torque):
+def push_command(state, torque):
+    """Record ``torque`` as commanded from now on (the delay effect's history)."""
     head = int(state[HEAD]) % HISTORY
     state[HIST0 + 2 * head] = state[TIME]
     state[HIST0 + 2 * head + 1] = torque
@@ -173,7 +174,7 @@ def _push_command(state, torque):
 @njit(cache=True)
 def advance(state, torque: float, dt: float, nsub: int, p, tab) -> None:
     """Advance ``state`` in place by dt with a new command held from now on."""
-    _push_command(state, torque)
+    push_command(state, torque)
     delay = p[DELAY]
     n = max(nsub, math.ceil(dt * p[SUBSTEP_RATE]))
     h = dt / n

@@ -13,13 +13,12 @@ import sys
 
 from servohil import realtime
 from servohil.emulator import faults
+from servohil.emulator.clock import CLOCKS, make_clock
+from servohil.emulator.process import Emulator
 from servohil.errors import ServohilError
 from servohil.plant import machine
 from servohil.protocol import objects as obj
 from servohil.protocol.bus import DEFAULT_BUS_SPEC, open_bus
-
-from .clock import CLOCKS, make_clock
-from .process import Emulator
 
 
 def _positive(kind: type) -> object:

@@ -208,9 +208,9 @@ def main(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(summary, sort_keys=True))
     else:
-        from servohil.controller.main import _human
+        from servohil.commands.summary import summary_text
 
-        print(_human(summary))
+        print(summary_text(summary))
         lost = summary["frames"]["lost"]
         print(f"  frames lost: controller->emulator {lost['controller_to_emulator']}, "
               f"emulator->controller {lost['emulator_to_controller']}")

@@ -29,6 +29,7 @@ from dataclasses import replace
 import numpy as np
 
 from servohil.argtypes import positive_float, positive_int
+from servohil.commands.summary import summary_text
 from servohil.controller import cyclic, master, references
 from servohil.controller.busio import MasterPort
 from servohil.controller.law import TS, AxisLaw, settings_for
@@ -270,7 +271,7 @@ def _main(args: argparse.Namespace, signals: _Signals) -> int:
     if log is not None:
         log.event(0, "stop", summary.get("stop_reason") or "end", port.syncs)
         summary["recording"] = log.close(summary)
-    print(json.dumps(summary, sort_keys=True) if args.json else _human(summary))
+    print(json.dumps(summary, sort_keys=True) if args.json else summary_text(summary))
     also = f"; while stopping: {'; '.join(problems)}" if problems else ""
     if rec is not None and rec.stop_reason:
         print(f"servohil control: stopped: {rec.stop_reason}{also}", file=sys.stderr)
@@ -308,8 +309,8 @@ def _open_log(args, model, names, reference, n):
     """The controller's recorder, or None with --no-record."""
     if args.no_record:
         return None
-    from servohil.controller.recording import ControllerLog
     from servohil.telemetry import common
+    from servohil.telemetry.controller_log import ControllerLog
 
     run_id = args.run_id or common.new_run_id()
     directory = common.run_directory(args.log_dir, run_id)
@@ -350,24 +351,3 @@ def _summary(args, model, reference, drives, laws, rec, port: MasterPort) -> dic
                        "torque_limit_nm": {law.axis.name: law.axis.torque_limit
                                            for law in laws}}
     return out
-
-
-def _human(s: dict) -> str:
-    lines = [f"{s['settings']['reference']}, {s['settings']['clock']}, bus {s['settings']['bus']}"]
-    for name, a in s.get("axes", {}).items():
-        lines.append(f"  axis {name}: RMS error {a['rms_error_counts']:.2f} counts, "
-                     f"max {a['max_error_counts']:.1f} counts")
-    if "contour" in s:
-        lines.append(f"  contour error: RMS {s['contour']['rms_um']:.4f} um, "
-                     f"max {s['contour']['max_um']:.4f} um")
-    tm = s.get("timing")
-    if tm:
-        key = "period_error_us" if tm["clock"] == "realtime" else "period_us"
-        lines.append(f"  {tm['cycles']} cycles, {key} p50 {tm[key]['p50']:.1f} p99 "
-                     f"{tm[key]['p99']:.1f} max {tm[key]['max']:.1f}, compute p99 "
-                     f"{tm['compute_us']['p99']:.1f} us, missed {tm['missed_cycles']}, "
-                     f"{tm['speed_vs_realtime'] or 0:.1f}x real time")
-    if s.get("stop_reason"):
-        lines.append(f"  stopped: {s['stop_reason']}")
-    return "\n".join(lines)
-

@@ -55,19 +55,19 @@ def _build_parser() -> argparse.ArgumentParser:
     _add_loop_options(sim)
     sim.add_argument("--json", action="store_true", help="print one JSON object")
 
-    from servohil.emulator import main as emulator_main
+    from servohil.commands import emulate
 
-    emulator_main.add_arguments(sub.add_parser(
+    emulate.add_arguments(sub.add_parser(
         "emulate", help="the drive emulator alone: two CiA 402 drives and their plants"))
 
-    from servohil import runner
+    from servohil.commands import run
 
-    runner.add_arguments(sub.add_parser(
+    run.add_arguments(sub.add_parser(
         "run", help="emulator + controller as two processes on a fresh bus"))
 
-    from servohil.controller import main as controller_main
+    from servohil.commands import control
 
-    controller_main.add_arguments(sub.add_parser(
+    control.add_arguments(sub.add_parser(
         "control", help="the controller alone: a CiA 402 master running PTC + DOB"))
 
     rec = sub.add_parser("recover", help="rewrite an unfinished recording (killed process) "
@@ -103,9 +103,9 @@ def _build_parser() -> argparse.ArgumentParser:
                     help="whose log, in a run directory (default controller)")
     ex.add_argument("--json", action="store_true", help="print one JSON object")
 
-    from servohil.analysis import command as diagnose_command
+    from servohil.commands import diagnose
 
-    diagnose_command.add_arguments(sub.add_parser(
+    diagnose.add_arguments(sub.add_parser(
         "diagnose", help="model vs measurement: compare, locate, explain, add"))
 
     paper = sub.add_parser("paper", help="reproduce the seed's figures 4-7 and a table of errors")
@@ -132,8 +132,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
                                    quantize=args.quantize,
                                    discretisation=args.dob_discretisation)
                 for name in common}
-    run = simulation.simulate(plant, model, reference, settings, args.duration, args.substeps)
-    summary = run.summary()
+    result = simulation.simulate(plant, model, reference, settings, args.duration, args.substeps)
+    summary = result.summary()
     summary["settings"] = {
         "plant": plant.source, "model": model.source, "reference": reference.name,
         "duration_s": args.duration, "delay_cycles": args.delay, "quantize": args.quantize,
@@ -156,7 +156,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def _cmd_paper(args: argparse.Namespace) -> int:
-    from servohil import paper
+    from servohil.commands import paper
 
     table = paper.reproduce(args.out, args.duration)
     if args.json:
@@ -168,21 +168,21 @@ def _cmd_paper(args: argparse.Namespace) -> int:
 
 
 def _cmd_emulate(args: argparse.Namespace) -> int:
-    from servohil.emulator import main as emulator_main
+    from servohil.commands import emulate
 
-    return emulator_main.main(args)
+    return emulate.main(args)
 
 
 def _cmd_control(args: argparse.Namespace) -> int:
-    from servohil.controller import main as controller_main
+    from servohil.commands import control
 
-    return controller_main.main(args)
+    return control.main(args)
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from servohil import runner
+    from servohil.commands import run
 
-    return runner.main(args)
+    return run.main(args)
 
 
 def _cmd_recover(args: argparse.Namespace) -> int:
@@ -247,9 +247,9 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
 
 def _cmd_diagnose(args: argparse.Namespace) -> int:
-    from servohil.analysis import command as diagnose_command
+    from servohil.commands import diagnose
 
-    return diagnose_command.main(args)
+    return diagnose.main(args)
 
 
 COMMANDS = {"simulate": _cmd_simulate, "paper": _cmd_paper, "emulate": _cmd_emulate,

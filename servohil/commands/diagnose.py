@@ -68,11 +68,11 @@ LONG_LOG_S = 60.0
 
 def main(args: argparse.Namespace) -> int:
     from servohil.analysis.diagnose import diagnose
-    from servohil.analysis.measurement import Measurement
+    from servohil.analysis.logs import measurement_from_log
     from servohil.plant import machine
 
     model = machine.load(args.model) if args.model else None
-    meas = Measurement.from_log(args.log, model)
+    meas = measurement_from_log(args.log, model)
     d = diagnose(meas, options(args, meas.n * meas.ts >= LONG_LOG_S))
     out = d.to_json()
     if args.write_model:
