@@ -1,4 +1,8 @@
-"""Shared fixtures: the shipped machine descriptions."""
+"""Shared fixtures (the shipped machine descriptions) and the markers' one rule.
+
+A test parametrised with the value ``"realtime"`` (a clock) runs a realtime loop and is
+marked ``realtime``; the other markers are set where the tests are written.
+"""
 
 import pytest
 
@@ -35,3 +39,10 @@ def _log_root(tmp_path_factory):
         os.environ.pop(LOG_ROOT_ENV, None)
     else:
         os.environ[LOG_ROOT_ENV] = old
+
+
+def pytest_collection_modifyitems(items):
+    for item in items:
+        callspec = getattr(item, "callspec", None)
+        if callspec is not None and "realtime" in callspec.params.values():
+            item.add_marker(pytest.mark.realtime)

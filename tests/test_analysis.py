@@ -75,6 +75,7 @@ def _plant_text(model: machine.Machine, spec: str) -> str:
     return model.text + spec
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", list(CASES))
 def test_hidden_effect_named_and_error_falls(name):
     model_name, spec, ref, axis, param, truth = CASES[name]

@@ -18,8 +18,11 @@ import threading
 import time
 
 import can
+import pytest
 
 from servohil.protocol.bus import multicast_spec, open_bus
+
+pytestmark = [pytest.mark.subprocess, pytest.mark.slow]
 
 _runs = itertools.count()
 

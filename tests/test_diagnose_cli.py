@@ -15,6 +15,8 @@ from servohil.analysis.logs import measurement_from_log
 from servohil.commands.cli import main
 from servohil.plant import machine
 
+pytestmark = pytest.mark.subprocess
+
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):

@@ -14,16 +14,17 @@ from __future__ import annotations
 
 import itertools
 import json
-import subprocess
-import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 import pytest
+from support.cli import servohil
 
 from servohil.commands.cli import main
 from servohil.plant import machine
+
+pytestmark = [pytest.mark.subprocess, pytest.mark.slow]
 
 DURATION = 5.0
 SEED_STORY_S = 15.0  # paper1: the symmetric DOB's error builds after the 7.5 s reversal
@@ -92,9 +93,6 @@ OTHER_RUNS = {"identical": "",
                        'phase = [0.5]')}
 
 
-def servohil(*args) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "servohil", *map(str, args)],
-                          capture_output=True, text=True, timeout=600)
 
 
 def lockstep(tmp, plant: str, model, ref: str) -> Path:

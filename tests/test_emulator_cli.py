@@ -15,13 +15,15 @@ import time
 import uuid
 
 import pytest
-from test_emulator_support import rpdo, tpdo_fields
+from support.emulator import rpdo, tpdo_fields
 
 from servohil import realtime
 from servohil.protocol import objects as obj
 from servohil.protocol.bus import multicast_spec, open_bus
 from servohil.protocol.cia402 import State, state_from_statusword
 from servohil.protocol.frames import NmtCommand, encode_nmt, encode_sdo_request, encode_sync
+
+pytestmark = pytest.mark.subprocess
 
 BOOT_WAIT_S = 60.0  # interpreter start + numba cache load on a cold, loaded host
 RECV_S = 5.0

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from test_emulator_support import PERIOD, Script, make_emulator, rpdo
+from support.emulator import PERIOD, Script, make_emulator, rpdo
 
 from servohil.plant import dynamics, machine
 from servohil.protocol import cia402

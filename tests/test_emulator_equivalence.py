@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
-from test_emulator_support import Script, make_emulator, rpdo
+from support.emulator import Script, make_emulator, rpdo
 
 from servohil.emulator.drive import wrap_i32
 from servohil.plant import dynamics

@@ -1,6 +1,6 @@
 """Communication watchdogs: armed only by the master, EMCY + 0x6007 reaction when they fire.
 
-Deterministic: the master is scripted at explicit times (test_emulator_support.Script).
+Deterministic: the master is scripted at explicit times (support.emulator.Script).
 One test at the end runs the real loop on a thread against wall-clock time.
 """
 
@@ -9,7 +9,7 @@ import uuid
 
 import can
 import pytest
-from test_emulator_support import Script, make_emulator, rpdo
+from support.emulator import Script, make_emulator, rpdo
 
 from servohil.emulator.clock import make_clock
 from servohil.emulator.process import Emulator, running

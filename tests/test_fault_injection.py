@@ -1,6 +1,6 @@
 """The emulator's latency and reorder faults, frame by frame at scripted times.
 
-The scripted master (test_emulator_support.Script) hands the emulator frames at explicit
+The scripted master (support.emulator.Script) hands the emulator frames at explicit
 times and runs its timers (`poll`) at explicit times, so when a held TPDO goes out is
 checked without threads or wall-clock waits; one test runs the real loop on a `virtual`
 bus and checks only that a TPDO is not sent before its delay (a lower bound, whatever the
@@ -14,7 +14,7 @@ import uuid
 
 import can
 import pytest
-from test_emulator_support import PERIOD, RecordingBus, Script, rpdo, tpdo_fields
+from support.emulator import PERIOD, RecordingBus, Script, rpdo, tpdo_fields
 
 from servohil.emulator import faults
 from servohil.emulator.clock import make_clock

@@ -19,6 +19,8 @@ import pytest
 
 from servohil.telemetry import reader
 
+pytestmark = [pytest.mark.subprocess, pytest.mark.slow]
+
 MATRIX = [
     # fault (at SYNC n: the enable phase's few SYNCs come first, so control cycle < n),
     # expected stop reason (None: bridged, the run completes), cycles the run may last

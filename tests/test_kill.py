@@ -23,6 +23,8 @@ from servohil.protocol.bus import multicast_spec, open_bus
 from servohil.telemetry import reader
 from servohil.telemetry.writer import KICK_PERIOD_S
 
+pytestmark = [pytest.mark.subprocess, pytest.mark.slow]
+
 _runs = itertools.count()
 HEARTBEAT_TIMEOUT_S = 0.2
 SYNC_TIMEOUT_S = 20 * 1e-3  # 0x2100 default periods x 0x1006

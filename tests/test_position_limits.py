@@ -1,6 +1,6 @@
 """Software position limits 0x607D on the emulated drive: off by default, else a fault.
 
-Frame by frame at scripted times (test_emulator_support.Script), then once with the
+Frame by frame at scripted times (support.emulator.Script), then once with the
 `canopen` package as master (BaseNode402 from our EDS) over a `virtual` bus; and the
 controller's configure step, which writes the model's safety window, widened, as the
 drive's hard limit.
@@ -14,8 +14,8 @@ import uuid
 
 import can
 import pytest
+from support.emulator import Script, make_emulator, rpdo, tpdo_fields
 from test_emulator_interop import WAIT_S, master_and_emulator  # noqa: F401 (a fixture)
-from test_emulator_support import Script, make_emulator, rpdo, tpdo_fields
 
 from servohil.controller import master
 from servohil.controller.busio import MasterPort

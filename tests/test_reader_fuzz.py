@@ -27,6 +27,8 @@ from servohil.telemetry import reader
 from servohil.telemetry.mcap_file import McapFile
 from servohil.telemetry.reader import MAGIC, LogError
 
+pytestmark = pytest.mark.subprocess
+
 FUZZ = settings(max_examples=40, deadline=None,
                 suppress_health_check=[HealthCheck.function_scoped_fixture])
 CHUNK_MESSAGES = 150  # per chunk of the uncompressed copy: a few dozen chunks

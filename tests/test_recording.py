@@ -15,9 +15,12 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 from mcap_ros1.decoder import DecoderFactory
+from support.cli import servohil
 
 from servohil.protocol.bus import multicast_spec, open_bus
 from servohil.telemetry import reader
+
+pytestmark = pytest.mark.subprocess
 
 _runs = itertools.count()
 
@@ -32,9 +35,6 @@ EMULATOR_CHANNELS = {
     "/emulator/effects/x": "servohil/EffectTorques_x", "/emulator/events": "servohil/Event"}
 
 
-def servohil(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "servohil", *args], capture_output=True,
-                          text=True, timeout=timeout)
 
 
 EFFECTS = """
@@ -220,6 +220,7 @@ def _end(listener, *procs):
     listener.shutdown()
 
 
+@pytest.mark.slow
 def test_sigkill_leaves_a_log_readable_to_within_a_second(tmp_path):
     """SIGKILL the emulator together with its writer process (its process group), so
     nothing finishes the file.  Lockstep (a loaded machine cannot stall it into a watchdog

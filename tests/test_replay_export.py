@@ -6,8 +6,6 @@ from __future__ import annotations
 import csv
 import json
 import os
-import subprocess
-import sys
 import threading
 
 import can
@@ -15,15 +13,13 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 from rerun.chunk import RrdReader
+from support.cli import servohil
 
 from servohil.protocol.bus import multicast_spec, open_bus
 from servohil.telemetry import reader
 from servohil.telemetry.export import frames
 
-
-def servohil(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "servohil", *args], capture_output=True,
-                          text=True, timeout=timeout)
+pytestmark = pytest.mark.subprocess
 
 
 @pytest.fixture(scope="module")

@@ -3,15 +3,11 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import pytest
+from support.cli import servohil
 
-
-def servohil(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "servohil", *args], capture_output=True,
-                          text=True, timeout=timeout)
+pytestmark = pytest.mark.subprocess
 
 
 @pytest.mark.parametrize("reference", ["paper2", "circle"])
@@ -38,6 +34,7 @@ def test_lockstep_run_equals_simulate_with_delay_1(reference):
         assert node["cia402"] == "Switch On Disabled"
 
 
+@pytest.mark.realtime
 def test_realtime_run_reports_timing():
     r = servohil("run", "--clock", "realtime", "--duration", "1", "--json")
     assert r.returncode == 0, r.stderr

@@ -164,6 +164,8 @@ def _when(moment: str):
                       and next(enabled) == 200)
 
 
+@pytest.mark.realtime
+@pytest.mark.subprocess
 @pytest.mark.parametrize("sig", SIGNALS, ids=lambda s: s.name)
 @pytest.mark.parametrize("moment", ["boot", "enable", "running"])
 def test_signal_to_the_control_process(tmp_path, moment, sig):

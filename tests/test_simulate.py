@@ -2,11 +2,10 @@
 
 import json
 import math
-import subprocess
-import sys
 
 import numpy as np
 import pytest
+from support.cli import servohil
 
 from servohil import simulation
 from servohil.controller import references
@@ -66,11 +65,7 @@ def test_csv_reference_runs(tmp_path, plant, model):
     assert run.summary()["contour"]["rms_um"] >= 0
 
 
-def servohil(*args):
-    return subprocess.run([sys.executable, "-m", "servohil", *args], capture_output=True,
-                          text=True, timeout=600)
-
-
+@pytest.mark.subprocess
 def test_simulate_json_is_deterministic():
     args = ("simulate", "--reference", "circle", "--duration", "3", "--json")
     a, b = servohil(*args), servohil(*args)
@@ -82,12 +77,14 @@ def test_simulate_json_is_deterministic():
     assert set(out["contour"]) >= {"rms_um", "max_um"}
 
 
+@pytest.mark.subprocess
 def test_simulate_human_summary():
     r = servohil("simulate", "--duration", "1", "--dob", "sym", "--delay", "0")
     assert r.returncode == 0, r.stderr
     assert "RMS error" in r.stdout and "contour error" in r.stdout
 
 
+@pytest.mark.subprocess
 @pytest.mark.parametrize("args, needle", [
     (("simulate", "--reference", "spiral"), "unknown reference 'spiral'"),
     (("simulate", "--dob", "asymm"), "invalid choice: 'asymm'"),
@@ -105,6 +102,7 @@ def test_bad_input_is_one_line_and_exit_2(args, needle):
     assert "Traceback" not in r.stderr
 
 
+@pytest.mark.subprocess
 def test_bad_files_are_one_line_and_exit_2(tmp_path):
     bad_toml = tmp_path / "bad.toml"
     bad_toml.write_text("[axes.x]\nnode_id = 1\ninertia = 'heavy'\n")
@@ -123,6 +121,7 @@ def test_bad_files_are_one_line_and_exit_2(tmp_path):
         assert "Traceback" not in r.stderr
 
 
+@pytest.mark.subprocess
 def test_paper_writes_figures_and_table(tmp_path):
     out = tmp_path / "paper"
     r = servohil("paper", "--out", str(out), "--duration", "2", "--json")

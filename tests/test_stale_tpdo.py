@@ -12,6 +12,7 @@ import time
 import uuid
 
 import can
+import pytest
 
 from servohil.controller import master
 from servohil.controller.busio import MasterPort
@@ -21,6 +22,8 @@ from servohil.emulator.process import LATE_ANSWER, Emulator, running
 from servohil.plant import machine
 from servohil.protocol import frames
 from servohil.protocol import objects as obj
+
+pytestmark = pytest.mark.realtime
 
 TS = 1e-3
 

@@ -1,1 +1,1 @@
-"""Helpers shared by the tests (no tests here)."""
+"""Helpers the tests share (no tests here): a scripted emulator, the CLI as a child, EDS files."""
