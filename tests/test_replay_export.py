@@ -79,8 +79,11 @@ def test_replay_bus_round_trip(run):
     assert [(m.arbitration_id, bytes(m.data)) for m in got] == [
         (m.arbitration_id, bytes(m.data)) for m in recorded]
     rec_t = np.array([m.timestamp for m in recorded]) - recorded[0].timestamp
-    got_t = np.array([m.timestamp for m in got]) - got[0].timestamp
-    err_ms = np.abs(got_t - rec_t) * 1e3
+    got_t = np.array([m.timestamp for m in got])
+    # spacing: against the recording shifted by the median offset, so that the first
+    # frame's own latency (a listener thread slow to wake) is not charged to every frame
+    offset = got_t - rec_t
+    err_ms = np.abs(offset - np.median(offset)) * 1e3
     print(f"replay --bus: {len(got)} frames over {rec_t[-1]:.2f} s, spacing error p50 "
           f"{np.percentile(err_ms, 50):.3f} ms, p99 {np.percentile(err_ms, 99):.3f} ms, "
           f"max {err_ms.max():.3f} ms")

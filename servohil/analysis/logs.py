@@ -9,8 +9,6 @@ ratio command_torque_nm / command_permille), else the model's rated_torque / 100
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 
 from servohil.analysis.measurement import AxisMeasurement, Measurement
@@ -18,26 +16,12 @@ from servohil.errors import ServohilError
 from servohil.plant import machine as machine_mod
 
 NEEDED = ("cycle", "position_counts", "measured", "command_permille")
-CONTROLLER_FILE = "controller.mcap"
-
-
-def controller_file(path) -> str:
-    from servohil.telemetry import reader
-
-    files = reader.run_files(path)
-    if os.path.isdir(os.fspath(path)):
-        named = [f for f in files if os.path.basename(f) == CONTROLLER_FILE]
-        if not named:
-            raise ServohilError(f"{path}: no {CONTROLLER_FILE} in this run directory "
-                                "(diagnose reads the controller's log only)")
-        return named[0]
-    return files[0]
 
 
 def measurement_from_log(path, model: machine_mod.Machine | None = None) -> Measurement:
     from servohil.telemetry import reader
 
-    file = controller_file(path)
+    file = reader.run_file(path, "controller")
     log = reader.read(file)
     topics = {t.rsplit("/", 1)[1]: t for t in log.channels if t.startswith("/controller/axis/")}
     if not topics:

@@ -132,6 +132,11 @@ class NmtState(IntEnum):
     OPERATIONAL = 0x05
     PRE_OPERATIONAL = 0x7F
 
+    @property
+    def label(self) -> str:
+        """The state's name as CiA 301 writes it: "pre-operational", "boot-up", …"""
+        return self.name.lower().replace("_", "-")
+
 
 @dataclass(frozen=True)
 class Heartbeat:

@@ -41,7 +41,6 @@ from servohil.telemetry.common import (
 
 TWO_PI = 2.0 * math.pi
 CONTOUR_BATCH = 100
-NMT_NAMES = {0x00: "boot-up", 0x04: "stopped", 0x05: "operational", 0x7F: "pre-operational"}
 
 
 class ControllerLog:
@@ -163,8 +162,8 @@ class ControllerLog:
                 if self._nmt.get(hb.node_id) != state:
                     old = self._nmt.get(hb.node_id)
                     self._nmt[hb.node_id] = state
-                    return (hb.node_id, "nmt", f"{NMT_NAMES.get(old, '?')} -> "
-                            f"{NMT_NAMES.get(state, hex(state))}")
+                    return (hb.node_id, "nmt", f"{_nmt_label(old)} -> "
+                            f"{_nmt_label(state)}")
             elif cob & 0x780 == 0x080 and cob != frames.SYNC_COB_ID:
                 code = int.from_bytes(bytes(msg.data[:2]), "little")
                 return (cob & 0x7F, "emcy", f"0x{code:04X}")
@@ -218,3 +217,13 @@ class ControllerLog:
         pack = schemas.CONTOUR.struct.pack
         return [(self.c_contour, r[1], r[1], pack(r[0], dm * 1e6, dm / to_m[0]))
                 for r, dm in zip(rows, d.tolist(), strict=True)]
+
+
+def _nmt_label(state: int | None) -> str:
+    """An NMT state byte as CiA 301 names it (hex if it is none of them; ? if unknown)."""
+    if state is None:
+        return "?"
+    try:
+        return frames.NmtState(state).label
+    except ValueError:
+        return hex(state)

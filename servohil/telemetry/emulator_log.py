@@ -27,6 +27,7 @@ import numpy as np
 
 from servohil.plant import dynamics
 from servohil.plant.effects.base import Terms
+from servohil.protocol import frames
 from servohil.protocol import objects as obj
 from servohil.telemetry import schemas
 from servohil.telemetry.common import (
@@ -36,8 +37,6 @@ from servohil.telemetry.common import (
     frame_record,
     open_recorder,
 )
-
-SYNC = 0x080
 
 
 def _torque_effects(axis) -> list[tuple[str, object]]:
@@ -133,7 +132,7 @@ class EmulatorLog:
         kind = item[0]
         if kind == "rx" or kind == "tx":
             _, now, r = item
-            if kind == "rx" and r[0] == SYNC:
+            if kind == "rx" and r[0] == frames.SYNC_COB_ID:
                 self.syncs += 1
             lt = self.tb.at(now, self.syncs)
             pub = lt if self.tb.lockstep else bus_time_ns(r, lt)

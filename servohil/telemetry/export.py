@@ -10,7 +10,6 @@ they were written, through python-can's own writers (can-utils `.log`, Vector
 from __future__ import annotations
 
 import csv
-import os
 
 import can
 import numpy as np
@@ -19,17 +18,6 @@ from servohil.telemetry import reader
 from servohil.telemetry.reader import Log, LogError
 
 FORMATS = ("csv", "candump", "asc")
-
-
-def pick_file(log: str, source: str = "controller") -> str:
-    """The .mcap of ``source`` in a run directory, or the file ``log`` names."""
-    files = reader.run_files(log)
-    if len(files) == 1:
-        return files[0]
-    for f in files:
-        if os.path.basename(f) == f"{source}.mcap":
-            return f
-    raise LogError(f"{log}: no {source}.mcap in this run directory")
 
 
 def frames(log: Log, direction: str = "both") -> list[can.Message]:
@@ -76,7 +64,7 @@ def signal_table(log: Log) -> tuple[list[str], list[np.ndarray]]:
 def export(log: str, fmt: str, out: str, source: str = "controller") -> dict:
     if fmt not in FORMATS:
         raise LogError(f"--format {fmt!r}: expected one of {', '.join(FORMATS)}")
-    path = pick_file(log, source)
+    path = reader.run_file(log, source)
     lg = reader.read(path)
     if fmt == "csv":
         names, cols = signal_table(lg)

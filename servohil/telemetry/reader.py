@@ -37,9 +37,10 @@ from numba import njit
 
 from servohil.errors import ServohilError
 from servohil.telemetry import schemas as our
+from servohil.telemetry.common import CONTROLLER_FILE, EMULATOR_FILE
+from servohil.telemetry.mcap_file import MAGIC
 from servohil.telemetry.schemas import MsgSchema, parse
 
-MAGIC = b"\x89MCAP0\r\n"
 OP_SCHEMA, OP_CHANNEL, OP_MESSAGE = 0x03, 0x04, 0x05
 OUR_TOPICS: tuple[tuple[str, MsgSchema], ...] = (
     ("/can/tx", our.CAN_FRAME), ("/can/rx", our.CAN_FRAME),
@@ -419,3 +420,17 @@ def run_files(path: str | os.PathLike) -> list[str]:
     if not os.path.exists(path):
         raise LogError(f"{path}: no such file or directory")
     return [path]
+
+
+def run_file(path: str | os.PathLike, source: str = "controller") -> str:
+    """The recording of ``source`` ("controller" or "emulator") a LOG argument names: in a
+    run directory its ``<source>.mcap`` and never the other process's; else the file."""
+    path = os.fspath(path)
+    if not os.path.isdir(path):
+        return run_files(path)[0]
+    name = CONTROLLER_FILE if source == "controller" else EMULATOR_FILE
+    for f in run_files(path):
+        if os.path.basename(f) == name:
+            return f
+    raise LogError(f"{path}: no {name} in this run directory")
+

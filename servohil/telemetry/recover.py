@@ -14,7 +14,8 @@ from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from servohil.telemetry.reader import MAGIC, LogError, run_files
+from servohil.telemetry.mcap_file import MAGIC
+from servohil.telemetry.reader import LogError, run_files
 
 
 def recover_file(path: str, out: str | None = None) -> dict:

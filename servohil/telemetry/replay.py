@@ -23,14 +23,14 @@ import numpy as np
 
 from servohil.errors import ServohilError
 from servohil.telemetry import reader
-from servohil.telemetry.export import frames, pick_file
+from servohil.telemetry.export import frames
 
 SPIN_S = 3e-4
 SUBSTEPS = 10
 
 
 def _logs(log: str) -> tuple[reader.Log, reader.Log | None]:
-    ctl = reader.read(pick_file(log, "controller"))
+    ctl = reader.read(reader.run_file(log, "controller"))
     emu = None
     if os.path.isdir(log) and os.path.exists(os.path.join(log, "emulator.mcap")):
         emu = reader.read(os.path.join(log, "emulator.mcap"))
@@ -59,7 +59,7 @@ def to_bus(log: str, spec: str, direction: str = "tx", source: str = "controller
     """Send the recorded frames of ``source``'s ``direction`` onto the bus ``spec``."""
     from servohil.protocol.bus import open_bus
 
-    lg = reader.read(pick_file(log, source))
+    lg = reader.read(reader.run_file(log, source))
     msgs = frames(lg, direction)
     if not msgs:
         raise ServohilError(f"{lg.path}: no {direction} frames to replay")
@@ -99,7 +99,7 @@ def through_model(log: str, model_name: str, horizon: int = 50, stride: int = 10
 
     if horizon < 1 or stride < 1:
         raise ServohilError("--horizon and --stride must be >= 1")
-    ctl = reader.read(pick_file(log, "controller"))
+    ctl = reader.read(reader.run_file(log, "controller"))
     ts = ctl.cycle_s()  # the cycle the run was recorded at
     model = machine.load(model_name)
     out: dict = {"file": ctl.path, "model": model.source, "horizon_cycles": horizon,
