@@ -12,12 +12,12 @@ then the drift of each recurring phase against CLOCK_MONOTONIC (a straight-line 
 how long a gap takes, and, for a phase that drifts, how often it passes the realtime
 SYNC's deadline (`servohil.realtime.TICK_PHASE_S`) and for how long each pass lasts.
 
-On this VM (measured 2026-12-16): a 1 kHz interruption on both vCPUs (the host's tick),
-~7 µs each, whose phase drifts ~9.5 µs/s against the guest's clock.  While it
-passes the SYNC deadline, most SYNCs go out 5-20 µs late.  `Tracker` follows it so that
-`recording.py` can start each of its runs where it keeps clear.  (The guest's own tick,
-HZ=250 here, 7-12 µs at whole multiples of 4 ms, comes in a quarter of the milliseconds
-only, so it is not listed; the SYNC schedule keeps off its grid, `realtime.off_tick`.)
+A virtual machine's host may take the vCPUs away at a fixed rate whose phase drifts
+against the guest's clock; while it passes the SYNC deadline, SYNCs go out late whatever
+servohil does.  `Tracker` follows it so that `recording.py` can start each of its runs
+where it keeps clear.  (The guest's own scheduler tick comes only at whole multiples of
+1/HZ, not every millisecond, so it is not listed; the SYNC schedule keeps off its grid,
+`realtime.off_tick`.)  What it found on our machine is in docs/benchmarks.md.
 """
 
 from __future__ import annotations
@@ -130,9 +130,8 @@ class Tracker:
     the processes it starts would inherit.  Clear means the interruption starts between
     `margin_us` after the SYNC deadline and `margin_us` before the next spin begins
     (`SPIN_S` before the deadline): outside the spin, where it delays no SYNC and slows
-    no spin (measured: inside the spin window the per-second period error p90 rises from
-    0.40 to 0.47 µs and the p99 scatters 0.5-1.4 µs; at the deadline most SYNCs are
-    5-20 µs late).
+    no spin (inside the spin window it slows the spin and scatters the p99; at the
+    deadline it makes the SYNCs late).
     """
 
     def __init__(self, margin_us: float = 30.0) -> None:

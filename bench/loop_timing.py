@@ -4,7 +4,7 @@ Run: ``.venv/bin/python bench/loop_timing.py [--realtime-s 60] [--lockstep-s 10]
 Starts `servohil run --clock realtime` for the given time and prints the SYNC period error
 (how late each SYNC left against its 1 kHz slot), the controller's compute time per cycle,
 and the missed cycles; then `servohil run --clock lockstep` and its speed against real
-time, the loop alone (``--no-record``) and recording as by default.  Targets (issue 3):
+time, the loop alone (``--no-record``) and recording as by default.  Targets:
 p99 ≤ 100 µs, p99.9 ≤ 1 ms, missed ≤ 0.1 %, lockstep ≥ 5×.  Recordings go to a
 temporary directory.
 """

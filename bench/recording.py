@@ -8,11 +8,10 @@ Run: ``.venv/bin/python bench/recording.py [--realtime-s 10] [--pairs 10] [--min
    periodic favours one side; prints, per side, the median over its runs of the SYNC
    period error p50/p99 and of the compute time per cycle, the missed cycles, the ratio
    of the p99s (target ≤ 1.1), and the messages dropped (target 0).
-2. The host's tick: on this VM a 1 kHz interruption from outside (~7 µs each) drifts
-   ~9.5 µs/s against the guest's clock (`host_tick.py` measures it).  Inside the SYNC's
-   spin window it slows the spin (per second, p90 0.47 µs instead of 0.40, p99 up to
-   1.4 µs); at the deadline, for 1-2 s every ~105 s, most SYNCs are 5-20 µs late,
-   recording or not.
+2. The host's tick: on a virtual machine a periodic interruption from outside may drift
+   against the guest's clock (`host_tick.py` measures it).  Inside the SYNC's spin
+   window it slows the spin; at the deadline it makes most SYNCs late for a second or
+   two, recording or not.
    Which of those a run meets decides its p99 more than recording does, so each run
    starts only when the interruption will keep clear of the spin for the run's length
    (`host_tick.Tracker`; ``--no-host-control`` starts at once).  Its phase is taken

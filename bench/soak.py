@@ -10,7 +10,7 @@ them forks for its recording).  At the end it prints:
 
 - RSS of each process after the warm-up and at the last sample while the loop runs
   (within the run's duration of its start), the growth in %, and whether it is ≤ 5 %
-  (issue 6's bound; the recording writers are shown, not judged); and the peak, the
+  (the bound; the recording writers are shown, not judged); and the peak, the
   end-of-run summary's transient arrays included;
 - the exit code of the run (the controller's), its stop reason, and any traceback;
 - the frames of both directions from the two logs, by class: sent by one side (those

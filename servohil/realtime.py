@@ -4,9 +4,8 @@ Both ask for SCHED_FIFO at the same priority where the process may (root or
 CAP_SYS_NICE) and silently stay at normal priority where not.  Same priority, so neither
 preempts the other: the kernel's RT balancer puts a woken FIFO task on a CPU that runs
 no other, and both preempt at once everything else, the SCHED_IDLE writer processes
-included.  Measured on this 2-core VM (30 s realtime runs, recording on): with only the
-controller at FIFO, the emulator answered 68–183 SYNCs of 30 000 more than 0.7 ms late
-(withheld TPDOs, missed cycles); with the emulator at FIFO too, 0–1.
+included.  The drives' loop needs it as much as the master's: a drive that answers a
+SYNC late costs the master a cycle (docs/benchmarks.md has the figures).
 
 The SYNC schedule keeps clear of the kernel's scheduler tick (`off_tick`).
 """

@@ -17,7 +17,7 @@ def test_lq_gain_is_stabilising_and_soft(model):
     amd, bmd = NominalModel.of(model.axis("x")).discrete(1e-3)
     f = lq_gain(amd, bmd)
     assert np.max(np.abs(np.linalg.eigvals(amd + bmd @ f))) < 1.0
-    assert 0.01 < -f[0, 0] < 0.1  # "a few hundredths of N m/rad" (DESIGN.md section 3)
+    assert 0.01 < -f[0, 0] < 0.1  # "a few hundredths of N m/rad" (docs/design.md, control)
 
 
 def _nominal_tracking(model, delay: int, perturb: float = 0.0):

@@ -55,9 +55,8 @@ def test_replay_rerun_save_reads_back(run, tmp_path):
 
 def test_replay_bus_round_trip(run):
     """The controller's frames, replayed onto a bus, arrive as recorded: same IDs, data
-    and order; arrival times relative to the first within 1 ms (median) and 10 ms (p99)
-    of the recorded ones: a shared machine's scheduler, not the replay, sets the tail
-    (0.1 / 0.2 ms measured on an idle machine, 0.1 / 2.7 ms on a loaded one)."""
+    and order; the spacing of the arrivals within 1 ms (median) and 10 ms (p99) of the
+    recorded one: a shared machine's scheduler, not the replay, sets the tail."""
     spec = multicast_spec(f"test-replay-{os.getpid()}")
     listener = open_bus(spec)
     recorded = frames(reader.read(run / "controller.mcap"), "tx")

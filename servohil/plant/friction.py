@@ -4,7 +4,7 @@ Units: table velocity v [m/s], bristle deflection z [m], force [N].
 Parameter vector layout is `servohil.plant.params` (indices ``S0 .. VS``).
 
 The seed leaves the Stribeck velocity out (its printed value is a copy of sigma2);
-``vs`` is a parameter with the documented default 1e-3 m/s (DESIGN.md section 3).
+``vs`` is a parameter with the documented default 1e-3 m/s.
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@ Channels:
 - metadata ``run``, ``machine`` (the true plant), ``summary``.
 
 Ground truth is for tests and for checking models; analysis must not read it to
-diagnose (DESIGN.md §7).  The bus loop only copies a few floats per node per SYNC;
+diagnose.  The bus loop only copies a few floats per node per SYNC;
 friction and effect torques are computed in the writer process.
 """
 

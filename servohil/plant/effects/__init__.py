@@ -1,4 +1,4 @@
-"""The catalogue of extra physical effects (DESIGN.md section 6), one module each.
+"""The catalogue of extra physical effects one module each.
 
 Each effect is used both by the emulator (as truth) and by the analysis (as a candidate
 explanation).  Extra terms, in ``[[axes.<name>.effects]]``: load_torque, cogging,
