@@ -70,12 +70,54 @@ def test_parse_bus_spec(spec, parsed):
         ("udp_multicast:239.1.2.3", "not interface-local"),
         ("udp_multicast,channel=ff05::1", "not interface-local"),
         ("udp_multicast:ff11::1,hop_limit=1", "hop_limit must be 0"),
+        ("udp_multicast:ff11::1,prot=5000",
+         r"unknown key 'prot' for udp_multicast \(did you mean 'port'\?\); valid: .*hop_limit"),
+        ("socketcn:vcan0", r"unknown interface 'socketcn' \(did you mean 'socketcan'\?\)"),
+        ("socketcan:vcan0,bitrat=1000000", "unknown key 'bitrat' for socketcan"),
+        ("virtual,rx_queue_siz=4", "did you mean 'rx_queue_size'"),
     ],
 )
 def test_bad_specs_are_one_line_servohil_errors(spec, reason):
     with pytest.raises(ServohilError, match=reason) as info:
         open_bus(spec)
     assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("interface, keys", [
+    ("udp_multicast", {"port", "hop_limit", "fd", "receive_own_messages", "can_filters"}),
+    ("socketcan", {"fd", "local_loopback", "receive_own_messages", "ignore_rx_error_frames"}),
+    ("kvaser", {"bitrate", "data_bitrate", "fd", "sjw", "tseg1", "tseg2", "driver_mode"}),
+    ("virtual", {"rx_queue_size", "preserve_timestamps", "protocol"}),
+])
+def test_known_options_read_from_python_cans_own_classes(interface, keys):
+    from servohil.protocol.bus import SERVOHIL_OPTIONS, known_options
+
+    found = known_options(interface)
+    assert keys | SERVOHIL_OPTIONS <= found
+    assert "prot" not in found
+
+
+def test_every_key_python_can_takes_is_accepted():
+    """The spellings python-can's own classes take pass; what servohil reads (bitrate) too."""
+    from servohil.protocol.bus import resolve
+
+    assert resolve("virtual:x,rx_queue_size=4,bitrate=500000")["rx_queue_size"] == 4
+    assert resolve("socketcan:vcan0,fd=true,bitrate=1000000")["fd"] is True
+    assert resolve("kvaser:0,bitrate=1000000,data_bitrate=2000000,fd=1")["interface"] == "kvaser"
+
+
+def test_no_socketcan_or_no_interface_says_what_to_do():
+    """The errors the kernel gives for a missing vcan0 carry the commands that make one."""
+    import errno
+
+    from servohil.protocol.bus import VCAN_SETUP, _hint
+
+    for code, text in ((errno.EAFNOSUPPORT, "[Errno 97] Address family not supported"),
+                       (errno.ENODEV, "[Errno 19] No such device")):
+        exc = OSError(code, text)
+        assert VCAN_SETUP in _hint({"interface": "socketcan", "channel": "vcan0"}, exc, text)
+    assert "ip link set can0 up type can" in _hint(
+        {"interface": "socketcan", "channel": "can0"}, OSError(errno.ENODEV, "x"), "x")
 
 
 def test_python_can_errors_become_servohil_errors():

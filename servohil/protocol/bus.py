@@ -10,6 +10,10 @@ Multicast loops every frame back to every member of the group, the sender includ
 its own frames and must filter them, e.g. by accepting only the COB-IDs it consumes;
 `echo_filter.drop_own` has the kernel drop them before they wake the process.
 
+A spec's options are checked against the interface's own constructor (`known_options`, read
+from python-can's source) before anything opens: a misspelt key is refused by name, with the
+keys the interface takes, instead of being swallowed by python-can's ``**kwargs``.
+
 Concurrent runs must not share a group and port: `run_channel` picks one per run, and
 `multicast_spec` turns it into a spec. Linux delivers a multicast datagram to every socket
 bound to its port whatever group that socket joined, so the port matters as much as the group.
@@ -17,11 +21,17 @@ bound to its port whatever group that socket joined, so the port matters as much
 
 from __future__ import annotations
 
+import ast
+import difflib
+import errno
+import functools
 import hashlib
+import importlib.util
 import ipaddress
 import secrets
 import socket
 import time
+from pathlib import Path
 
 import can
 
@@ -33,6 +43,11 @@ DEFAULT_MULTICAST_GROUP = "ff11:7368:696c:6275:733a:6361:6e00:1"
 DEFAULT_MULTICAST_PORT = 43113
 MULTICAST_GROUP_PREFIX = 0xFF11_7368_696C  # ff11:7368:696c ("shil"), then 80 bits per run
 PORT_RANGE = (20000, 60000)
+SERVOHIL_OPTIONS = frozenset({"bitrate"})
+"""Spec keys servohil reads itself (the bus load is computed at ``bitrate``), accepted for
+every interface; python-can passes them on or ignores them."""
+VCAN_SETUP = ("sudo modprobe vcan && sudo ip link add dev vcan0 type vcan && "
+              "sudo ip link set up vcan0")
 
 
 def parse_value(text: str) -> int | float | bool | str:
@@ -104,12 +119,10 @@ def multicast_spec(run_id: str | None = None) -> str:
     return f"udp_multicast:{group},port={port}"
 
 
-def open_bus(spec: str | None = DEFAULT_BUS_SPEC, **overrides: object) -> can.BusABC:
-    """Open the bus a spec names; None takes it from python-can's config file/environment.
-
-    `overrides` are passed to python-can as keyword arguments (e.g. receive_own_messages).
-    Any failure is a ServohilError with one line naming the problem.
-    """
+def resolve(spec: str | None = DEFAULT_BUS_SPEC) -> dict[str, object]:
+    """The keyword arguments `can.Bus` gets for ``spec``, every check done, nothing opened;
+    None takes the spec from python-can's config file/environment.  Any problem is a
+    one-line ServohilError, so a command can check its bus before it starts anything."""
     if spec is None:
         spec = "python-can configuration"
         try:
@@ -122,13 +135,23 @@ def open_bus(spec: str | None = DEFAULT_BUS_SPEC, **overrides: object) -> can.Bu
     else:
         interface, channel, parsed = parse_bus_spec(spec)
         options = dict(parsed)
-    options.update(overrides)
     if "interface" in options:
         raise ServohilError(f"bus spec {spec!r}: give the interface first, not as interface=")
     if "channel" in options:
         if channel is not None:
             raise ServohilError(f"bus spec {spec!r}: channel given twice")
         channel = options.pop("channel")
+    if interface not in can.interfaces.VALID_INTERFACES:
+        known = ", ".join(sorted(can.interfaces.VALID_INTERFACES))
+        raise ServohilError(f"bus spec {spec!r}: unknown interface {interface!r}"
+                            f"{_did_you_mean(interface, can.interfaces.VALID_INTERFACES)} "
+                            f"(known: {known})")
+    valid = known_options(interface)
+    unknown = sorted(set(options) - valid) if valid is not None else []
+    if unknown:
+        shown = sorted(k for k in valid if not k.startswith("_"))
+        raise ServohilError(f"bus spec {spec!r}: unknown key {unknown[0]!r} for {interface}"
+                            f"{_did_you_mean(unknown[0], shown)}; valid: {', '.join(shown)}")
     if interface == "udp_multicast":
         channel = str(channel or DEFAULT_MULTICAST_GROUP)
         if not is_host_local_group(channel):
@@ -139,13 +162,21 @@ def open_bus(spec: str | None = DEFAULT_BUS_SPEC, **overrides: object) -> can.Bu
         options.setdefault("port", DEFAULT_MULTICAST_PORT)
         if options.setdefault("hop_limit", 0) != 0:
             raise ServohilError(f"bus spec {spec!r}: hop_limit must be 0 (host-local only)")
-    elif interface not in can.interfaces.VALID_INTERFACES:
-        known = ", ".join(sorted(can.interfaces.VALID_INTERFACES))
-        raise ServohilError(f"bus spec {spec!r}: unknown interface {interface!r} (known: {known})")
     kwargs: dict[str, object] = {"interface": interface, **options}
     if channel is not None:
         kwargs["channel"] = channel
-    return _open(kwargs, spec)
+    return kwargs
+
+
+def open_bus(spec: str | None = DEFAULT_BUS_SPEC, **overrides: object) -> can.BusABC:
+    """Open the bus a spec names (`resolve`); None takes it from python-can's config.
+
+    `overrides` are passed to python-can as keyword arguments (e.g. receive_own_messages).
+    Any failure is a ServohilError with one line naming the problem and, where we know
+    it, what to do.
+    """
+    kwargs = {**resolve(spec), **overrides}
+    return _open(kwargs, spec or "python-can configuration")
 
 
 def _open(kwargs: dict[str, object], spec: str) -> can.BusABC:
@@ -153,9 +184,104 @@ def _open(kwargs: dict[str, object], spec: str) -> can.BusABC:
         return can.Bus(**kwargs)  # type: ignore[arg-type]
     except (can.CanError, OSError, ValueError, TypeError, ImportError) as exc:
         reason = " ".join(str(exc).split()) or type(exc).__name__
-        if "msgpack" in reason:
-            reason += " (udp_multicast needs python-can[multicast])"
-        raise ServohilError(f"cannot open bus {spec!r}: {reason}") from exc
+        raise ServohilError(f"cannot open bus {spec!r}: {reason}"
+                            + _hint(kwargs, exc, reason)) from exc
+
+
+def _did_you_mean(word: str, choices) -> str:
+    close = difflib.get_close_matches(word, sorted(choices), n=1)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def _hint(kwargs: dict[str, object], exc: BaseException, reason: str) -> str:
+    """What to do about a bus that did not open, where the cause is a common one."""
+    if "msgpack" in reason:
+        return " (udp_multicast needs python-can[multicast])"
+    if kwargs.get("interface") != "socketcan":
+        return ""
+    code = getattr(exc, "errno", None) or getattr(exc.__cause__, "errno", None)
+    channel = kwargs.get("channel")
+    vcan = str(channel).startswith("vcan")
+    setup = (VCAN_SETUP.replace("vcan0", str(channel)) if vcan
+             else f"sudo ip link set {channel} up type can bitrate 1000000")
+    if code == errno.EAFNOSUPPORT or "Address family not supported" in reason:
+        load = setup if vcan else f"sudo modprobe can_raw, then {setup}"
+        return (f"; this kernel offers no SocketCAN (not loaded, or a container without "
+                f"it): {load}; or leave --bus out for the host-local udp_multicast bus")
+    if code == errno.ENODEV or "No such device" in reason:
+        return f"; no interface {channel!r}: {setup}"
+    if code == errno.ENETDOWN or "Network is down" in reason:
+        return f"; {channel} is down: sudo ip link set up {channel}"
+    return ""
+
+
+@functools.cache
+def known_options(interface: str) -> frozenset[str] | None:
+    """The keyword arguments python-can's ``interface`` takes: its bus class's ``__init__``
+    parameters and the keys it reads from ``**kwargs``, found in its source (nothing is
+    imported: many interfaces load vendor libraries on import); with `SERVOHIL_OPTIONS`
+    and BusABC's ``can_filters``.  None where the source cannot tell (the class passes
+    ``**kwargs`` on to code of its own, or reads keys it computes)."""
+    found = _init_of(*can.interfaces.BACKENDS[interface])
+    if found is None:
+        return None
+    init = found
+    args = init.args
+    keys = {a.arg for a in args.args[1:] + args.kwonlyargs}
+    kw = args.kwarg.arg if args.kwarg else None
+    for node in ast.walk(init):
+        if isinstance(node, ast.Call):
+            f = node.func
+            if (isinstance(f, ast.Attribute) and isinstance(f.value, ast.Name)
+                    and f.value.id == kw and f.attr in ("get", "pop", "setdefault")):
+                if not (node.args and isinstance(node.args[0], ast.Constant)):
+                    return None
+                keys.add(node.args[0].value)
+            for k in node.keywords:
+                if (k.arg is None and isinstance(k.value, ast.Name) and k.value.id == kw
+                        and not _is_super_init(f)):
+                    return None
+        elif (isinstance(node, ast.Subscript) and isinstance(node.value, ast.Name)
+              and node.value.id == kw):
+            if not isinstance(node.slice, ast.Constant):
+                return None
+            keys.add(node.slice.value)
+        elif (isinstance(node, ast.Compare) and isinstance(node.left, ast.Constant)
+              and any(isinstance(c, ast.Name) and c.id == kw for c in node.comparators)):
+            keys.add(node.left.value)
+    if "timing" in keys:  # python-can builds `timing` from these (util._dict2timing)
+        keys |= set(can.typechecking.BitTimingDict.__annotations__)
+        keys |= set(can.typechecking.BitTimingFdDict.__annotations__)
+    return frozenset(k for k in keys if isinstance(k, str)) | {"can_filters"} | SERVOHIL_OPTIONS
+
+
+def _init_of(module: str, cls: str) -> ast.FunctionDef | None:
+    """The ``__init__`` of class ``cls`` as written in ``module``'s source (or, for a
+    package, in one of its files); None if not found."""
+    spec = importlib.util.find_spec(module)
+    if spec is None or spec.origin is None:
+        return None
+    origin = Path(spec.origin)
+    files = sorted(origin.parent.glob("*.py")) if spec.submodule_search_locations else [origin]
+    for path in files:
+        try:
+            tree = ast.parse(path.read_text(encoding="utf-8"))
+        except (OSError, SyntaxError, UnicodeDecodeError):
+            continue
+        for node in tree.body:
+            if isinstance(node, ast.ClassDef) and node.name == cls:
+                for item in node.body:
+                    if isinstance(item, ast.FunctionDef) and item.name == "__init__":
+                        return item
+                return None
+    return None
+
+
+def _is_super_init(f: ast.expr) -> bool:
+    """Whether a call's function is ``super().__init__`` (kwargs handed to BusABC)."""
+    return (isinstance(f, ast.Attribute) and f.attr == "__init__"
+            and isinstance(f.value, ast.Call) and isinstance(f.value.func, ast.Name)
+            and f.value.func.id == "super")
 
 
 def _free_udp_port() -> int:
