@@ -17,11 +17,15 @@ position, every 10th cycle), in µm of table travel.
 from __future__ import annotations
 
 import math
+import os
+import shutil
+import sys
 
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from servohil.errors import ServohilError
 from servohil.telemetry.reader import Log
 
 XY_EVERY = 10  # cycles per XY point
@@ -121,6 +125,18 @@ class View:
             columns=rr.Points2D.columns(positions=pts))
 
 
+def viewer() -> str:
+    """The rerun viewer to spawn: ``rerun`` on PATH, else the one installed beside this
+    Python (a virtual environment's bin directory, which is not on PATH unless the
+    environment is activated); a one-line ServohilError if there is none."""
+    found = shutil.which("rerun") or shutil.which("rerun", path=os.path.dirname(sys.executable))
+    if found is None:
+        raise ServohilError("--rerun: no rerun viewer on PATH nor beside "
+                            f"{sys.executable}; write the recording with --rerun-save "
+                            "FILE.rrd and open it later with: rerun FILE.rrd")
+    return found
+
+
 def stream(application: str, recording_id: str, save: str | None = None,
            connect: str | None = None, spawn: bool = False) -> rr.RecordingStream:
     """A recording stream to a file, a viewer we spawn, or a viewer at ``connect``."""
@@ -130,5 +146,5 @@ def stream(application: str, recording_id: str, save: str | None = None,
     elif connect:
         rec.connect_grpc(connect)
     elif spawn:
-        rec.spawn()
+        rr.spawn(executable_path=viewer(), recording=rec)
     return rec
