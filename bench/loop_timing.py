@@ -1,6 +1,6 @@
 """Timing of the two-process loop over the default bus: realtime period error and lockstep speed.
 
-Run: ``.venv/bin/python bench/loop_timing.py [--realtime-s 60] [--lockstep-s 10]``.
+Run: ``.venv/bin/python bench/loop_timing.py [--realtime-s 60] [--lockstep-s 10] [--markdown]``.
 Starts `servohil run --clock realtime` for the given time and prints the SYNC period error
 (how late each SYNC left against its 1 kHz slot), the controller's compute time per cycle,
 and the missed cycles; then `servohil run --clock lockstep` and its speed against real
@@ -12,46 +12,42 @@ temporary directory.
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import subprocess
-import sys
 import tempfile
 
-
-def _run(clock: str, seconds: float, log_dir: str | None) -> dict:
-    r = subprocess.run([sys.executable, "-m", "servohil", "run", "--clock", clock, "--duration",
-                        str(seconds), "--json",
-                        *(["--log-dir", log_dir] if log_dir else ["--no-record"])],
-                       capture_output=True, text=True, timeout=seconds * 20 + 120)
-    if not r.stdout.strip():
-        raise SystemExit(f"servohil run --clock {clock} failed: {r.stderr.strip()}")
-    return json.loads(r.stdout)
+import benchdoc
+from runs import servohil_run
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--realtime-s", type=float, default=60.0)
     ap.add_argument("--lockstep-s", type=float, default=10.0)
+    benchdoc.add_arguments(ap)
     args = ap.parse_args()
+    sec = benchdoc.Section(
+        "Loop timing", f"`servohil run` over the default bus: {args.realtime_s:g} s realtime "
+        f"with recording (SYNC period error: how late each SYNC left against its 1 kHz slot; "
+        f"compute: each axis' TPDO in to its RPDO out), then {args.lockstep_s:g} s lockstep "
+        "without and with recording (speed against real time).")
     with tempfile.TemporaryDirectory() as tmp:
-        rt = _run("realtime", args.realtime_s, os.path.join(tmp, "realtime"))["timing"]
+        rt = servohil_run("realtime", args.realtime_s, os.path.join(tmp, "realtime"))["timing"]
         pe, comp = rt["period_error_us"], rt["compute_us"]
         missed = rt["missed_cycles"] / rt["cycles"] * 100
-        print(f"realtime, {rt['cycles']} cycles, recording: SYNC period error p50 "
-              f"{pe['p50']:.1f} us, p99 {pe['p99']:.1f} us (target <= 100), p99.9 "
-              f"{pe['p99_9']:.1f} us (target <= 1000), max {pe['max']:.1f} us")
-        print(f"  compute per cycle p50 {comp['p50']:.1f} us, p99 {comp['p99']:.1f} us, "
-              f"max {comp['max']:.1f} us")
-        print(f"  missed cycles {rt['missed_cycles']} = {missed:.3f} % (target <= 0.1 %), "
-              f"first indices {rt['missed_cycle_indices'][:10]}")
+        sec.line(f"realtime, {rt['cycles']} cycles, recording: SYNC period error p50 "
+                 f"{pe['p50']:.1f} µs, p99 {pe['p99']:.1f} µs (target ≤ 100), p99.9 "
+                 f"{pe['p99_9']:.1f} µs (target ≤ 1000), max {pe['max']:.1f} µs")
+        sec.line(f"compute per cycle p50 {comp['p50']:.1f} µs, p99 {comp['p99']:.1f} µs, "
+                 f"max {comp['max']:.1f} µs")
+        sec.line(f"missed cycles {rt['missed_cycles']} = {missed:.3f} % (target ≤ 0.1 %), "
+                 f"first indices {rt['missed_cycle_indices'][:10]}")
         lockstep = {}
         for name, log_dir in (("no recording", None), ("recording", os.path.join(tmp, "ls"))):
-            t = lockstep[name] = _run("lockstep", args.lockstep_s, log_dir)["timing"]
-            print(f"lockstep, {name}, {t['cycles']} cycles in {t['wall_s']:.2f} s: "
-                  f"{t['speed_vs_realtime']:.2f}x real time (target >= 5), period p50 "
-                  f"{t['period_us']['p50']:.0f} us, p99 {t['period_us']['p99']:.0f} us")
-    print(json.dumps({"realtime": rt, "lockstep": lockstep}))
+            t = lockstep[name] = servohil_run("lockstep", args.lockstep_s, log_dir)["timing"]
+            sec.line(f"lockstep, {name}, {t['cycles']} cycles in {t['wall_s']:.2f} s: "
+                     f"{t['speed_vs_realtime']:.2f}× real time (target ≥ 5), period p50 "
+                     f"{t['period_us']['p50']:.0f} µs, p99 {t['period_us']['p99']:.0f} µs")
+    sec.emit(args, {"realtime": rt, "lockstep": lockstep})
 
 
 if __name__ == "__main__":

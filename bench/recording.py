@@ -27,10 +27,8 @@ Run: ``.venv/bin/python bench/recording.py [--realtime-s 10] [--pairs 10] [--min
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import random
-import subprocess
 import sys
 import tempfile
 import time
@@ -38,17 +36,9 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import benchdoc
 from host_tick import Tracker  # a sibling script, not a package
-
-
-def _run(clock: str, seconds: float, log_dir: str | None) -> dict:
-    cmd = [sys.executable, "-m", "servohil", "run", "--clock", clock, "--duration",
-           str(seconds), "--json"]
-    cmd += ["--log-dir", log_dir] if log_dir else ["--no-record"]
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=seconds * 20 + 120)
-    if not r.stdout.strip():
-        raise SystemExit(f"servohil run failed: {r.stderr.strip()}")
-    return json.loads(r.stdout)
+from runs import servohil_run
 
 
 def _timing(runs: list[dict]) -> dict:
@@ -105,7 +95,12 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--no-host-control", action="store_true",
                     help="start every run at once, wherever the host's tick is")
+    benchdoc.add_arguments(ap)
     args = ap.parse_args()
+    sec = benchdoc.Section(
+        "Recording's cost", "Pairs of realtime `servohil run`s with and without recording, "
+        "each pair in a random order; medians over the runs; then the size of the logs and "
+        "the time to load a long one into arrays.")
     rng = random.Random(args.seed)
     host = Tracker()
     need = args.realtime_s + 5.0  # a run's wall time, start-up included (grows if longer)
@@ -120,7 +115,7 @@ def main() -> None:
                 t0 = time.monotonic()
                 before = host.take() if args.no_host_control else host.wait_clear(need)
                 t1 = time.monotonic()
-                r = _run("realtime", args.realtime_s, d)
+                r = servohil_run("realtime", args.realtime_s, d)
                 need = max(need, time.monotonic() - t1 + 1.0)
                 waited += t1 - t0
                 runs[arm].append((r, not host.stayed_clear(before, host.take())))
@@ -128,7 +123,7 @@ def main() -> None:
                     dropped += r.get("recording", {}).get("dropped", 0)
                     sizes.append(sum(os.path.getsize(os.path.join(d, f))
                                      for f in os.listdir(d)))
-        print(f"realtime, {args.pairs} pairs of {args.realtime_s:g} s in random order "
+        sec.line(f"realtime, {args.pairs} pairs of {args.realtime_s:g} s in random order "
               f"(seed {args.seed}), "
               + ("each started at once" if args.no_host_control else
                  f"each started when the host's tick would keep clear of the SYNC spin "
@@ -138,33 +133,32 @@ def main() -> None:
             keep = {arm: [r for r, dirty in rs if subset == "all runs" or not dirty]
                     for arm, rs in runs.items()}
             a, b = _timing(keep["without"]), _timing(keep["with"])
-            print(f"  {subset}:")
-            for name, t in (("without recording", a), ("with recording   ", b)):
+            for name, t in (("without recording", a), ("with recording", b)):
                 if not t:
-                    print(f"    {name}: no run")
+                    sec.line(f"{subset}, {name}: no run")
                     continue
-                print(f"    {name}: {t['runs']} runs; SYNC period error p50 "
-                      f"{t['period_error_p50_us']:.2f} us, p99 {t['period_error_p99_us']:.2f}"
-                      f" us; compute p50 {t['compute_p50_us']:.1f} us, p99 "
-                      f"{t['compute_p99_us']:.1f} us; missed {t['missed_cycles']} of "
+                sec.line(f"{subset}, {name}: {t['runs']} runs; SYNC period error p50 "
+                      f"{t['period_error_p50_us']:.2f} µs, p99 {t['period_error_p99_us']:.2f}"
+                      f" µs; compute p50 {t['compute_p50_us']:.1f} µs, p99 "
+                      f"{t['compute_p99_us']:.1f} µs; missed {t['missed_cycles']} of "
                       f"{t['cycles']}; each run's p99: "
                       + " ".join(f"{x:.2f}" for x in t["period_error_p99_us_each"]))
             if a and b:
                 ratio = b["period_error_p99_us"] / a["period_error_p99_us"]
                 cratio = b["compute_p99_us"] / a["compute_p99_us"]
-                print(f"    p99 ratio with/without: period error {ratio:.2f} (target <= 1.1),"
-                      f" compute {cratio:.2f}")
+                sec.line(f"{subset}: p99 ratio with/without: period error {ratio:.2f} "
+                         f"(target ≤ 1.1), compute {cratio:.2f}")
                 out[subset] = {"without": a, "with": b, "p99_ratio_period_error": ratio,
                                "p99_ratio_compute": cratio}
         not_clear = {arm: sum(c for _r, c in rs) for arm, rs in runs.items()}
-        print(f"  runs the host's tick came into the SYNC spin or its deadline: "
+        sec.line(f"runs the host's tick came into the SYNC spin or its deadline: "
               f"{not_clear['without']} without recording, {not_clear['with']} with "
-              f"(drift {host.rate or 0:+.1f} us/s); messages dropped {dropped} (target 0)")
+              f"(drift {host.rate or 0:+.1f} µs/s); messages dropped {dropped} (target 0)")
         rate = np.mean(sizes) / args.realtime_s
-        print(f"log size: {rate / 1e3:.1f} kB/s for both files of a two-axis run "
+        sec.line(f"log size: {rate / 1e3:.1f} kB/s for both files of a two-axis run "
               f"({rate * 600 / 1e6:.0f} MB per 10 minutes)")
         src = os.path.join(tmp, "lockstep")
-        _run("lockstep", 10.0, src)
+        servohil_run("lockstep", 10.0, src)
         big = os.path.join(tmp, "ten_minutes.mcap")
         copies = _ten_minutes(os.path.join(src, "controller.mcap"), big, args.minutes)
         from servohil.telemetry import reader
@@ -174,13 +168,13 @@ def main() -> None:
         log = reader.read(big)
         took = time.perf_counter() - t0
         n = sum(len(c) for c in log.channels.values())
-        print(f"load: {args.minutes:g}-minute two-axis controller log ({copies} copies of a "
+        sec.line(f"load: {args.minutes:g}-minute two-axis controller log ({copies} copies of a "
               f"10 s run, {os.path.getsize(big) / 1e6:.0f} MB, {n} messages) into arrays in "
               f"{took:.2f} s (target <= 5 s)")
         out.update({"runs_host_tick_not_clear": not_clear, "dropped": dropped,
                     "bytes_per_s": rate, "load_s": took, "load_messages": n,
                     "load_bytes": os.path.getsize(big)})
-    print(json.dumps(out))
+    sec.emit(args, out)
 
 
 if __name__ == "__main__":
