@@ -159,7 +159,11 @@ def test_signed_hex_limits_are_twos_complement():
     "text",
     [
         "not an ini [",
-        "[2000]\nParameterName=x\nDataType=0x0099\nAccessType=rw\n",
+        "[2000]\nParameterName=x\nDataType=zz\nAccessType=rw\n",
+        "[2000]\nParameterName=x\nDataType=0x0007\nAccessType=rx\n",
+        "[2000]\nParameterName=x\nAccessType=rw\n",
+        "[2000]\nParameterName=x\nDataType=0x0005\nAccessType=rw\nDefaultValue=256\n",
+        "[2000]\nParameterName=x\nObjectType=0x3\n",
         "[2000]\nParameterName=x\nDataType=0x0007\nAccessType=rw\nDefaultValue=zz\n",
         "[2000sub1]\nParameterName=x\nDataType=0x0007\nAccessType=rw\n",
     ],
@@ -167,3 +171,177 @@ def test_signed_hex_limits_are_twos_complement():
 def test_malformed_eds_raises_eds_error(text):
     with pytest.raises(EdsError):
         parse_eds(text)
+
+
+VENDOR_LIKE = """; a vendor tool's output: comments, odd spellings, DCF values
+[FileInfo]
+FileName=vendor.dcf
+[DeviceInfo]
+ProductName=Servo 3000
+Granularity=8
+[DeviceComissioning]
+NodeID=5
+[DummyUsage]
+Dummy0001=0
+Dummy0002=1
+Dummy0003=0
+Dummy0004=0
+Dummy0005=0
+Dummy0006=0
+Dummy0007=0
+[1018]
+ParameterName=Identity Object
+ObjectType=9
+SubNumber=2
+[1018sub0]
+ParameterName=Number of entries
+DataType=5
+AccessType=RO
+DefaultValue=0x01
+[1018sub1]
+ParameterName=Vendor Id
+DataType=0x0007
+AccessType=ro
+DefaultValue=0x000000AB
+[1014]
+ParameterName=COB-ID EMCY
+ObjectType=0x07
+DataType=0x0007
+AccessType=rw
+DefaultValue=0x80 + $NODEID
+[1400]
+ParameterName=RPDO1
+ObjectType=0x9
+[1400sub1]
+ParameterName=COB-ID
+DataType=0x0007
+AccessType=rw
+DefaultValue=$NODEID+0x80000200
+[1003]
+ParameterName=Pre-defined error field
+ObjectType=0x8
+DataType=0x0007
+AccessType=ro
+CompactSubObj=4
+[1003Name]
+NrOfEntries=1
+1=Newest error
+[2000]
+ParameterName=Gain (float)
+DataType=0x0008
+AccessType=rww
+DefaultValue=1.5
+ParameterValue=2.25 ; commissioned
+PDOMapping=1
+[2001]
+ParameterName=Serial
+DataType=0x000A
+AccessType=const
+DefaultValue=DEADBEEF
+[2002]
+ParameterName=Firmware blob
+ObjectType=0x2
+DataType=0x000F
+AccessType=rw
+[2003]
+ParameterName=Counter
+DataType=0x0015
+AccessType=rwr
+DefaultValue=-0x10
+[2004]
+ParameterName=Octal
+DataType=0x0006
+AccessType=rw
+DefaultValue=010
+LowLimit=0
+HighLimit=0x00FF
+[2005]
+ParameterName=Manufacturer record type
+DataType=0x0040
+AccessType=rw
+[6060]
+ParameterName=Modes of operation
+DataType=0x0002
+AccessType=rw
+DefaultValue=0
+ParameterValue=0x0A
+[6071]
+ParameterName=Target torque
+DataType=0x0003
+AccessType=RW
+DefaultValue=0xFFFF
+PDOMapping=1
+"""
+
+
+def test_a_vendor_like_dcf():
+    od = parse_eds(VENDOR_LIKE, source="vendor.dcf")
+    values = OdValues(od, node_id=5)
+    assert values.get(0x1014) == 0x85 and values.get(0x1400, 1) == 0x80000205
+    assert values.get(0x1018, 1) == 0xAB and od[(0x1018, 0)].access is Access.RO
+    assert od.subindices(0x1003) == [0, 1, 2, 3, 4] and values.get(0x1003, 0) == 4
+    assert od[(0x1003, 1)].name == "Newest error" and od[(0x1003, 2)].data_type == 7
+    assert values.get(0x2000) == 2.25 and od[(0x2000, 0)].access is Access.RW  # the DCF's
+    assert values.get(0x2001) == b"\xde\xad\xbe\xef" and values.get(0x2002) == b""
+    assert values.get(0x2003) == -16 and od[(0x2003, 0)].data_type is DataType.INTEGER64
+    assert values.get(0x2004) == 8 and od[(0x2004, 0)].limits() == (0, 255)  # CiA 306 octal
+    assert od[(0x2005, 0)].data_type is DataType.DOMAIN  # a type we do not know: raw bytes
+    assert values.get(0x6060) == 10 and values.get(0x6071) == -1
+    assert od.dummies == {0x0002} and od.info.commissioned_node_id == 5
+    assert od.info.product_name == "Servo 3000"
+
+
+def test_canopen_reads_the_vendor_like_dcf_alike(tmp_path):
+    path = tmp_path / "vendor.dcf"
+    path.write_text(VENDOR_LIKE)
+    theirs = _canopen_variables(canopen.import_od(str(path), node_id=5))
+    ours = OdValues(load_od(path), node_id=5)
+    for key in ((0x1014, 0), (0x1400, 1), (0x1018, 1), (0x2003, 0), (0x6060, 0)):
+        var = theirs[key]
+        assert ours[key] == (var.value if var.value is not None else var.default), key
+    assert ours[(0x2000, 0)] == theirs[(0x2000, 0)].value
+    # canopen takes a signed default in hex as unsigned (0xFFFF -> 65535, out of INTEGER16's
+    # range); we read it as two's complement, as it does for the limits
+    assert theirs[(0x6071, 0)].default == 0xFFFF and ours[(0x6071, 0)] == -1
+
+
+def test_sub_objects_before_their_object():
+    od = parse_eds("[1600sub0]\nParameterName=n\nDataType=5\nAccessType=rw\nDefaultValue=1\n"
+                   "[1600]\nParameterName=RPDO1 mapping\nObjectType=0x9\n")
+    assert od[(0x1600, 0)].default == 1 and od.object_names[0x1600] == "RPDO1 mapping"
+
+
+def test_windows_text_loads(tmp_path):
+    path = tmp_path / "win.eds"
+    path.write_bytes("[2000]\nParameterName=Drehmoment \xb5Nm\nDataType=0x0007\n"
+                     "AccessType=ro\nDefaultValue=7\n".encode("cp1252"))
+    assert load_od(path)[(0x2000, 0)].name == "Drehmoment µNm"
+
+
+@pytest.mark.parametrize(("text", "value"), [
+    ("0x180+$NODEID", (0x180, True)), ("$NODEID + 0x200", (0x200, True)),
+    ("$nodeid", (0, True)), ("0007", (7, False)), ("7", (7, False)), ("-12", (-12, False)),
+    ("0x80000000+$NODEID", (0x80000000, True)), ("", (0, False)), ("09", (9, False)),
+])
+def test_eds_integer_spellings(text, value):
+    from servohil.protocol.od import eds_integer
+
+    assert eds_integer(text) == value
+
+
+@pytest.mark.parametrize("text", ["1.5", "0x", "$NODEID+$NODEID", "-$NODEID", "12abc", "1++2"])
+def test_eds_integer_refuses(text):
+    from servohil.protocol.od import eds_integer
+
+    with pytest.raises(ValueError):
+        eds_integer(text)
+
+
+def test_an_unusable_eds_is_one_line_naming_file_and_section(tmp_path):
+    path = tmp_path / "bad.eds"
+    path.write_text("[6071]\nParameterName=Target torque\nDataType=0x0003\nAccessType=rw\n"
+                    "DefaultValue=forty\n")
+    with pytest.raises(EdsError) as info:
+        load_od(path)
+    message = str(info.value)
+    assert "\n" not in message and str(path) in message and "[6071]" in message

@@ -7,15 +7,14 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from servohil.emulator.drive import DriveValues
 from servohil.protocol import objects as obj
 from servohil.protocol.frames import FrameError
-from servohil.protocol.od import load_od
+from servohil.protocol.od import OdValues, load_od
 from servohil.protocol.pdo import RPDO1, TPDO1, PdoLayout, PdoLengthError
 
 OD = load_od()
-RPDO = PdoLayout.from_values(DriveValues(OD, 1), RPDO1)
-TPDO = PdoLayout.from_values(DriveValues(OD, 1), TPDO1)
+RPDO = PdoLayout.from_values(OdValues(OD, 1), RPDO1)
+TPDO = PdoLayout.from_values(OdValues(OD, 1), TPDO1)
 
 
 def _frame(msg: can.Message) -> tuple:
@@ -66,7 +65,7 @@ def test_length_error_keeps_its_emcy_code():
 
 
 def test_invalid_pdo_is_refused():
-    values = DriveValues(OD, 1)
+    values = OdValues(OD, 1)
     values.set(RPDO1.communication_index, 1, 0x8000_0201)
     invalid = PdoLayout.from_values(values, RPDO1)
     with pytest.raises(FrameError, match="not valid"):

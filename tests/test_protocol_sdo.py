@@ -105,7 +105,8 @@ def test_missing_object_or_subindex(server, key, code):
         (objects.MODES_OF_OPERATION, DataType.INTEGER8, -1, AbortCode.VALUE_TOO_LOW),
         (objects.RATED_TORQUE, DataType.UNSIGNED32, 0, AbortCode.VALUE_TOO_LOW),
         ((0x1600, 0), DataType.UNSIGNED8, 9, AbortCode.VALUE_TOO_HIGH),
-        ((0x1400, 2), DataType.UNSIGNED8, 255, AbortCode.VALUE_RANGE_EXCEEDED),
+        ((0x1400, 2), DataType.UNSIGNED8, 241, AbortCode.VALUE_RANGE_EXCEEDED),
+        ((0x1800, 2), DataType.UNSIGNED8, 252, AbortCode.VALUE_RANGE_EXCEEDED),
     ],
 )
 def test_out_of_range_aborts(server, key, data_type, value, code):
@@ -213,15 +214,17 @@ def test_expedited_download_without_size(server):
     assert server.values[objects.CONTROLWORD] == 0x0F
 
 
-def test_write_hook_sees_and_can_veto_writes():
+def test_write_hooks_see_and_can_veto_writes():
     seen = []
 
-    def hook(index, subindex, value):
-        if value == 13:
-            raise SdoAbort(AbortCode.CANNOT_STORE)
+    def refuse(index, subindex, value):
+        return AbortCode.CANNOT_STORE if value == 13 else None
+
+    def written(index, subindex, value):
+        assert server.values[(index, subindex)] == value  # told after the store
         seen.append((index, subindex, value))
 
-    server = SdoServer(OdValues(OD, NODE), on_write=hook)
+    server = SdoServer(OdValues(OD, NODE), refuse=refuse, written=written)
     run(server, SdoDownload.of_value(*objects.TARGET_TORQUE, DataType.INTEGER16, -250))
     assert seen == [(0x6071, 0, -250)]
     bad = SdoDownload.of_value(*objects.TARGET_TORQUE, DataType.INTEGER16, 13)
@@ -283,3 +286,16 @@ def test_any_in_range_value_round_trips(key, data):
     upload = SdoUpload(*key)
     run(server, upload)
     assert upload.value(entry.data_type) == value
+
+
+def test_an_entry_the_eds_leaves_empty_aborts_until_written():
+    od = parse_eds("[1018]\nParameterName=Identity\nObjectType=0x9\n"
+                   "[1018sub4]\nParameterName=Serial number\nDataType=0x0007\nAccessType=rw\n")
+    server = SdoServer(OdValues(od, NODE))
+    assert abort_code(server, SdoUpload(0x1018, 4)) == AbortCode.RESOURCE_NOT_AVAILABLE
+    run(server, SdoDownload.of_value(0x1018, 4, DataType.UNSIGNED32, 77))
+    upload = SdoUpload(0x1018, 4)
+    run(server, upload)
+    assert upload.value(DataType.UNSIGNED32) == 77
+    server.values.reset()
+    assert abort_code(server, SdoUpload(0x1018, 4)) == AbortCode.RESOURCE_NOT_AVAILABLE

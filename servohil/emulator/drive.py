@@ -75,10 +75,10 @@ from servohil.protocol.frames import (
     encode_sdo_response,
     message,
 )
-from servohil.protocol.od import Key, ObjectDictionary, OdValues, Value, load_od
+from servohil.protocol.od import ObjectDictionary, OdValues, Value, load_od
 from servohil.protocol.pdo import RPDO1, TPDO1, PdoLayout, PdoLengthError, channel_of
 from servohil.protocol.sdo import SdoServer
-from servohil.protocol.sdo_abort import AbortCode, SdoAbort
+from servohil.protocol.sdo_abort import AbortCode
 
 from .clock import MAX_REALTIME_STEP_S, Clock
 from .events import EventLog
@@ -100,6 +100,8 @@ TIMEOUT_CODES = {
     "rpdo": EmcyCode.RPDO_TIMEOUT,
     "heartbeat": EmcyCode.HEARTBEAT_OR_LIFE_GUARD,
 }
+POSITIVE_TORQUE_LIMIT = (0x60E0, 0)
+NEGATIVE_TORQUE_LIMIT = (0x60E1, 0)
 COMM_ERROR_REGISTER = ErrorRegister.GENERIC | ErrorRegister.COMMUNICATION
 TWO_PI = 2.0 * math.pi
 _I32 = 1 << 31
@@ -124,14 +126,6 @@ def clamp_i32(value: int) -> int:
     return max(-_I32, min(_I32 - 1, value))
 
 
-class DriveValues(OdValues):
-    """OdValues with `put`, the SYNC path's store for values already in range by type
-    (computed by the drive itself or unpacked from a PDO), skipping the range check."""
-
-    def put(self, key: Key, value: int) -> None:
-        self._values[key] = value
-
-
 class DriveNode:
     """A CiA 402 drive in cyclic synchronous torque mode with one plant axis behind it."""
 
@@ -146,7 +140,7 @@ class DriveNode:
         self.node_id = axis.node_id
         self.clock = clock
         self.events = events if events is not None else EventLog(axis.node_id, 0.0)
-        self.values = DriveValues(od if od is not None else load_od(), self.node_id)
+        self.values = OdValues(od if od is not None else load_od(), self.node_id)
         self.p, self.cog = axis.kernel_params()
         self.cpr = axis.encoder_counts
         self.plant = dynamics.initial_state()
@@ -176,7 +170,7 @@ class DriveNode:
         self._tpdo_last: bytes | None = None
         self._comm_error: str | None = None  # the timeout cause while its error stands
         self._apply_scaling()
-        self.sdo = SdoServer(self.values, self.node_id, self._on_write)
+        self.sdo = SdoServer(self.values, self.node_id, self._refuse, self._written)
         self._init_communication(0.0)
 
     # --- set-up ---------------------------------------------------------------------------
@@ -186,7 +180,9 @@ class DriveNode:
         a = self.axis
         v = self.values
         v.set(*obj.RATED_TORQUE, round(a.rated_torque * 1000))
-        v.set(*obj.MAX_TORQUE, min(0xFFFF, math.floor(a.max_torque / a.rated_torque * 1000)))
+        limit = min(0xFFFF, math.floor(a.max_torque / a.rated_torque * 1000))
+        for key in (obj.MAX_TORQUE, POSITIVE_TORQUE_LIMIT, NEGATIVE_TORQUE_LIMIT):
+            v.set(*key, limit)
         v.set(*obj.ENCODER_INCREMENTS, a.encoder_counts)
         v.set(*obj.MOTOR_REVOLUTIONS, 1)
         self._statusword_of = None
@@ -332,7 +328,7 @@ class DriveNode:
         self.events.record(now, "nmt", f"{NMT_NAMES[self.nmt]} -> {NMT_NAMES[None]}")
         self._leave_operational(self.nmt)
         self.nmt = None
-        self.sdo = SdoServer(self.values, self.node_id, self._on_write)
+        self.sdo = SdoServer(self.values, self.node_id, self._refuse, self._written)
         self._init_communication(now)
         self._cob_ids_changed()
         self._boot(now)
@@ -348,13 +344,16 @@ class DriveNode:
             self._out.append(("sdo", encode_sdo_response(self.node_id, response)))
         return self._flush()
 
-    def _on_write(self, index: int, subindex: int, value: Value) -> None:
-        """SdoServer hook: refuse what the drive cannot do, else store and react."""
+    def _refuse(self, index: int, subindex: int, value: Value) -> AbortCode | None:
+        """SdoServer hook: what the drive cannot do."""
+        if (index, subindex) == obj.MODES_OF_OPERATION and value not in ACCEPTED_MODES:
+            return AbortCode.VALUE_RANGE_EXCEEDED
+        return None
+
+    def _written(self, index: int, subindex: int, value: Value) -> None:
+        """SdoServer hook: react to a value stored."""
         now = self._now
         key = (index, subindex)
-        if key == obj.MODES_OF_OPERATION and value not in ACCEPTED_MODES:
-            raise SdoAbort(AbortCode.VALUE_RANGE_EXCEEDED, index, subindex)
-        self.values.set(index, subindex, value)  # the server stores it again afterwards
         if key == obj.CONTROLWORD:
             assert isinstance(value, int)
             self._controlword(value, now)
@@ -362,7 +361,8 @@ class DriveNode:
             self.values.set(*obj.MODES_OF_OPERATION_DISPLAY, value)
             self.events.record(now, "mode", value)
             self._apply_torque(now)
-        elif key in (obj.TARGET_TORQUE, obj.MAX_TORQUE, obj.RATED_TORQUE):
+        elif key in (obj.TARGET_TORQUE, obj.MAX_TORQUE, obj.RATED_TORQUE,
+                     POSITIVE_TORQUE_LIMIT, NEGATIVE_TORQUE_LIMIT):
             self._apply_torque(now)
         elif key in (obj.COMMUNICATION_CYCLE_PERIOD, obj.COMMUNICATION_TIMEOUT_PERIODS):
             self._configure_watchdog(now)
@@ -511,12 +511,19 @@ class DriveNode:
 
     # --- torque ---------------------------------------------------------------------------
 
+    def torque_limits(self) -> tuple[int, int]:
+        """(negative, positive) torque limits in per mille: 0x6072, 0x60E1, 0x60E0."""
+        v = self.values
+        limit = v.get_int(*obj.MAX_TORQUE)
+        return (-min(limit, v.get_int(*NEGATIVE_TORQUE_LIMIT)),
+                min(limit, v.get_int(*POSITIVE_TORQUE_LIMIT)))
+
     def torque_command(self) -> int:
-        """Per mille of rated torque to apply now: clamp(0x6071, ±0x6072) in OE + cst."""
+        """Per mille of rated torque to apply now: 0x6071 clamped to the limits in OE + cst."""
         v = self.values
         if self.state is State.OPERATION_ENABLED and v.get(*obj.MODES_OF_OPERATION_DISPLAY) == CST:
-            limit = v.get_int(*obj.MAX_TORQUE)
-            return max(-limit, min(limit, v.get_int(*obj.TARGET_TORQUE)))
+            low, high = self.torque_limits()
+            return max(low, min(high, v.get_int(*obj.TARGET_TORQUE)))
         return 0
 
     def _apply_torque(self, now: float) -> None:
@@ -533,9 +540,10 @@ class DriveNode:
 
     def _update_statusword(self) -> None:
         """0x6041 from the state; bit 11 (internal limit) while 0x6071 is clamped."""
+        low, high = self.torque_limits()
         limited = (
             self.state is State.OPERATION_ENABLED
-            and abs(self.values.get_int(*obj.TARGET_TORQUE)) > self.values.get_int(*obj.MAX_TORQUE)
+            and not low <= self.values.get_int(*obj.TARGET_TORQUE) <= high
         )
         if (self.state, limited) != self._statusword_of:
             self._statusword_of = (self.state, limited)

@@ -2,7 +2,9 @@
 
 Pure: `SdoServer.handle` takes one 8-byte request payload and returns the response payload
 (or None when there is nothing to answer). The owner moves frames (frames.py) and sets
-`operational` from its NMT state; `on_write` tells it of every accepted write.
+`operational` from its NMT state; `refuse` lets it turn a write down (an abort code) and
+`written` tells it of every write stored.  Block transfer is not offered: its command
+specifiers answer 0x05040001, which a client takes as "use segmented".
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from servohil.protocol.od import OdEntry, OdValues, Value, decode_value, encode_value
-from servohil.protocol.pdo import check_pdo_write
+from servohil.protocol.pdo import pdo_write_refusal
 from servohil.protocol.sdo_abort import AbortCode, SdoAbort
 
 # Client command specifiers (bits 7-5 of byte 0) and server command specifiers.
@@ -33,8 +35,11 @@ NO_MORE_SEGMENTS = 0x01
 SEGMENT_BYTES = 7
 MAX_DOWNLOAD_BYTES = 1024
 
-WriteHook = Callable[[int, int, Value], None]
-"""on_write(index, subindex, value): called before the value is stored; raise SdoAbort to refuse."""
+RefuseHook = Callable[[int, int, Value], AbortCode | None]
+"""refuse(index, subindex, value): asked before a checked value is stored; an abort code
+turns the write down."""
+WrittenHook = Callable[[int, int, Value], None]
+"""written(index, subindex, value): told after the value is stored."""
 
 
 def mux(index: int, subindex: int) -> bytes:
@@ -63,11 +68,13 @@ class SdoServer:
     """One node's SDO server: requests in, responses out, values checked and stored."""
 
     def __init__(
-        self, values: OdValues, node_id: int | None = None, on_write: WriteHook | None = None
+        self, values: OdValues, node_id: int | None = None, refuse: RefuseHook | None = None,
+        written: WrittenHook | None = None,
     ) -> None:
         self.values = values
         self.node_id = values.node_id if node_id is None else node_id
-        self.on_write = on_write
+        self.refuse = refuse
+        self.written = written
         self.operational = False
         """Set while NMT operational: PDO mapping then cannot change (0x08000022)."""
         self._transfer: _Transfer | None = None
@@ -103,6 +110,9 @@ class SdoServer:
         entry = self._entry(index, subindex)
         if not entry.access.readable:
             raise SdoAbort(AbortCode.READ_OF_WRITE_ONLY, index, subindex)
+        if (index, subindex) in self.values.unset:
+            # what canopen's LocalNode and drives that leave an entry empty answer
+            raise SdoAbort(AbortCode.RESOURCE_NOT_AVAILABLE, index, subindex)
         return encode_value(entry.data_type, self.values.get(index, subindex))
 
     def write(self, index: int, subindex: int, data: bytes) -> None:
@@ -112,19 +122,23 @@ class SdoServer:
             value = decode_value(entry.data_type, data)
         except ValueError:
             raise SdoAbort(AbortCode.DATA_TYPE_LENGTH_MISMATCH, index, subindex) from None
-        if isinstance(value, int):
+        refusal: AbortCode | None = None
+        if isinstance(value, int | float):
             low, high = entry.limits()
             if value > high:
-                raise SdoAbort(AbortCode.VALUE_TOO_HIGH, index, subindex)
-            if value < low:
-                raise SdoAbort(AbortCode.VALUE_TOO_LOW, index, subindex)
-            check_pdo_write(self.values, index, subindex, value, operational=self.operational)
-        if self.on_write is not None:
-            try:
-                self.on_write(index, subindex, value)
-            except SdoAbort as refusal:
-                raise SdoAbort(refusal.code, index, subindex) from None
+                refusal = AbortCode.VALUE_TOO_HIGH
+            elif value < low:
+                refusal = AbortCode.VALUE_TOO_LOW
+            elif isinstance(value, int):
+                refusal = pdo_write_refusal(self.values, index, subindex, value,
+                                            operational=self.operational)
+        if refusal is None and self.refuse is not None:
+            refusal = self.refuse(index, subindex, value)
+        if refusal is not None:
+            raise SdoAbort(refusal, index, subindex)
         self.values.set(index, subindex, value)
+        if self.written is not None:
+            self.written(index, subindex, value)
 
     def _entry(self, index: int, subindex: int) -> OdEntry:
         od = self.values.od
