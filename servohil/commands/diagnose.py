@@ -76,9 +76,12 @@ def main(args: argparse.Namespace) -> int:
     d = diagnose(meas, options(args, meas.n * meas.ts >= LONG_LOG_S))
     out = d.to_json()
     if args.write_model:
+        from servohil.analysis.model_writer import write_text
+
         path = Path(args.write_model)
+        toml = write_text(meas.model, d.model, [f.to_json() for f in d.added], meas.source)
         try:
-            path.write_text(machine.dumps(d.model), encoding="utf-8")
+            path.write_text(toml, encoding="utf-8")
         except OSError as exc:
             raise ServohilError(f"{path}: cannot write the model: {exc.strerror}") from None
         out["model_written"] = str(path)
