@@ -108,6 +108,12 @@ def _build_parser() -> argparse.ArgumentParser:
     diagnose.add_arguments(sub.add_parser(
         "diagnose", help="model vs measurement: compare, locate, explain, add"))
 
+    from servohil.commands import import_log
+
+    import_log.add_arguments(sub.add_parser(
+        "import", help="a CiA 402 torque-mode run recorded by another master (CAN log) or a "
+                       "CSV of signals, as a log diagnose reads"))
+
     paper = sub.add_parser("paper", help="reproduce the seed's figures 4-7 and a table of errors")
     paper.add_argument("--out", default="paper", help="output directory")
     paper.add_argument("--duration", type=positive_float, default=30.0, help="seconds per run")
@@ -246,6 +252,12 @@ def _cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_import(args: argparse.Namespace) -> int:
+    from servohil.commands import import_log
+
+    return import_log.main(args)
+
+
 def _cmd_diagnose(args: argparse.Namespace) -> int:
     from servohil.commands import diagnose
 
@@ -254,7 +266,8 @@ def _cmd_diagnose(args: argparse.Namespace) -> int:
 
 COMMANDS = {"simulate": _cmd_simulate, "paper": _cmd_paper, "emulate": _cmd_emulate,
             "control": _cmd_control, "run": _cmd_run, "recover": _cmd_recover,
-            "replay": _cmd_replay, "export": _cmd_export, "diagnose": _cmd_diagnose}
+            "replay": _cmd_replay, "export": _cmd_export, "diagnose": _cmd_diagnose,
+            "import": _cmd_import}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
