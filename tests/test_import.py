@@ -10,12 +10,11 @@ the run's own MCAP.
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import can
 import numpy as np
 import pytest
+from support.cli import servohil
 
 from servohil.analysis.diagnose import diagnose
 from servohil.analysis.logs import measurement_from_log
@@ -26,14 +25,9 @@ from servohil.telemetry import reader
 
 EDS = str(EDS_PATH)
 
-
-def servohil(*args) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "servohil", *map(str, args)],
-                          capture_output=True, text=True, timeout=300)
-
-
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
+    """A lockstep run over the bus with a load torque on x that the model lacks."""
     tmp = tmp_path_factory.mktemp("import")
     t = np.arange(0, 5, 0.01)
     ref = tmp / "ref.csv"
@@ -69,6 +63,8 @@ def _same_cycles(a, b):
         np.testing.assert_array_equal(ma.axes[n].command, mb.axes[n].command)
 
 
+@pytest.mark.subprocess
+@pytest.mark.slow
 def test_candump_round_trip_gives_the_findings_of_the_mcap(run, mcap_findings):
     tmp, out = run
     r = servohil("export", out, "--format", "candump", "--out", tmp / "run.log")
@@ -89,6 +85,8 @@ def test_candump_round_trip_gives_the_findings_of_the_mcap(run, mcap_findings):
     assert len(log["/can/tx"]) + len(log["/can/rx"]) == j["stats"]["frames"]
 
 
+@pytest.mark.subprocess
+@pytest.mark.slow
 def test_asc_and_blf_and_a_mapping_on_the_command_line(run, mcap_findings):
     tmp, out = run
     r = servohil("export", out, "--format", "asc", "--out", tmp / "run.asc")
@@ -106,6 +104,8 @@ def test_asc_and_blf_and_a_mapping_on_the_command_line(run, mcap_findings):
     assert _findings(tmp / "blf") == mcap_findings
 
 
+@pytest.mark.subprocess
+@pytest.mark.slow
 def test_a_csv_of_signals(run, tmp_path, capsys):
     _tmp, out = run
     m = measurement_from_log(out)
@@ -184,8 +184,11 @@ def test_a_dcf_that_remaps_the_pdos(tmp_path):
     (["{tmp}/ok.log", "--tpdo", "0x181:0x6041"], "no TPDO with the position actual"),
     (["{tmp}/ok.log", "--tpdo", "zz:0x6064"], "the COB-ID 'zz' is not a number"),
     (["{tmp}/ok.log", "--tpdo", "0x181:0x6064;"], "is not INDEX[.SUB][:BITS]"),
-    (["{tmp}/ok.log", "--tpdo", "0x181:0x2345", "--rpdo", "0x201:0x6071"], "give its size"),
-    (["{tmp}/ok.log", "--eds", "{tmp}/x.txt"], "not an EDS/DCF"),
+    (["{tmp}/ok.log", "--tpdo", "0x181:0x2345", "--rpdo", "0x201:0x6071"],
+     "0x2345.0 is not in"),
+    (["{tmp}/ok.log", "--tpdo", "0x181:0x6064:16", "--rpdo", "0x201:0x6071"],
+     "is INTEGER32, not 16 bits"),
+    (["{tmp}/ok.log", "--eds", "{tmp}/x.txt"], "not a valid EDS"),
     (["{tmp}/ok.log", "--eds", EDS, "--tpdo", "0x181:0x6041,0x6064,0x6077"],
      "control cycles"),
     (["{tmp}/bad.csv"], "no column x_torque_nm"),

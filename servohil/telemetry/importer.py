@@ -33,7 +33,6 @@ is not on the bus: those fields are NaN.
 
 from __future__ import annotations
 
-import configparser
 import csv
 import json
 import math
@@ -46,8 +45,9 @@ from pathlib import Path
 import numpy as np
 
 from servohil.errors import ServohilError
-from servohil.protocol import cia402, frames
+from servohil.protocol import cia402, frames, od, pdo
 from servohil.protocol import objects as obj
+from servohil.protocol.frames import FrameError
 from servohil.telemetry import schemas
 from servohil.telemetry.common import (
     CONTROLLER_FILE,
@@ -58,12 +58,6 @@ from servohil.telemetry.common import (
 )
 from servohil.telemetry.mcap_file import McapFile
 
-# CiA 402 objects whose data type an EDS may not spell out (signed?, bits)
-KNOWN_OBJECTS = {obj.CONTROLWORD: (False, 16), obj.STATUSWORD: (False, 16),
-                 obj.POSITION_ACTUAL: (True, 32), obj.TARGET_TORQUE: (True, 16),
-                 obj.TORQUE_ACTUAL: (True, 16), obj.VELOCITY_ACTUAL: (True, 32),
-                 obj.MODES_OF_OPERATION: (True, 8), obj.MODES_OF_OPERATION_DISPLAY: (True, 8)}
-SIGNED_TYPES = {0x0002, 0x0003, 0x0004, 0x0010, 0x0012, 0x0013, 0x0014, 0x0015}
 SDO_UPLOAD_EXPEDITED = {0x4F: 1, 0x4B: 2, 0x47: 3, 0x43: 4}  # command byte: data bytes
 MASTER_SENDS = (frames.NMT_COB_ID, frames.SYNC_COB_ID)
 TIMING_RESOLUTION_S = 2e-6  # SYNC instants this close to a regular grid count as on it
@@ -74,134 +68,54 @@ class ImportFailed(ServohilError):
 
 
 @dataclass(frozen=True)
-class Field:
-    key: tuple[int, int]
-    bits: int
-    signed: bool
-
-
-@dataclass(frozen=True)
 class Pdo:
-    """One PDO as it travels: its COB-ID, the node, who sends it, its fields in order."""
+    """One PDO as it travels: the node, who sends it, its layout."""
 
-    cob_id: int
     node: int
     tpdo: bool  # sent by the drive
-    fields: tuple[Field, ...]
+    layout: pdo.PdoLayout
 
-    def decode(self, data: bytes) -> dict[tuple[int, int], int] | None:
-        """The fields' values; None when the frame is shorter than the mapping."""
-        need = sum(f.bits for f in self.fields)
-        if len(data) * 8 < need:
-            return None
-        raw = int.from_bytes(data, "little")
-        out, bit = {}, 0
-        for f in self.fields:
-            v = (raw >> bit) & ((1 << f.bits) - 1)
-            if f.signed and v >> (f.bits - 1):
-                v -= 1 << f.bits
-            out[f.key] = v
-            bit += f.bits
-        return out
+    @property
+    def cob_id(self) -> int:
+        return self.layout.cob_id
 
+    @property
+    def keys(self) -> set[tuple[int, int]]:
+        return set(self.layout.keys)
 
-def _int(text: str, node: int) -> int:
-    """An EDS number: decimal or 0x-hex, ``$NODEID+`` resolved."""
-    t = text.strip().replace(" ", "")
-    rel = "$NODEID" in t.upper()
-    t = re.sub(r"\+?\$NODEID\+?", "", t, flags=re.I)
-    return int(t or "0", 0) + (node if rel else 0)
-
-
-class Dictionary:
-    """What an EDS or DCF says about PDOs and the rated torque (nothing else is needed)."""
-
-    def __init__(self, path: str) -> None:
-        self.path = path
-        p = configparser.RawConfigParser(inline_comment_prefixes=(";",), strict=False)
-        p.optionxform = str  # type: ignore[assignment,method-assign]
+    def decode(self, msg) -> dict | None:
+        """The fields' values; None for a frame that does not fit the mapping."""
         try:
-            p.read_string(Path(path).read_text(encoding="utf-8", errors="replace"))
-        except OSError as exc:
-            raise ImportFailed(f"{path}: cannot read: {exc.strerror}") from None
-        except configparser.Error as exc:
-            raise ImportFailed(f"{path}: not an EDS/DCF (INI) file: "
-                               f"{str(exc).splitlines()[0]}") from None
-        self.sections = {s.upper(): p[s] for s in p.sections()}
-        if not any(re.fullmatch(r"[0-9A-F]{4}", s) for s in self.sections):
-            raise ImportFailed(f"{path}: no object sections ([1000], [6064], ...): "
-                               "not an EDS/DCF")
-
-    def _section(self, index: int, sub: int | None):
-        name = f"{index:04X}" if sub is None else f"{index:04X}SUB{sub:X}"
-        return self.sections.get(name)
-
-    def value(self, index: int, sub: int, node: int) -> int | None:
-        """ParameterValue (DCF) or DefaultValue (EDS) of an entry; None if absent."""
-        s = self._section(index, sub)
-        if s is None and sub == 0:
-            s = self._section(index, None)
-        if s is None:
+            return self.layout.decode(msg)
+        except FrameError:
             return None
-        text = s.get("ParameterValue") or s.get("DefaultValue")
-        if text is None or not text.strip():
-            return None
+
+
+def eds_pdos(d: od.ObjectDictionary, node: int) -> list[Pdo]:
+    """The valid PDOs an EDS or DCF defines for ``node`` ($NODEID resolved)."""
+    values = od.OdValues(d, node)
+    out = []
+    for ch in pdo.channels(d):
         try:
-            return _int(text, node)
-        except ValueError:
-            raise ImportFailed(f"{self.path}: [{s.name}]: not a number: {text!r}") from None
-
-    def signed(self, key: tuple[int, int]) -> bool | None:
-        s = self._section(key[0], key[1]) or (self._section(key[0], None) if key[1] == 0
-                                             else None)
-        if s is None or "DataType" not in s:
-            return None
-        try:
-            return int(s["DataType"], 0) in SIGNED_TYPES
-        except ValueError:
-            return None
-
-    def pdos(self, node: int) -> list[Pdo]:
-        out = []
-        for base, tpdo in ((0x1400, False), (0x1800, True)):
-            for comm in range(base, base + 0x200):
-                cob = self.value(comm, 1, node)
-                if cob is None or cob & (1 << 31):  # absent, or not valid
-                    continue
-                mapping = comm + 0x200
-                count = self.value(mapping, 0, node) or 0
-                fields = []
-                for sub in range(1, count + 1):
-                    raw = self.value(mapping, sub, node)
-                    if raw is None:
-                        raise ImportFailed(f"{self.path}: 0x{mapping:04X} sub {sub} is "
-                                           f"missing ({count} objects mapped)")
-                    key, bits = ((raw >> 16) & 0xFFFF, (raw >> 8) & 0xFF), raw & 0xFF
-                    fields.append(_field(key, bits, self))
-                if fields:
-                    out.append(Pdo(cob & 0x7FF, node, tpdo, tuple(fields)))
-        return out
+            layout = pdo.PdoLayout.from_values(values, ch)
+        except ValueError as exc:
+            raise ImportFailed(f"{d.source}: node {node}: {exc}") from None
+        if layout.valid and layout.objects:
+            out.append(Pdo(node, ch.direction is pdo.Direction.TRANSMIT, layout))
+    return out
 
 
-def _field(key: tuple[int, int], bits: int | None, d: Dictionary | None) -> Field:
-    known = KNOWN_OBJECTS.get(key)
-    signed = d.signed(key) if d is not None else None
-    if signed is None:
-        signed = known[0] if known else False
-    if bits is None:
-        if known is None:
-            raise ImportFailed(f"0x{key[0]:04X}.{key[1]}: give its size as "
-                               f"0x{key[0]:04X}.{key[1]}:BITS (not a CiA 402 object this "
-                               "importer knows)")
-        bits = known[1]
-    if not 0 < bits <= 64:
-        raise ImportFailed(f"0x{key[0]:04X}.{key[1]}: {bits} bits is not a PDO field size")
-    return Field(key, bits, signed)
+def rated_torque(d: od.ObjectDictionary, node: int) -> int | None:
+    """0x6076 as the EDS/DCF gives it [mN m], if it does."""
+    values = od.OdValues(d, node)
+    key = obj.RATED_TORQUE
+    return values.get_int(*key) if key in values and key not in values.unset else None
 
 
-def parse_pdo(spec: str, tpdo: bool, d: Dictionary | None = None) -> Pdo:
+def parse_pdo(spec: str, tpdo: bool, d: od.ObjectDictionary) -> Pdo:
     """``COBID:OBJ,OBJ,...``, each OBJ ``INDEX[.SUB][:BITS]`` (hex with 0x), e.g.
-    ``0x181:0x6041,0x6064``; the node is the COB-ID's low 7 bits."""
+    ``0x181:0x6041,0x6064``; the node is the COB-ID's low 7 bits, the objects' types are
+    the dictionary's ``d``."""
     flag = "--tpdo" if tpdo else "--rpdo"
     cob_text, _, objs = spec.partition(":")
     try:
@@ -212,15 +126,27 @@ def parse_pdo(spec: str, tpdo: bool, d: Dictionary | None = None) -> Pdo:
     if not 0x080 < cob <= 0x7FF or not objs:
         raise ImportFailed(f"{flag} {spec!r}: expected COBID:OBJECT,... with an 11-bit "
                            "COB-ID, e.g. 0x181:0x6041,0x6064")
-    fields = []
+    mapped, types = [], []
     for item in objs.split(","):
         m = re.fullmatch(r"\s*(0x[0-9a-f]+|\d+)(?:\.(0x[0-9a-f]+|\d+))?(?::(\d+))?\s*", item,
                          re.IGNORECASE)
         if m is None:
             raise ImportFailed(f"{flag} {spec!r}: {item!r} is not INDEX[.SUB][:BITS]")
         key = (int(m.group(1), 0), int(m.group(2) or "0", 0))
-        fields.append(_field(key, int(m.group(3)) if m.group(3) else None, d))
-    return Pdo(cob, cob & 0x7F, tpdo, tuple(fields))
+        if key not in d:
+            raise ImportFailed(f"{flag} {spec!r}: 0x{key[0]:04X}.{key[1]} is not in "
+                               f"{d.source}: give the drives' EDS with --eds")
+        dtype = d[key].data_type
+        bits = int(m.group(3)) if m.group(3) else 8 * (dtype.size or 0)
+        if not 0 < bits <= 64 or (dtype.size and bits != 8 * dtype.size):
+            raise ImportFailed(f"{flag} {spec!r}: 0x{key[0]:04X}.{key[1]} is "
+                               f"{dtype.name}, not {bits} bits")
+        mapped.append(pdo.MappedObject(key[0], key[1], bits))
+        types.append(dtype)
+    direction = pdo.Direction.TRANSMIT if tpdo else pdo.Direction.RECEIVE
+    layout = pdo.PdoLayout(channel=pdo.PdoChannel.of(direction, 1), cob_id=cob, valid=True,
+                           objects=tuple(mapped), data_types=tuple(types))
+    return Pdo(cob & 0x7F, tpdo, layout)
 
 
 @dataclass
@@ -280,13 +206,13 @@ def _sdo_rated(msgs: list, node: int) -> int | None:
 
 
 def from_frames(msgs: list, pdos: list[Pdo], nodes: dict[str, int], model,
-                source: str, dictionary: Dictionary | None = None) -> Imported:
+                source: str, dictionary: od.ObjectDictionary | None = None) -> Imported:
     """The control cycles of a frame log (see the module's docstring)."""
     by_cob = {p.cob_id: p for p in pdos}
     pos_pdo, torque_pdo, sw_pdo = {}, {}, {}
     for name, node in nodes.items():
         for p in pdos:
-            keys = {f.key for f in p.fields}
+            keys = p.keys
             if p.node != node:
                 continue
             if p.tpdo and obj.POSITION_ACTUAL in keys:
@@ -321,7 +247,7 @@ def from_frames(msgs: list, pdos: list[Pdo], nodes: dict[str, int], model,
         if cur is None:
             counts["pdo_before_first_sync"] += 1
             continue
-        vals = p.decode(bytes(m.data))
+        vals = p.decode(m)
         if vals is None:
             counts["pdo_short"] += 1
         elif cob in cur["pdo"]:
@@ -380,7 +306,7 @@ def from_frames(msgs: list, pdos: list[Pdo], nodes: dict[str, int], model,
         rated = _sdo_rated(msgs, node)
         where = "the drive's SDO answer in the log"
         if rated is None and dictionary is not None:
-            rated, where = dictionary.value(*obj.RATED_TORQUE, node), dictionary.path
+            rated, where = rated_torque(dictionary, node), dictionary.source
         if rated is None:
             rated, where = round(model.axis(name).rated_torque * 1000), model.source
         if rated <= 0:
@@ -545,10 +471,11 @@ def import_log(path: str, model, out_dir: str, eds: str | None = None,
         imp = from_csv(path, model)
     else:
         msgs = _read_frames(path)
-        d = Dictionary(eds) if eds else None
-        pdos = [p for node in nodes.values() for p in d.pdos(node)] if d else []
-        given = [parse_pdo(s, True, d) for s in tpdo or []] + \
-                [parse_pdo(s, False, d) for s in rpdo or []]
+        d = od.load_od(eds) if eds else None
+        pdos = [p for node in nodes.values() for p in eds_pdos(d, node)] if d else []
+        catalogue = d or od.load_od()
+        given = [parse_pdo(s, True, catalogue) for s in tpdo or []] + \
+                [parse_pdo(s, False, catalogue) for s in rpdo or []]
         if not pdos and not given:
             raise ImportFailed(f"{path}: say how the PDOs are mapped: --eds FILE (the drives' "
                                "EDS or DCF) or --tpdo COBID:OBJ,... and --rpdo COBID:OBJ,...")
