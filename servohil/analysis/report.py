@@ -19,7 +19,7 @@ from servohil.errors import ServohilError
 MAX_POINTS = 20_000
 
 
-def write(d, directory: str) -> str:
+def write(d, directory: str, rounds: list[dict] | None = None) -> str:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -89,11 +89,27 @@ def write(d, directory: str) -> str:
     ax.set_ylabel("torque residual RMS [mN·m]")
     ax.grid(alpha=0.3, axis="y")
     save(fig, "waterfall.png", "the error after each finding added")
-    _html(directory, out, figs)
+    _html(directory, out, figs, rounds)
     return directory
 
 
-def _html(directory: str, out: dict, figs: list[tuple[str, str]]) -> None:
+def _rounds(rounds: list[dict] | None) -> str:
+    """`servohil identify`'s rounds: claims and RMS tracking error per axis."""
+    if not rounds:
+        return ""
+    e = html.escape
+    names = list(rounds[0]["axes"])
+    head = "".join(f"<th>RMS error {e(n)} [counts]</th>" for n in names)
+    rows = "".join(
+        f"<tr><td>{r['round']}</td><td>{e(r['model'])}</td>"
+        + "".join(f"<td>{r['axes'][n]['rms_error_counts']:.1f}</td>" for n in names)
+        + f"<td>{e(', '.join(r['claims']) or 'none')}</td></tr>" for r in rounds)
+    return (f"<h2>Identification rounds</h2><table border=1><tr><th>round</th><th>model</th>"
+            f"{head}<th>claims</th></tr>{rows}</table>")
+
+
+def _html(directory: str, out: dict, figs: list[tuple[str, str]],
+          rounds: list[dict] | None = None) -> None:
     e = html.escape
     rows = "".join(
         f"<tr><td>{e(f['axis'])}</td><td>{e(f['effect'])}</td><td>{e(json.dumps(f['params']))}"
@@ -112,6 +128,7 @@ img{{max-width:100%}}</style></head><body>
 <p>model {e(out['settings']['model'])}, {out['settings']['duration_s']:.1f} s.
 Baseline: torque residual {b['torque_rms_mnm']:.4f} mN·m RMS, prediction
 {b['prediction_rms_counts']:.2f} counts RMS, fit {b['fit_percent']:.1f} %.</p>
+{_rounds(rounds)}
 <h2>Findings (held-out reduction, best first)</h2>
 <table border=1><tr><th>axis</th><th>effect</th><th>parameters</th><th>reduction</th>
 <th>claimed</th><th>note</th></tr>{rows}</table>

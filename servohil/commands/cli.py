@@ -108,6 +108,12 @@ def _build_parser() -> argparse.ArgumentParser:
     diagnose.add_arguments(sub.add_parser(
         "diagnose", help="model vs measurement: compare, locate, explain, add"))
 
+    from servohil.commands import identify
+
+    identify.add_arguments(sub.add_parser(
+        "identify", help="closed-loop identification: run, diagnose, write the model, run "
+                         "again under it, until nothing new is claimed"))
+
     from servohil.commands import import_log
 
     import_log.add_arguments(sub.add_parser(
@@ -252,6 +258,12 @@ def _cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_identify(args: argparse.Namespace) -> int:
+    from servohil.commands import identify
+
+    return identify.main(args)
+
+
 def _cmd_import(args: argparse.Namespace) -> int:
     from servohil.commands import import_log
 
@@ -267,7 +279,7 @@ def _cmd_diagnose(args: argparse.Namespace) -> int:
 COMMANDS = {"simulate": _cmd_simulate, "paper": _cmd_paper, "emulate": _cmd_emulate,
             "control": _cmd_control, "run": _cmd_run, "recover": _cmd_recover,
             "replay": _cmd_replay, "export": _cmd_export, "diagnose": _cmd_diagnose,
-            "import": _cmd_import}
+            "import": _cmd_import, "identify": _cmd_identify}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -94,20 +94,20 @@ def main(args: argparse.Namespace) -> int:
 
         rerun_view.stream(d, spawn=args.rerun, save=args.rerun_save)
     if args.json:
-        print(json.dumps(_finite(out), sort_keys=True))
+        print(json.dumps(finite(out), sort_keys=True))
     else:
         print(text(out))
     return 0
 
 
-def _finite(x):
+def finite(x):
     """JSON has no NaN/inf: they become null."""
     if isinstance(x, float):
         return x if math.isfinite(x) else None
     if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
+        return {k: finite(v) for k, v in x.items()}
     if isinstance(x, list | tuple):
-        return [_finite(v) for v in x]
+        return [finite(v) for v in x]
     return x
 
 

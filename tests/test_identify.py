@@ -1,0 +1,90 @@
+"""`servohil identify`: run, diagnose, write the model, run again under it.
+
+The seed's story: the symmetric model (`model_sym`) controlling the asymmetric truth
+(`plant`).  The rounds run through the offline loop (`--in-process`), which gives the
+counts and commands of a lockstep run over the bus bit for bit, and so its findings:
+`test_lockstep_rounds_over_the_bus_equal_the_in_process_rounds` shows it on two rounds.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from support.cli import servohil
+
+from servohil.commands.cli import main
+from servohil.plant import machine
+
+
+def _identify(capsys, *argv) -> dict:
+    assert main(["identify", *map(str, argv), "--json"]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def _rounds(j: dict) -> list:
+    """What a round found and how well it tracked, without where its files are."""
+    return [{"claims": r["claims"], "axes": r["axes"],
+             "findings": [{k: v for k, v in f.items() if k != "note"} for f in r["findings"]]}
+            for r in j["rounds"]]
+
+
+@pytest.mark.slow
+def test_the_rounds_their_files_and_the_json(tmp_path, capsys):
+    out = tmp_path / "id"
+    j = _identify(capsys, "--plant", "plant", "--model", "model_sym", "--reference", "paper1",
+                  "--duration", "8", "--rounds", "1", "--out", out, "--in-process")
+    assert set(j) >= {"rounds", "model", "fall", "report", "stopped"}
+    r0 = j["rounds"][0]
+    assert r0["round"] == 0 and set(r0["axes"]) == {"x", "y"}
+    assert r0["axes"]["x"]["rms_error_counts"] > 0
+    assert (out / "round0" / "model.toml").read_text() == machine.load("model_sym").text
+    assert j["model"] == str(out / "model.toml")
+    final = machine.load(j["model"])  # parses: the model file the rounds wrote
+    assert set(final.axes) == {"x", "y"}
+    assert (out / "report" / "index.html").is_file()
+    for r in j["rounds"]:
+        assert all(f["significant"] for f in r["findings"])
+        assert r["claims"] == [f"{f['effect']} ({f['axis']})" for f in r["findings"]]
+    if len(j["rounds"]) > 1:  # round 1 ran the model round 0 wrote
+        assert j["rounds"][1]["model"] == str(out / "round1" / "model.toml")
+        assert "servohil:" in (out / "round1" / "model.toml").read_text()
+
+
+@pytest.mark.subprocess
+@pytest.mark.slow
+def test_lockstep_rounds_over_the_bus_equal_the_in_process_rounds(tmp_path, capsys):
+    common = ("--plant", "plant", "--model", "model_sym", "--reference", "paper1",
+              "--duration", "5", "--rounds", "1")
+    bus = _identify(capsys, *common, "--out", tmp_path / "bus")
+    one = _identify(capsys, *common, "--out", tmp_path / "one", "--in-process")
+    assert (tmp_path / "bus" / "round0" / "controller.mcap").is_file()
+    assert _rounds(bus) == _rounds(one)
+    a, b = machine.load(bus["model"]), machine.load(one["model"])
+    assert a.axes == b.axes  # the same model written, whatever the notes say
+
+
+@pytest.mark.parametrize("args, needle", [
+    (("--model", "model_sym", "--out", "{tmp}/o", "--bus", "socketcan:can0", "--plant", "plant"),
+     "takes neither --plant nor --in-process"),
+    (("--model", "model_sym", "--out", "{tmp}/o", "--torque-limit", "0.1"),
+     "--torque-limit is for a real machine"),
+    (("--model", "model_sym", "--out", "{tmp}/o", "--reference", "nowhere"),
+     "unknown reference"),
+    (("--model", "nowhere.toml", "--out", "{tmp}/o"), "no such file"),
+    (("--model", "model_sym", "--out", "{tmp}/o", "--rounds", "0"), "--rounds"),
+])
+def test_bad_input_is_one_line(tmp_path, capsys, args, needle):
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in args]
+    assert main(["identify", *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and needle in err, err
+
+
+@pytest.mark.subprocess
+def test_help_names_every_option():
+    r = servohil("identify", "--help")
+    assert r.returncode == 0
+    for opt in ("--plant", "--model", "--reference", "--duration", "--rounds", "--out", "--bus",
+                "--in-process", "--json"):
+        assert opt in r.stdout
