@@ -1,140 +1,429 @@
-"""`diagnose --report DIR`: PNG plots and an index.html that ties them to the numbers.
+"""`diagnose --report DIR` (and `identify`'s report): PNG figures and an index.html.
 
-Plots per axis: the torque residual against time, velocity, motor angle (mod 2π) and
-table position, before and after the findings; measured against the model's
-simulation and k-step prediction; and the error waterfall over all axes.
+What a reader checks, in order: what was claimed (parameters with units, intervals,
+held-out reductions, the prediction before and after), the evidence for each claim (the
+residual before and after it against the variable the effect lives in), the waterfall
+of the torque residual and of the prediction error after each round of claims (a
+prediction that got worse is drawn red and said so), what the run cannot separate
+(confounding) or see (unobservable), and per axis what is left and where it lives; then
+the figures per axis (the residual against time, velocity, motor angle and table
+position; measured against the model's simulation and k-step prediction).  Every figure
+names its axis in its title.  The motor angle is wrapped to (−π, π], so a run that
+stays near θ = 0 keeps its samples together instead of splitting them between 0 and 2π.
 """
 
 from __future__ import annotations
 
 import html
-import json
+import itertools
 import math
 import os
 
 import numpy as np
 
 from servohil.errors import ServohilError
+from servohil.plant.effects import CATALOGUE
 
 MAX_POINTS = 20_000
+BINS = 24
+DPI = 90
+
+# the variable each effect's residual lives in: (label, function of (context, signals))
+_VARIABLES = {
+    "load_torque": "velocity", "viscous": "velocity", "asymmetric_friction": "velocity",
+    "stribeck": "velocity", "torque_gain": "need", "inertia": "acceleration",
+    "cogging": "angle", "encoder_cyclic_error": "angle", "position_friction": "position",
+    "delay": "torque_rate",
+}
+_LABELS = {"velocity": "motor velocity [rad/s]", "need": "torque the model needs [mN·m]",
+           "acceleration": "motor acceleration [rad/s²]",
+           "angle": "motor angle, wrapped to (−π, π] [rad]", "position": "table position [mm]",
+           "torque_rate": "rate of the torque [N·m/s]", "time": "time [s]"}
+_FRICTION_UNITS = {"sigma0": "N/m", "sigma1": "N s/m", "sigma2": "N s/m", "fc_pos": "N",
+                   "fs_pos": "N", "fc_neg": "N", "fs_neg": "N", "vs": "m/s"}
+
+
+def wrap_angle(theta: np.ndarray) -> np.ndarray:
+    """θ wrapped to (−π, π]."""
+    return math.pi - np.mod(math.pi - theta, 2 * math.pi)
+
+
+def variable(kind: str, ctx, sig) -> np.ndarray:
+    """The full-length series of one of `_LABELS`' variables, in its label's unit."""
+    if kind == "velocity":
+        return sig.omega
+    if kind == "need":
+        return ctx.base.need * 1e3
+    if kind == "acceleration":
+        return sig.alpha
+    if kind == "angle":
+        return wrap_angle(sig.theta_f)
+    if kind == "position":
+        return ctx.screw * sig.theta_f * 1e3
+    if kind == "torque_rate":
+        return np.gradient(sig.u_f, sig.ts)
+    return sig.t
+
+
+def unit(effect: str, key: str) -> str:
+    base = key.split("[")[0]
+    if base in _FRICTION_UNITS:
+        return _FRICTION_UNITS[base]
+    for p in CATALOGUE[effect].params if effect in CATALOGUE else ():
+        if p.name == base:
+            return p.unit
+    return ""
+
+
+def number(v: float, sigma: float | None = None) -> str:
+    """``v`` to the digits its 1-σ supports (two significant digits of σ), else 4."""
+    if v is None or not math.isfinite(v):
+        return "?"
+    if sigma is not None and math.isfinite(sigma) and sigma > 0:
+        digits = max(0, 1 - math.floor(math.log10(sigma)))
+        if abs(v) < 1e5 and digits <= 8:
+            return f"{v:.{digits}f}"
+    return f"{v:.4g}"
+
+
+def parameters(f: dict) -> str:
+    """A finding's parameters as ``name = value ± σ unit`` (lists element by element)."""
+    out = []
+    unc = f.get("uncertainty") or {}
+    for k, v in (f.get("params") or {}).items():
+        u = unit(f["effect"], k)
+        s = unc.get(k)
+        if isinstance(v, list):
+            ss = s if isinstance(s, list) else [None] * len(v)
+            vals = ", ".join(number(x, y) for x, y in zip(v, ss, strict=False))
+            out.append(f"{k} = [{vals}]" + (f" {u}" if u else ""))
+        else:
+            out.append(f"{k} = {number(v, s)}" + (f" ± {number(s, s)}" if s else "")
+                       + (f" {u}" if u else ""))
+    return "; ".join(out)
+
+
+def interval(f: dict) -> str:
+    m = f.get("main") or {}
+    iv = m.get("interval_95")
+    if not iv or None in iv[:2]:
+        s = m.get("sigma")
+        if s is None or not math.isfinite(s):
+            return ""
+        iv = (m["value"] - 1.96 * s, m["value"] + 1.96 * s)
+    s = m.get("sigma")
+    return (f"{m['name']} ∈ [{number(iv[0], s)}, {number(iv[1], s)}]"
+            f" {unit(f['effect'], m['name'])}").rstrip()
+
+
+def _robust_xlim(ax, x: np.ndarray) -> None:
+    """The 0.5-99.5 % range of x (a few differentiated outliers no longer set the scale)."""
+    x = x[np.isfinite(x)]
+    if x.size > 100:
+        lo, hi = np.percentile(x, [0.5, 99.5])
+        if hi > lo:
+            pad = 0.03 * (hi - lo)
+            ax.set_xlim(lo - pad, hi + pad)
+
+
+def _binned(x: np.ndarray, r: np.ndarray, bins: int = BINS) -> tuple[np.ndarray, np.ndarray]:
+    ok = np.isfinite(x) & np.isfinite(r)
+    x, r = x[ok], r[ok]
+    if x.size < 2 * bins or np.ptp(x) == 0:
+        return np.zeros(0), np.zeros(0)
+    edges = np.unique(np.quantile(x, np.linspace(0, 1, bins + 1)))
+    which = np.clip(np.searchsorted(edges, x, side="right") - 1, 0, edges.size - 2)
+    count = np.bincount(which, minlength=edges.size - 1)
+    keep = count > 0
+    xm = np.bincount(which, x, edges.size - 1)[keep] / count[keep]
+    rm = np.bincount(which, r, edges.size - 1)[keep] / count[keep]
+    return xm, rm
+
+
+def _steps(d) -> list[list]:
+    """The claims made in each round of the diagnosis (one per round where it made one)."""
+    steps = getattr(d, "steps", None)
+    return steps if steps else [[f] for f in d.added]
+
+
+class _Writer:
+    def __init__(self, directory: str) -> None:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        self.plt = plt
+        self.dir = directory
+        self.figs: list[tuple[str, str, str]] = []  # (section, file, caption)
+
+    def save(self, fig, name: str, caption: str, section: str) -> None:
+        fig.tight_layout()
+        fig.savefig(os.path.join(self.dir, name), dpi=DPI)
+        self.plt.close(fig)
+        self.figs.append((section, name, caption))
+
+    def section(self, section: str) -> str:
+        e = html.escape
+        return "".join(f"<figure><img src='{e(n)}' alt='{e(c)}'><figcaption>{e(c)}"
+                       "</figcaption></figure>" for s, n, c in self.figs if s == section)
+
+
+def _sample(idx: np.ndarray) -> np.ndarray:
+    return idx[:: max(1, -(-idx.size // MAX_POINTS))]
+
+
+def _claim_figures(w: _Writer, d) -> None:
+    """Per claim: the residual of its axis before and after it, against its variable."""
+    plt = w.plt
+    for i, step in enumerate(_steps(d)):
+        before, after = d.rounds[i], d.rounds[min(i + 1, len(d.rounds) - 1)]
+        for f in step:
+            ctx0, ctx1 = before.contexts[f.axis], after.contexts[f.axis]
+            sig = ctx0.sig
+            kind = _VARIABLES.get(f.effect, "time")
+            x = variable(kind, ctx0, sig)
+            j = _sample(ctx0.idx)
+            fig, ax = plt.subplots(figsize=(7.5, 3.6))
+            r0, r1 = ctx0.r * 1e3, ctx1.r * 1e3
+            ax.scatter(x[j], r0[j], s=2, alpha=0.15, color="C0", rasterized=True)
+            ax.scatter(x[j], r1[j], s=2, alpha=0.15, color="C1", rasterized=True)
+            for r, c, lab in ((r0, "C0", "before the claim"), (r1, "C1", "after it")):
+                xm, rm = _binned(x[ctx0.idx], r[ctx0.idx])
+                ax.plot(xm, rm, "-o", ms=3, color=c, lw=1.5, label=f"{lab} (binned mean)")
+            if kind != "angle":
+                _robust_xlim(ax, x[ctx0.idx])
+            if kind == "velocity" and f.effect == "stribeck":
+                ax.set_xscale("symlog", linthresh=max(1e-3, float(np.percentile(
+                    np.abs(x[ctx0.idx]), 5))))
+            ax.axhline(0, color="0.5", lw=0.6)
+            ax.set_xlabel(_LABELS[kind])
+            ax.set_ylabel("torque residual [mN·m]")
+            ax.set_title(f"axis {f.axis}: {f.effect} — residual before and after the claim")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=8, loc="best")
+            w.save(fig, f"claim_{len(w.figs)}_{f.effect}_{f.axis}.png",
+                   f"axis {f.axis}: {f.effect} claimed; the torque residual against "
+                   f"{_LABELS[kind].split(' [')[0]} before (blue) and after (orange) it",
+                   "claims")
+
+
+def _waterfall(w: _Writer, water: list[dict]) -> None:
+    plt = w.plt
+    labels = [x["added"] or "model as given" for x in water]
+    fig, axs = plt.subplots(1, 2, figsize=(11, 3.8))
+    for ax, key, ylabel in ((axs[0], "torque_rms_mnm", "torque residual RMS [mN·m]"),
+                            (axs[1], "prediction_rms_counts",
+                             "k-step prediction error RMS [counts]")):
+        vals = [x[key] for x in water]
+        colors = ["C0"] + ["C3" if b > a else "C2" for a, b in itertools.pairwise(vals)]
+        bars = ax.bar(range(len(vals)), vals, color=colors)
+        for b, v in zip(bars, vals, strict=True):
+            ax.annotate(f"{v:.3g}", (b.get_x() + b.get_width() / 2, v), ha="center",
+                        va="bottom", fontsize=8)
+        ax.set_xticks(range(len(vals)), [_wrap(lab) for lab in labels], fontsize=8)
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3, axis="y")
+    axs[0].set_title("all axes: torque residual after each round of claims")
+    axs[1].set_title("all axes: prediction error (red: worse than the step before)")
+    w.save(fig, "waterfall.png", "the torque residual and the prediction error after each "
+           "round of claims, all axes (RMS over the axes); red bars got worse", "waterfall")
+
+
+def _wrap(label: str, width: int = 22) -> str:
+    words, lines, cur = label.split(), [], ""
+    for word in words:
+        if cur and len(cur) + 1 + len(word) > width:
+            lines.append(cur)
+            cur = word
+        else:
+            cur = f"{cur} {word}".strip()
+    return "\n".join([*lines, cur])
+
+
+def _axis_figures(w: _Writer, d) -> None:
+    plt = w.plt
+    first, last = d.rounds[0], d.final
+    for name, sig in d.signals.items():
+        ctx0, ctx1 = first.contexts[name], last.contexts[name]
+        i = _sample(ctx0.idx)
+        r0, r1 = ctx0.r[i] * 1e3, ctx1.r[i] * 1e3
+        keys = [("time", sig.t[i]), ("velocity", sig.omega[i]),
+                ("angle", wrap_angle(sig.theta_f[i])),
+                ("position", ctx0.screw * sig.theta_f[i] * 1e3)]
+        fig, axs = plt.subplots(2, 2, figsize=(11, 7))
+        for ax, (kind, x) in zip(axs.ravel(), keys, strict=True):
+            if kind == "time":
+                ax.plot(x, r0, lw=0.6, label="model as given")
+                if d.added:
+                    ax.plot(x, r1, lw=0.6, label="with the claims")
+            else:
+                ax.scatter(x, r0, s=2, alpha=0.3, label="model as given", rasterized=True)
+                if d.added:
+                    ax.scatter(x, r1, s=2, alpha=0.3, label="with the claims",
+                               rasterized=True)
+            if kind == "angle":
+                ax.set_xlim(-math.pi, math.pi)
+            elif kind != "time":
+                _robust_xlim(ax, x)
+            ax.set_xlabel(_LABELS[kind])
+            ax.set_ylabel("torque residual [mN·m]")
+            ax.set_title(f"axis {name}: residual against {_LABELS[kind].split(' [')[0]}",
+                         fontsize=10)
+            ax.grid(alpha=0.3)
+        axs[0, 0].legend(fontsize=8, markerscale=4)
+        w.save(fig, f"residual_{name}.png", f"axis {name}: torque residual (recorded minus "
+               "what the model needs) against time, velocity, motor angle and table position",
+               f"axis {name}")
+        fig, axs = plt.subplots(2, 1, figsize=(11, 6), sharex=True)
+        cpr = d.measurement.model.axis(name).encoder_counts / (2 * math.pi)
+        t = sig.t
+        sim = first.figures[name]["_simulation"]
+        axs[0].plot(t, sig.theta * cpr, label="measured", lw=0.8)
+        axs[0].plot(t, sim * cpr, label="model driven by the recorded torque", lw=0.8)
+        axs[0].set_ylabel("position [counts]")
+        axs[0].set_title(f"axis {name}: measured position against the model's simulation")
+        axs[0].legend(fontsize=8)
+        ends, pred = first.figures[name]["_prediction"]
+        axs[1].plot(t[ends], (sig.theta[ends] - pred) * cpr, lw=0.6, label="model as given")
+        if d.added:
+            e1, p1 = last.figures[name]["_prediction"]
+            axs[1].plot(t[e1], (sig.theta[e1] - p1) * cpr, lw=0.6, label="with the claims")
+        axs[1].set_ylabel("error [counts]")
+        axs[1].set_xlabel("time [s]")
+        axs[1].set_title(f"axis {name}: {d.options.horizon}-step prediction error")
+        axs[1].legend(fontsize=8)
+        for ax in axs:
+            ax.grid(alpha=0.3)
+        w.save(fig, f"trajectory_{name}.png", f"axis {name}: measured against the model "
+               "driven by the recorded torque (simulation and k-step prediction)",
+               f"axis {name}")
 
 
 def write(d, directory: str, rounds: list[dict] | None = None) -> str:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    """Figures and index.html of a diagnosis (``rounds``: identify's, shown first)."""
     try:
         os.makedirs(directory, exist_ok=True)
     except OSError as exc:
         raise ServohilError(f"{directory}: cannot create the report directory: "
                             f"{exc.strerror}") from None
     out = d.to_json()
-    figs: list[tuple[str, str]] = []
-
-    def save(fig, name, caption):
-        fig.tight_layout()
-        fig.savefig(os.path.join(directory, name), dpi=90)
-        plt.close(fig)
-        figs.append((name, caption))
-
-    first, last = d.rounds[0], d.final
-    for name, sig in d.signals.items():
-        ctx0, ctx1 = first.contexts[name], last.contexts[name]
-        i = ctx0.idx[:: max(1, -(-ctx0.idx.size // MAX_POINTS))]
-        r0, r1 = ctx0.r[i] * 1e3, ctx1.r[i] * 1e3
-        keys = [("time [s]", sig.t[i]), ("motor velocity [rad/s]", sig.omega[i]),
-                ("motor angle mod 2π [rad]", np.mod(sig.theta_f[i], 2 * math.pi)),
-                ("table position [mm]", ctx0.screw * sig.theta_f[i] * 1e3)]
-        fig, axs = plt.subplots(2, 2, figsize=(11, 7))
-        for ax, (label, x) in zip(axs.ravel(), keys, strict=True):
-            kw = {"s": 2, "alpha": 0.5} if not label.startswith("time") else {}
-            plot = ax.scatter if kw else ax.plot
-            plot(x, r0, label="model as given", **(kw or {"lw": 0.7}))
-            if d.added:
-                plot(x, r1, label="with the findings", **(kw or {"lw": 0.7}))
-            ax.set_xlabel(label)
-            ax.set_ylabel("torque residual [mN·m]")
-            ax.grid(alpha=0.3)
-        axs[0, 0].legend()
-        save(fig, f"residual_{name}.png", f"axis {name}: torque residual (recorded minus the "
-             "model's need) against time, velocity, motor angle and table position")
-        fig, axs = plt.subplots(2, 1, figsize=(11, 6), sharex=True)
-        cpr = d.measurement.model.axis(name).encoder_counts / (2 * math.pi)
-        t = sig.t
-        sim = first.figures[name]["_simulation"]
-        ends, pred = first.figures[name]["_prediction"]
-        axs[0].plot(t, sig.theta * cpr, label="measured", lw=0.8)
-        axs[0].plot(t, sim * cpr, label="model simulation", lw=0.8)
-        axs[0].set_ylabel("counts")
-        axs[0].legend()
-        axs[1].plot(t[ends], (sig.theta[ends] - pred) * cpr, lw=0.6,
-                    label=f"{d.options.horizon}-step prediction error, model as given")
-        if d.added:
-            e1, p1 = last.figures[name]["_prediction"]
-            axs[1].plot(t[e1], (sig.theta[e1] - p1) * cpr, lw=0.6, label="with the findings")
-        axs[1].set_ylabel("counts")
-        axs[1].set_xlabel("time [s]")
-        axs[1].legend()
-        for ax in axs:
-            ax.grid(alpha=0.3)
-        save(fig, f"trajectory_{name}.png", f"axis {name}: measured against the model driven "
-             "by the recorded torque (simulation and k-step prediction)")
-    w = out["waterfall"]
-    fig, ax = plt.subplots(figsize=(8, 4))
-    labels = [x["added"] or "model as given" for x in w]
-    ax.bar(range(len(w)), [x["torque_rms_mnm"] for x in w])
-    ax.set_xticks(range(len(w)), labels, rotation=15)
-    ax.set_ylabel("torque residual RMS [mN·m]")
-    ax.grid(alpha=0.3, axis="y")
-    save(fig, "waterfall.png", "the error after each finding added")
-    _html(directory, out, figs, rounds)
+    w = _Writer(directory)
+    _claim_figures(w, d)
+    _waterfall(w, out["waterfall"])
+    _axis_figures(w, d)
+    with open(os.path.join(directory, "index.html"), "w", encoding="utf-8") as f:
+        f.write(page(out, w, rounds))
     return directory
 
 
-def _rounds(rounds: list[dict] | None) -> str:
+_STYLE = """body{font-family:sans-serif;max-width:1150px;margin:auto;padding:0 1em;color:#222}
+table{border-collapse:collapse;margin:0.5em 0 1em}td,th{border:1px solid #bbb;padding:3px 8px;
+text-align:left;vertical-align:top;font-size:0.92em}th{background:#eee}td.n{text-align:right;
+font-variant-numeric:tabular-nums}.worse{color:#b00;font-weight:bold}.note{color:#555;
+font-size:0.9em}img{max-width:100%}figure{margin:0.5em 0 1.5em}figcaption{color:#444;
+font-size:0.9em}h2{border-bottom:1px solid #ccc;margin-top:1.5em}"""
+
+
+def _table(head: list[str], rows: list[list[str]], numeric: set[int] = frozenset()) -> str:
+    th = "".join(f"<th>{html.escape(h)}</th>" for h in head)
+    body = "".join("<tr>" + "".join(f"<td class='n'>{c}</td>" if i in numeric else f"<td>{c}</td>"
+                                    for i, c in enumerate(r)) + "</tr>" for r in rows)
+    return f"<table><tr>{th}</tr>{body}</table>"
+
+
+def _prediction(f: dict) -> str:
+    """Held-out prediction error [counts RMS] without → with the claim: k-step, windowed
+    simulation (a rise is marked)."""
+    p = f.get("prediction") or {}
+    parts = []
+    for key, what in (("kstep_rms_counts", "k-step"), ("window_rms_counts", "simulation")):
+        ab = p.get(key)
+        if not ab or None in ab[:2]:
+            continue
+        a, b = ab[:2]
+        cls = " class='worse'" if b > a else ""
+        parts.append(f"<span{cls}>{what} {a:.3g} → {b:.3g}</span>")
+    return "<br>".join(parts)
+
+
+def _rounds_html(rounds: list[dict] | None) -> str:
     """`servohil identify`'s rounds: claims and RMS tracking error per axis."""
     if not rounds:
         return ""
     e = html.escape
     names = list(rounds[0]["axes"])
-    head = "".join(f"<th>RMS error {e(n)} [counts]</th>" for n in names)
-    rows = "".join(
-        f"<tr><td>{r['round']}</td><td>{e(r['model'])}</td>"
-        + "".join(f"<td>{r['axes'][n]['rms_error_counts']:.1f}</td>" for n in names)
-        + f"<td>{e(', '.join(r['claims']) or 'none')}</td></tr>" for r in rounds)
-    return (f"<h2>Identification rounds</h2><table border=1><tr><th>round</th><th>model</th>"
-            f"{head}<th>claims</th></tr>{rows}</table>")
+    rows = [[str(r["round"]), e(r["model"]),
+             *[f"{r['axes'][n]['rms_error_counts']:.1f}" for n in names],
+             e(", ".join(r["claims"]) or "none")] for r in rounds]
+    return ("<h2>Identification rounds</h2><p>Each round runs the controller with the "
+            "round's model, diagnoses the log and writes the next model.</p>"
+            + _table(["round", "model", *[f"RMS tracking error {n} [counts]" for n in names],
+                      "claims"], rows, set(range(2, 2 + len(names)))))
 
 
-def _html(directory: str, out: dict, figs: list[tuple[str, str]],
-          rounds: list[dict] | None = None) -> None:
+def page(out: dict, w: _Writer, rounds: list[dict] | None = None) -> str:
     e = html.escape
-    rows = "".join(
-        f"<tr><td>{e(f['axis'])}</td><td>{e(f['effect'])}</td><td>{e(json.dumps(f['params']))}"
-        f"</td><td>{f['reduction']:.1%}</td><td>{'yes' if f['significant'] else 'no'}</td>"
-        f"<td>{e(f['note'])}</td></tr>" for f in out["findings"])
-    water = "".join(f"<tr><td>{e(x['added'] or 'model as given')}</td>"
-                    f"<td>{x['torque_rms_mnm']:.4f}</td><td>{x['prediction_rms_counts']:.2f}</td>"
-                    "</tr>" for x in out["waterfall"])
-    b = out["baseline"]
-    imgs = "".join(f"<figure><img src='{e(n)}'><figcaption>{e(c)}</figcaption></figure>"
-                   for n, c in figs)
-    page = f"""<!doctype html><html><head><meta charset="utf-8"><title>servohil diagnose</title>
-<style>body{{font-family:sans-serif;max-width:1100px;margin:auto}}td,th{{padding:2px 8px}}
-img{{max-width:100%}}</style></head><body>
-<h1>diagnose {e(out['settings']['log'])}</h1>
-<p>model {e(out['settings']['model'])}, {out['settings']['duration_s']:.1f} s.
-Baseline: torque residual {b['torque_rms_mnm']:.4f} mN·m RMS, prediction
-{b['prediction_rms_counts']:.2f} counts RMS, fit {b['fit_percent']:.1f} %.</p>
-{_rounds(rounds)}
-<h2>Findings (held-out reduction, best first)</h2>
-<table border=1><tr><th>axis</th><th>effect</th><th>parameters</th><th>reduction</th>
-<th>claimed</th><th>note</th></tr>{rows}</table>
-<h2>Waterfall</h2><table border=1><tr><th>added</th><th>torque RMS [mN·m]</th>
-<th>prediction RMS [counts]</th></tr>{water}</table>
-<h2>Unexplained</h2><pre>{e(json.dumps(out['unexplained'], indent=1))}</pre>
-{imgs}</body></html>"""
-    with open(os.path.join(directory, "index.html"), "w", encoding="utf-8") as f:
-        f.write(page)
+    s, b = out["settings"], out["baseline"]
+    claimed = [f for f in out["findings"] if f.get("significant")]
+    others = [f for f in out["findings"] if not f.get("significant")][:10]
+    claims = _table(["axis", "effect", "parameters", "95 % interval", "held-out reduction",
+                     "held-out prediction [counts]", "note"],
+                    [[e(f["axis"]), e(f["effect"]), e(parameters(f)), e(interval(f)),
+                      f"{f['reduction']:.1%}", _prediction(f), e(f.get("note", ""))]
+                     for f in claimed], {4}) if claimed else "<p>Nothing claimed.</p>"
+    rest = _table(["axis", "effect", "parameters", "held-out reduction", "why not claimed"],
+                  [[e(f["axis"]), e(f["effect"]), e(parameters(f)), f"{f['reduction']:.1%}",
+                    e(f.get("note", ""))] for f in others], {3}) if others else ""
+    water = out["waterfall"]
+    wrows = []
+    for i, x in enumerate(water):
+        worse = i > 0 and x["prediction_rms_counts"] > water[i - 1]["prediction_rms_counts"]
+        pred = f"{x['prediction_rms_counts']:.2f}"
+        wrows.append([e(x["added"] or "model as given"), f"{x['torque_rms_mnm']:.4f}",
+                      f"<span class='worse'>{pred} (worse)</span>" if worse else pred])
+    conf = out.get("confounded") or []
+    conf_html = (_table(["axis", "effects", "what the run cannot tell apart",
+                         "what would separate them"],
+                        [[e(c.get("axis", "")), e(", ".join(c.get("effects", []))),
+                          e(c.get("message", "")), e(c.get("excitation", ""))] for c in conf])
+                 if conf else "<p>No two candidates explain the same part of the residual.</p>")
+    unobs = out.get("unobservable") or []
+    unobs_html = _table(["axis", "effect", "why", "what would reveal it"],
+                        [[e(u.get("axis", "")), e(u.get("effect", "")), e(u.get("message", "")),
+                          e(u.get("reveal", ""))] for u in unobs]) if unobs else ""
+    u = out["unexplained"]
+    left = _table(["axis", "torque residual RMS [mN·m]", "structured", "lives in",
+                   "share it explains", "spectrum peaks [Hz]", "motor-angle orders"],
+                  [[e(n), f"{a['torque_rms_mnm']:.4f}", "yes" if a["structured"] else "no",
+                    e(a["where"]), f"{a['where_explained']:.0%}",
+                    ", ".join(f"{x:.2f}" for x in a["spectrum_peaks_hz"][:3]),
+                    ", ".join(str(int(o)) for o in a.get("angle_orders", [])[:3])]
+                   for n, a in u["axes"].items()], {1, 4})
+    info = out.get("information") or {}
+    info_html = _table(["axis", "condition of the joint information", "least separable",
+                        "correlation"],
+                       [[e(n), f"{a.get('condition', math.nan):.3g}",
+                         e(" and ".join(a.get("least_separable", {}).get("columns", []))),
+                         f"{a.get('least_separable', {}).get('correlation', math.nan):+.2f}"]
+                        for n, a in info.items()], {1, 3}) if info else ""
+    axes = "".join(f"<h2>Axis {e(n)}</h2>{w.section(f'axis {n}')}" for n in out["axes"])
+    return f"""<!doctype html><html><head><meta charset="utf-8">
+<title>servohil diagnose: {e(os.path.basename(str(s['log'])))}</title><style>{_STYLE}</style>
+</head><body>
+<h1>diagnose {e(str(s['log']))}</h1>
+<p>Model {e(str(s['model']))}; {s['duration_s']:.1f} s analysed. The model as given leaves a
+torque residual of {b['torque_rms_mnm']:.4f} mN·m RMS and a {s['horizon_cycles']}-step
+prediction error of {b['prediction_rms_counts']:.2f} counts RMS (fit {b['fit_percent']:.1f} % of
+the increments).</p>
+{_rounds_html(rounds)}
+<h2>Claims</h2>{claims}
+{w.section('claims')}
+<h2>Waterfall</h2>{_table(["after", "torque residual RMS [mN·m]",
+                            "prediction error RMS [counts]"], wrows, {1, 2})}
+{w.section('waterfall')}
+<h2>What this run cannot separate or see</h2>{conf_html}{unobs_html}{info_html}
+<h2>What is left</h2><p class='note'>{e(u['note'])}</p>{left}
+<h2>Candidates not claimed</h2>{rest or '<p>None.</p>'}
+{axes}
+</body></html>"""

@@ -108,6 +108,12 @@ def _build_parser() -> argparse.ArgumentParser:
     diagnose.add_arguments(sub.add_parser(
         "diagnose", help="model vs measurement: compare, locate, explain, add"))
 
+    from servohil.commands import excite
+
+    excite.add_arguments(sub.add_parser(
+        "excite", help="design an identification reference within the model's safety "
+                       "limits"))
+
     from servohil.commands import identify
 
     identify.add_arguments(sub.add_parser(
@@ -258,6 +264,12 @@ def _cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_excite(args: argparse.Namespace) -> int:
+    from servohil.commands import excite
+
+    return excite.main(args)
+
+
 def _cmd_identify(args: argparse.Namespace) -> int:
     from servohil.commands import identify
 
@@ -279,7 +291,8 @@ def _cmd_diagnose(args: argparse.Namespace) -> int:
 COMMANDS = {"simulate": _cmd_simulate, "paper": _cmd_paper, "emulate": _cmd_emulate,
             "control": _cmd_control, "run": _cmd_run, "recover": _cmd_recover,
             "replay": _cmd_replay, "export": _cmd_export, "diagnose": _cmd_diagnose,
-            "import": _cmd_import, "identify": _cmd_identify}
+            "import": _cmd_import, "identify": _cmd_identify,
+            "excite": _cmd_excite}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -75,6 +75,10 @@ def main(args: argparse.Namespace) -> int:
     meas = measurement_from_log(args.log, model)
     d = diagnose(meas, options(args, meas.n * meas.ts >= LONG_LOG_S))
     out = d.to_json()
+    if not out.get("information"):
+        from servohil.analysis.excite import measurement_information
+
+        out["information"] = measurement_information(meas)
     if args.write_model:
         from servohil.analysis.model_writer import write_text
 
@@ -98,6 +102,24 @@ def main(args: argparse.Namespace) -> int:
     else:
         print(text(out))
     return 0
+
+
+def information_lines(info: dict) -> list[str]:
+    """The condition of the candidates' joint information, per axis, as text."""
+    lines = []
+    for name, a in info.items():
+        cond = a.get("condition", math.inf)
+        pair = a.get("least_separable", {})
+        cols = pair.get("columns", [])
+        lines.append(f"  {name}: condition {cond:.3g} over {len(a.get('columns', []))} "
+                     "regressors" + (f"; least separable: {cols[0]} and {cols[1]} "
+                                     f"(correlation {pair['correlation']:+.2f})"
+                                     if len(cols) == 2 else ""))
+        small = a.get("smallest_claimable", {})
+        if small:
+            lines.append("     smallest claimable change: " + ", ".join(
+                f"{e} {s['parameter']} {s['smallest_change']:.3g}" for e, s in small.items()))
+    return lines
 
 
 def finite(x):
@@ -143,6 +165,9 @@ def text(out: dict) -> str:
     for w in out["waterfall"]:
         lines.append(f"  {w['added'] or 'model as given':<30} torque {w['torque_rms_mnm']:.4f} "
                      f"mN·m   prediction {w['prediction_rms_counts']:.2f} counts")
+    if out.get("information"):
+        lines.append("information (condition of the candidates' joint information):")
+        lines += information_lines(out["information"])
     u = out["unexplained"]
     lines.append(f"unexplained: {u['torque_rms_mnm']:.4f} mN·m RMS ({u['note']})")
     for n, a in u["axes"].items():

@@ -1,0 +1,65 @@
+"""`diagnose --report`: what a reader sees, checked in the page's text and files."""
+
+from __future__ import annotations
+
+import math
+import re
+
+import numpy as np
+import pytest
+
+from servohil import simulation
+from servohil.analysis import report
+from servohil.analysis.diagnose import diagnose
+from servohil.analysis.measurement import Measurement
+from servohil.controller import references
+from servohil.controller.law import settings_for
+from servohil.plant import machine
+
+
+@pytest.fixture(scope="module")
+def diagnosis():
+    """The offline loop of a load torque on x that the model lacks, on a ±3 rad sweep."""
+    model = machine.load("model")
+    plant = machine.parse(model.text + '\n[[axes.x.effects]]\ntype = "load_torque"\n'
+                          'torque = 0.002\n', "plant with a load")
+    t = np.arange(0, 6, 0.01)
+    ref = references.Table(name="sweep", t=t, xy=np.column_stack(
+        [3 * np.sin(2 * np.pi * t / 10), 1.5 * np.sin(2 * np.pi * t / 7)]))
+    settings = {n: settings_for(model.axis(n), model.source, None) for n in model.axes}
+    run = simulation.simulate(plant, model, ref, settings, 5)
+    return diagnose(Measurement.from_run(run, model))
+
+
+@pytest.mark.slow
+def test_the_page(diagnosis, tmp_path):
+    assert diagnosis.added and diagnosis.added[0].effect == "load_torque"
+    out = tmp_path / "rep"
+    report.write(diagnosis, str(out), rounds=[{"round": 0, "model": "model", "claims": [
+        "load_torque (x)"], "axes": {"x": {"rms_error_counts": 12.5},
+                                     "y": {"rms_error_counts": 3.25}}}])
+    page = (out / "index.html").read_text()
+    assert not re.search(r"\d\.\d{9,}", page)  # no raw 17-digit floats
+    assert "torque = " in page and " N m" in page  # parameters with their units
+    assert "95 % interval" in page and "held-out reduction" in page
+    for section in ("Identification rounds", "Claims", "Waterfall", "What is left",
+                    "What this run cannot separate or see", "Axis x", "Axis y"):
+        assert f">{section}<" in page, section
+    left = page[page.index(">What is left<"):page.index(">Candidates not claimed<")]
+    assert "<table>" in left and "{" not in left  # a table, not a JSON dump
+    pngs = {p.name for p in out.glob("*.png")}
+    assert {"waterfall.png", "residual_x.png", "residual_y.png", "trajectory_x.png"} <= pngs
+    assert any(n.startswith("claim_") and n.endswith("_load_torque_x.png") for n in pngs)
+    for cap in re.findall(r"<figcaption>(.*?)</figcaption>", page):
+        assert cap.startswith(("axis ", "the torque residual and the prediction")), cap
+
+
+def test_numbers_and_angles():
+    assert report.number(26.7312, 0.68) == "26.73"
+    assert report.number(0.0020123, 1.2e-5) == "0.002012"
+    assert report.number(1083.0, None) == "1083"
+    th = np.array([0.0, 0.1, -0.1, 2 * math.pi - 0.1, 3 * math.pi, 100.0])
+    w = report.wrap_angle(th)
+    assert (w > -math.pi).all() and (w <= math.pi).all()
+    np.testing.assert_allclose(np.cos(w), np.cos(th))
+    np.testing.assert_allclose(w[:4], [0.0, 0.1, -0.1, -0.1], atol=1e-12)
