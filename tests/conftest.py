@@ -1,8 +1,11 @@
-"""Shared fixtures (the shipped machine descriptions) and the markers' one rule.
+"""Shared fixtures (the shipped machine descriptions, temporary log and design-cache roots)
+and the markers' one rule.
 
 A test parametrised with the value ``"realtime"`` (a clock) runs a realtime loop and is
 marked ``realtime``; the other markers are set where the tests are written.
 """
+
+import os
 
 import pytest
 
@@ -24,21 +27,31 @@ def model_sym():
     return machine.load("model_sym")
 
 
+def _session_env(name: str, value: str):
+    """Set an environment variable for the whole session (children of tests inherit it)."""
+    old = os.environ.get(name)
+    os.environ[name] = value
+    yield value
+    if old is None:
+        os.environ.pop(name, None)
+    else:
+        os.environ[name] = old
+
+
 @pytest.fixture(scope="session", autouse=True)
 def _log_root(tmp_path_factory):
     """Recordings of commands run by tests go under a temporary directory, not ./logs."""
-    import os
-
     from servohil.telemetry.common import LOG_ROOT_ENV
 
-    root = tmp_path_factory.mktemp("logs")
-    old = os.environ.get(LOG_ROOT_ENV)
-    os.environ[LOG_ROOT_ENV] = str(root)
-    yield root
-    if old is None:
-        os.environ.pop(LOG_ROOT_ENV, None)
-    else:
-        os.environ[LOG_ROOT_ENV] = old
+    yield from _session_env(LOG_ROOT_ENV, str(tmp_path_factory.mktemp("logs")))
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _design_cache(tmp_path_factory):
+    """Controller designs are cached under a temporary directory, not the user's cache."""
+    from servohil.controller.design_cache import CACHE_ENV
+
+    yield from _session_env(CACHE_ENV, str(tmp_path_factory.mktemp("design-cache")))
 
 
 def pytest_collection_modifyitems(items):

@@ -28,9 +28,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
-from scipy.linalg import solve_discrete_are
 
 from servohil.controller.lq import NominalModel, zoh
+from servohil.controller.riccati import predictor_gains
 from servohil.plant import params as P
 from servohil.plant.friction import bristle_rate_coefficient
 from servohil.plant.machine import Axis, Friction
@@ -110,13 +110,23 @@ def exact_discretisation(omega: float, fric: np.ndarray,
     Our departure from the seed's eq. (13), whose ZOH of frozen z and ω misses the
     77 Hz pre-sliding mode within a 1 ms step (the σ1 damping alone has |λ Ts| ≈ 0.8).
     """
+    a, b = exact_discretisations(np.array([omega]), fric, ts)
+    return a[0], b[0]
+
+
+def exact_discretisations(omegas: np.ndarray, fric: np.ndarray,
+                          ts: float) -> tuple[np.ndarray, np.ndarray]:
+    """`exact_discretisation` at each ω at once: (len, 3, 3) and (len, 3), the same bits."""
     r, s0, s1, s2, jt = fric[P.R], fric[P.S0], fric[P.S1], fric[P.S2], fric[P.JT]
-    rate = bristle_rate_coefficient(r * omega, fric)
-    ac = np.array([[0.0, 1.0, 0.0],
-                   [0.0, -r * r * (s1 + s2) / jt, -r * (s0 - s1 * rate) / jt],
-                   [0.0, r, -rate]])
+    rate = np.array([bristle_rate_coefficient(r * w, fric) for w in omegas])
+    ac = np.zeros((rate.size, 3, 3))
+    ac[:, 0, 1] = 1.0
+    ac[:, 1, 1] = -r * r * (s1 + s2) / jt
+    ac[:, 1, 2] = -r * (s0 - s1 * rate) / jt
+    ac[:, 2, 1] = r
+    ac[:, 2, 2] = -rate
     a, b = zoh(ac, np.array([[0.0], [1.0 / jt], [0.0]]), ts)
-    return a, b[:, 0]
+    return a, b[..., 0]
 
 
 def a_ld_matrix(omega, fric, amd, bmgd1, bmgd2, ts) -> np.ndarray:
@@ -131,13 +141,14 @@ def a_ld_matrix(omega, fric, amd, bmgd1, bmgd2, ts) -> np.ndarray:
 
 
 def riccati_gain(a: np.ndarray, q: np.ndarray | None = None, r: float = R_LD) -> np.ndarray:
-    """Predictor gain of eq. (15) from the filter Riccati equation (16)."""
-    n = a.shape[0]
-    c = np.zeros((1, n))
-    c[0, 0] = 1.0
-    q = np.eye(n) if q is None else q
-    p = solve_discrete_are(a.T, c.T, q, np.array([[r]]))
-    return (a @ p @ c.T / (r + (c @ p @ c.T)[0, 0])).ravel()
+    """Predictor gain of eq. (15) from the filter Riccati equation (16), Q = I by default.
+
+    ``a`` may be a stack (..., n, n) of A_Ld; returns (..., n).  Solved by doubling
+    (`riccati`), all grid points at once: each gain agrees with the QZ solution of
+    `scipy.linalg.solve_discrete_are` to within 1e-7 of its peak over the grid.
+    """
+    q = np.eye(a.shape[-1]) if q is None else q
+    return predictor_gains(a, q, r)
 
 
 def design(axis: Axis, mode: str, ts: float, exact_gain: bool = False,
@@ -159,7 +170,7 @@ def design(axis: Axis, mode: str, ts: float, exact_gain: bool = False,
     return _DESIGNS[key]
 
 
-_DESIGNS: dict[tuple, DobDesign] = {}  # the Riccati table costs ~0.5 s; axes often share it
+_DESIGNS: dict[tuple, DobDesign] = {}  # axes often share a design
 
 
 def _design(axis: Axis, fric: np.ndarray, f: Friction, mode: str, ts: float, exact_gain: bool,
@@ -175,16 +186,15 @@ def _design(axis: Axis, fric: np.ndarray, f: Friction, mode: str, ts: float, exa
     ad_table = np.zeros((grid.size if exact else 1, 3, 3))
     bd_table = np.zeros((grid.size if exact else 1, 3))
     if exact:
-        for i, w in enumerate(grid):
-            ad_table[i], bd_table[i] = exact_discretisation(w, fric, ts)
+        ad_table, bd_table = exact_discretisations(grid, fric, ts)
     if mode == "none":
         k2 = riccati_gain(amd, np.eye(2))
         table = np.tile(np.r_[k2, 0.0], (grid.size, 1))
         poly[:, :, -1] = np.r_[k2, 0.0]
     else:
-        mats = ad_table if exact else [a_ld_matrix(w, fric, amd, bmgd1[:, 0], bmgd2[:, 0], ts)
-                                       for w in grid]
-        table = np.array([riccati_gain(a) for a in mats])
+        mats = ad_table if exact else np.array(
+            [a_ld_matrix(w, fric, amd, bmgd1[:, 0], bmgd2[:, 0], ts) for w in grid])
+        table = riccati_gain(mats)
         mid = TABLE_POINTS - 1
         for side, sl in ((0, slice(mid, None)), (1, slice(None, mid + 1))):
             for j in range(3):

@@ -23,13 +23,13 @@ torque actually sent.  ``shaped=False`` rounds plainly, for comparison.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 from numba import njit
 
+from servohil.controller import design_cache, lq
 from servohil.controller import dob as dobmod
-from servohil.controller.lq import NominalModel, lq_gain
 from servohil.controller.ptc import N_FRAME, Feedforward
 from servohil.errors import ServohilError
 from servohil.plant.machine import Axis
@@ -71,6 +71,54 @@ def settings_for(axis: Axis, source: str, dob: str | None, **settings) -> Settin
         raise ServohilError(f"{source}: axes.{axis.name}.friction: --dob asym needs fc_neg "
                             "and fs_neg")
     return Settings(dob=dob, **settings)
+
+
+@dataclass(frozen=True)
+class AxisDesign:
+    """One axis' design: nominal model (eq. (6)), LQ gain (eq. (7)-(8)), observer (eq. (15))."""
+
+    amd: np.ndarray  # (2, 2)
+    bmd: np.ndarray  # (2,)
+    flq: np.ndarray  # (2,)
+    dob: dobmod.DobDesign
+
+
+_DOB_FIELDS = tuple(f.name for f in fields(dobmod.DobDesign))
+_DESIGN_ARRAYS = frozenset(("amd", "bmd", "flq", *(f"dob.{n}" for n in _DOB_FIELDS)))
+_DESIGN_CODE = ("servohil.controller.law", "servohil.controller.dob", "servohil.controller.lq",
+                "servohil.controller.riccati", "servohil.controller.design_cache",
+                "servohil.plant.friction", "servohil.plant.params", "servohil.plant.machine")
+
+
+def design(axis: Axis, settings: Settings) -> AxisDesign:
+    """The axis' design for these settings, from the design cache if it was made before.
+
+    The cache's key is everything the design reads: the model axis' parameters, Ts,
+    the weights and grid, the DOB mode, gain kind and discretisation, and the code.
+    """
+    parts = ("axis-design", axis.kernel_params()[0], axis.screw_constant, axis.total_inertia,
+             axis.friction.sigma2, settings.ts, settings.dob, settings.exact_gain,
+             settings.discretisation, lq.Q_CD, lq.R_CD, dobmod.Q_LD, dobmod.R_LD,
+             dobmod.GAIN_RANGE, dobmod.POLY_DEGREE, dobmod.TABLE_POINTS,
+             design_cache.code_version(_DESIGN_CODE))
+    arrays = design_cache.cached("axis-design", parts, _DESIGN_ARRAYS,
+                                 lambda: _design_arrays(axis, settings))
+    dob = dobmod.DobDesign(**{n: _value(arrays[f"dob.{n}"]) for n in _DOB_FIELDS})
+    return AxisDesign(arrays["amd"], arrays["bmd"], arrays["flq"], dob)
+
+
+def _value(a: np.ndarray):
+    return a.item() if a.ndim == 0 else a
+
+
+def _design_arrays(axis: Axis, settings: Settings) -> dict[str, np.ndarray]:
+    """A fresh design as C-contiguous arrays (the layout a cached one comes back in)."""
+    amd, bmd = lq.NominalModel.of(axis).discrete(settings.ts)
+    d = dobmod.design(axis, settings.dob, settings.ts, settings.exact_gain,
+                      settings.discretisation)
+    arrays = {"amd": amd, "bmd": bmd[:, 0], "flq": lq.lq_gain(amd, bmd)[0],
+              **{f"dob.{n}": getattr(d, n) for n in _DOB_FIELDS}}
+    return {k: np.array(v, order="C") for k, v in arrays.items()}
 
 
 @njit(cache=True)
@@ -139,13 +187,9 @@ class AxisLaw:
             raise ValueError(f"axis {axis.name}: dob asym needs fc_neg and fs_neg in the model")
         self.axis = axis
         self.settings = settings
-        nominal = NominalModel.of(axis)
-        self.amd, bmd = nominal.discrete(settings.ts)
-        self.bmd = bmd[:, 0]
-        self.flq = lq_gain(self.amd, bmd)[0]
+        d = design(axis, settings)
+        self.amd, self.bmd, self.flq, self.dob = d.amd, d.bmd, d.flq, d.dob
         self.feedforward = Feedforward(self.amd, self.bmd)
-        self.dob = dobmod.design(axis, settings.dob, settings.ts, settings.exact_gain,
-                                 settings.discretisation)
         self.quantum = axis.rated_torque / 1000.0 if settings.quantize != "none" else 0.0
         self.u0 = np.zeros(0)
         self.x0 = np.zeros((0, 2))
