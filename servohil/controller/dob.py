@@ -91,7 +91,7 @@ class DobDesign:
         return out
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def bristle_coefficients(omega, fric, ts):
     """(b_f, −a_f, σ0 − σ0σ1α) of eq. (11)-(13) at velocity ω."""
     r, s0, s1 = fric[P.R], fric[P.S0], fric[P.S1]
@@ -208,7 +208,7 @@ def _design(axis: Axis, fric: np.ndarray, f: Friction, mode: str, ts: float, exa
     )
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _grid_position(omega, grid):
     """(index, fraction) of ω (held within the grid) for linear interpolation."""
     w = min(max(omega, grid[0]), grid[-1])
@@ -217,20 +217,20 @@ def _grid_position(omega, grid):
     return i, x - i
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _gain(omega, j, gain_kind, poly, grid, table):
     if gain_kind == GAIN_POLY:
         w = min(max(omega, -GAIN_RANGE), GAIN_RANGE)
-        c = poly[0, j] if w >= 0.0 else poly[1, j]
+        side = 0 if w >= 0.0 else 1
         acc = 0.0
-        for i in range(c.shape[0]):
-            acc = acc * w + c[i]
+        for i in range(poly.shape[2]):  # Horner, indexed in place: no view per call
+            acc = acc * w + poly[side, j, i]
         return acc
     i, t = _grid_position(omega, grid)
     return table[i, j] * (1.0 - t) + table[i + 1, j] * t
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def friction_estimate(xhat, mode, fric) -> float:
     """F̂ = σ1·R·ω̂ + (σ0 − σ0σ1α̂)·ẑ (the seed's estimate; the σ2 part is in the nominal model)."""
     if mode == MODE_NONE:
@@ -240,7 +240,17 @@ def friction_estimate(xhat, mode, fric) -> float:
     return fric[P.S1] * r * xhat[1] + cz * xhat[2]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
+def _interpolated_row(ad, bd, i, row, s, t, th, om, z, u, correction):
+    """Row ``row`` of A(ω̂) x̂ + B(ω̂) u + K ν, A and B interpolated between grid points i, i+1."""
+    acc = (bd[i, row] * s + bd[i + 1, row] * t) * u + correction
+    acc += (ad[i, row, 0] * s + ad[i + 1, row, 0] * t) * th
+    acc += (ad[i, row, 1] * s + ad[i + 1, row, 1] * t) * om
+    acc += (ad[i, row, 2] * s + ad[i + 1, row, 2] * t) * z
+    return acc
+
+
+@njit(cache=True, inline="always")
 def observer_update(xhat, u, innovation, mode, gain_kind, disc_kind, fric, amd, bmd, bmgd1,
                     bmgd2, ts, poly, grid, table, ad_table, bd_table) -> None:
     """x̂ ← A_Ld(ω̂) x̂ + B_Ld u + K_Ld(ω̂) (θ − θ̂), eq. (13), in place."""
@@ -254,21 +264,10 @@ def observer_update(xhat, u, innovation, mode, gain_kind, disc_kind, fric, amd, 
     k2 = _gain(om, 2, gain_kind, poly, grid, table)
     if disc_kind == DISC_EXACT:
         i, t = _grid_position(om, grid)
-        a0, a1, b0, b1 = ad_table[i], ad_table[i + 1], bd_table[i], bd_table[i + 1]
         s = 1.0 - t
-        k = (k0, k1, k2)
-        n0 = n1 = n2 = 0.0
-        for row in range(3):
-            acc = (b0[row] * s + b1[row] * t) * u + k[row] * innovation
-            acc += (a0[row, 0] * s + a1[row, 0] * t) * th
-            acc += (a0[row, 1] * s + a1[row, 1] * t) * om
-            acc += (a0[row, 2] * s + a1[row, 2] * t) * z
-            if row == 0:
-                n0 = acc
-            elif row == 1:
-                n1 = acc
-            else:
-                n2 = acc
+        n0 = _interpolated_row(ad_table, bd_table, i, 0, s, t, th, om, z, u, k0 * innovation)
+        n1 = _interpolated_row(ad_table, bd_table, i, 1, s, t, th, om, z, u, k1 * innovation)
+        n2 = _interpolated_row(ad_table, bd_table, i, 2, s, t, th, om, z, u, k2 * innovation)
         xhat[0] = n0
         xhat[1] = n1
         xhat[2] = n2

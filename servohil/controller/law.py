@@ -28,6 +28,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 from numba import njit
 
+from servohil import threadlimit
 from servohil.controller import design_cache, lq
 from servohil.controller import dob as dobmod
 from servohil.controller.ptc import N_FRAME, Feedforward
@@ -113,15 +114,16 @@ def _value(a: np.ndarray):
 
 def _design_arrays(axis: Axis, settings: Settings) -> dict[str, np.ndarray]:
     """A fresh design as C-contiguous arrays (the layout a cached one comes back in)."""
-    amd, bmd = lq.NominalModel.of(axis).discrete(settings.ts)
-    d = dobmod.design(axis, settings.dob, settings.ts, settings.exact_gain,
-                      settings.discretisation)
+    with threadlimit.limited():
+        amd, bmd = lq.NominalModel.of(axis).discrete(settings.ts)
+        d = dobmod.design(axis, settings.dob, settings.ts, settings.exact_gain,
+                          settings.discretisation)
     arrays = {"amd": amd, "bmd": bmd[:, 0], "flq": lq.lq_gain(amd, bmd)[0],
               **{f"dob.{n}": getattr(d, n) for n in _DOB_FIELDS}}
     return {k: np.array(v, order="C") for k, v in arrays.items()}
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _command(x, m, u0, x0, flq, r, tmax, mode, fric, out) -> float:
     fhat = dobmod.friction_estimate(x, mode, fric)
     c = u0[m] + flq[0] * (x[0] - x0[m, 0]) + flq[1] * (x[1] - x0[m, 1]) + r * fhat
@@ -132,7 +134,7 @@ def _command(x, m, u0, x0, flq, r, tmax, mode, fric, out) -> float:
     return min(max(c, -tmax), tmax)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _quantize(c, quantum, shaped, qerr, tmax) -> float:
     if quantum <= 0.0:
         return c
@@ -145,7 +147,7 @@ def _quantize(c, quantum, shaped, qerr, tmax) -> float:
     return q
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def law_step(theta, k, xhat, pend, qerr, out, u0, x0, flq, r, tmax, delay, quantum, shaped,
              mode, gain_kind, disc_kind, fric, amd, bmd, bmgd1, bmgd2, ts, poly, grid, table,
              ad_table, bd_table) -> float:

@@ -67,13 +67,13 @@ def initial_state(theta: float = 0.0) -> np.ndarray:
     return s
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def external_torque(theta: float, p, tab) -> float:
     """Load + cogging torque at the motor [N m] (rigid axis; see `_motor_torque`)."""
     return p[LOAD] + _cogging(theta, tab)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _cogging(theta, tab):
     t = 0.0
     for i in range(tab.shape[0]):
@@ -82,7 +82,7 @@ def _cogging(theta, tab):
     return t
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def friction_scale(theta_load: float, p, tab) -> float:
     """s(x): piecewise linear in table position x = R·θ, held beyond the end points."""
     x = p[R] * theta_load
@@ -103,7 +103,7 @@ def friction_scale(theta_load: float, p, tab) -> float:
     return prev_s
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _friction(omega_load, z, scale, p):
     """(F, a): LuGre force of eq. (2) with g scaled by s(x), and the decay rate σ0|v|/(s·g)."""
     v = p[R] * omega_load
@@ -111,7 +111,7 @@ def _friction(omega_load, z, scale, p):
     return p[S0] * z + p[S1] * (v - a * z) + p[S2] * v, a
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _rates(theta, omega, z, torque, p, tab):
     """(dω/dt, F, a) of the rigid axis."""
     scale = friction_scale(theta, p, tab)
@@ -119,14 +119,14 @@ def _rates(theta, omega, z, torque, p, tab):
     return (p[GAIN] * torque + external_torque(theta, p, tab) - p[R] * f) / p[JT], f, a
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def accel(theta: float, omega: float, z: float, torque: float, p, cog):
     """(dω/dt, F): angular acceleration and friction force at a state (rigid axis)."""
     acc, f, _a = _rates(theta, omega, z, torque, p, cog)
     return acc, f
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def coupling_torque(dtheta: float, domega: float, p) -> float:
     """Spring and damper between motor and table, with the backlash dead band."""
     half = 0.5 * p[BACKLASH]
@@ -137,7 +137,7 @@ def coupling_torque(dtheta: float, domega: float, p) -> float:
     return 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _two_mass_rates(thm, omm, thl, oml, z, torque, p, tab):
     """(motor accel, load accel, F, a) of the two-mass axis."""
     jl = p[LOAD_SHARE] * p[JT]
@@ -149,7 +149,7 @@ def _two_mass_rates(thm, omm, thl, oml, z, torque, p, tab):
     return acc_m, acc_l, f, a
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _command_at(state, tau):
     """The command acting at plant time τ: the newest one started at or before τ."""
     best_t = -np.inf
@@ -162,7 +162,7 @@ def _command_at(state, tau):
     return best_u if best_t > -np.inf else 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def push_command(state, torque):
     """Record ``torque`` as commanded from now on (the delay effect's history)."""
     head = int(state[HEAD]) % HISTORY
@@ -171,7 +171,7 @@ def push_command(state, torque):
     state[HEAD] = head + 1
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def advance(state, torque: float, dt: float, nsub: int, p, tab) -> None:
     """Advance ``state`` in place by dt with a new command held from now on."""
     push_command(state, torque)
@@ -219,20 +219,20 @@ def advance(state, torque: float, dt: float, nsub: int, p, tab) -> None:
     state[TIME] = t0 + dt
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def friction_force(state, p, tab) -> float:
     """The friction force F [N] at a state (ground truth)."""
     f, _a = _friction(state[OM_L], state[Z], friction_scale(state[TH_L], p, tab), p)
     return f
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def encoder_counts(theta: float, p) -> int:
     """Multi-turn integer encoder reading: floor(θ · counts/rev / 2π)."""
     return math.floor(theta * p[CPR] / TWO_PI)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def read_encoder(state, p, tab) -> int:
     """What the motor encoder reports: its angle plus the cyclic reading error, quantised."""
     theta = state[TH]

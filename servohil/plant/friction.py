@@ -16,7 +16,7 @@ from numba import njit
 from servohil.plant.params import FCN, FCP, FSN, FSP, S0, S1, S2, VS
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def stribeck_g(v: float, p) -> float:
     """g(v) of eq. (5); with fc_neg = fc_pos and fs_neg = fs_pos it is eq. (4).
 
@@ -29,7 +29,7 @@ def stribeck_g(v: float, p) -> float:
     return 0.5 * (p[FSP] + p[FSN])
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def bristle_rate_coefficient(v: float, p) -> float:
     """sigma0 |v| / g(v): the decay rate [1/s] of z in eq. (3) at velocity v."""
     if v == 0.0 or p[S0] == 0.0:
@@ -37,7 +37,7 @@ def bristle_rate_coefficient(v: float, p) -> float:
     return p[S0] * abs(v) / stribeck_g(v, p)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def relax(z: float, v: float, a: float, h: float) -> float:
     """Exact solution of eq. (3) over h with v held, given the decay rate a = σ0|v|/g(v).
 
@@ -51,13 +51,13 @@ def relax(z: float, v: float, a: float, h: float) -> float:
     return z + e * z - v * e / a
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def bristle_advance(z: float, v: float, h: float, p) -> float:
     """Eq. (3), dz/dt = v − σ0|v| z / g(v), advanced exactly over h with v held."""
     return relax(z, v, bristle_rate_coefficient(v, p), h)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def lugre_force(z: float, v: float, p) -> float:
     """F = sigma0 z + sigma1 dz/dt + sigma2 v, eq. (2) with dz/dt from eq. (3)."""
     dz = v - bristle_rate_coefficient(v, p) * z
