@@ -3,7 +3,7 @@
 Layers, bottom to top; a module imports only from its own package and the layers below,
 never from a sibling package of its own layer (controller and emulator meet on the bus):
 
-    errors, argtypes, realtime  <  protocol, plant  <  controller, emulator
+    errors, argtypes, realtime, threadlimit  <  protocol, plant  <  controller, emulator
     <  simulation, telemetry  <  analysis  <  commands  <  __main__
 
 Every import counts, the ones inside functions too; a private name (``_x``) of another
@@ -19,7 +19,7 @@ from pathlib import Path
 import servohil
 
 LAYERS = (
-    ("errors", "argtypes", "realtime"),
+    ("errors", "argtypes", "realtime", "threadlimit"),
     ("protocol", "plant"),
     ("controller", "emulator"),
     ("simulation", "telemetry"),
