@@ -57,5 +57,5 @@ def report() -> list[dict]:
     """The thread pools loaded in this process and their sizes, for a run's summary."""
     from threadpoolctl import threadpool_info
 
-    return [{"library": p.get("prefix"), "api": p.get("internal_api"),
+    return [{"library": os.path.basename(p.get("filepath") or ""), "api": p.get("internal_api"),
              "threads": p.get("num_threads")} for p in threadpool_info()]

@@ -1,4 +1,4 @@
-"""The `servohil` command line (DESIGN.md section 8).
+"""The `servohil` command line.
 
 Every problem with the user's input ends in one line on stderr and exit code 2;
 commands that measure accept ``--json`` and then print one JSON object on stdout.
@@ -7,11 +7,14 @@ commands that measure accept ``--json`` and then print one JSON object on stdout
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
 from collections.abc import Sequence
 
+from servohil import threadlimit
 from servohil.argtypes import positive_float, positive_int
+from servohil.commands.options import add_cache_option, apply_cache_option
 from servohil.errors import ServohilError
 
 
@@ -39,11 +42,7 @@ def _add_loop_options(p: argparse.ArgumentParser) -> None:
                         "feedback (default), plain rounding, or not at all (the seed)")
 
 
-def _build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="servohil", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-
-    sim = sub.add_parser("simulate", help="closed loop of both axes in one process, no bus")
+def _simulate_arguments(sim: argparse.ArgumentParser) -> None:
     sim.add_argument("--plant", default="plant", help="true plant description (TOML, or a "
                      "shipped name: plant, model, model_sym)")
     sim.add_argument("--model", default="model", help="the controller's model (TOML or name)")
@@ -53,31 +52,24 @@ def _build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--substeps", type=positive_int, default=10,
                      help="plant integration sub-steps per 1 ms cycle")
     _add_loop_options(sim)
+    add_cache_option(sim)
     sim.add_argument("--json", action="store_true", help="print one JSON object")
 
-    from servohil.commands import emulate
 
-    emulate.add_arguments(sub.add_parser(
-        "emulate", help="the drive emulator alone: two CiA 402 drives and their plants"))
+def _module_arguments(name: str):
+    """The ``add_arguments`` of the subcommand module ``servohil.commands.<name>``."""
+    def add(p: argparse.ArgumentParser) -> None:
+        importlib.import_module(f"servohil.commands.{name}").add_arguments(p)
+    return add
 
-    from servohil.commands import run
 
-    run.add_arguments(sub.add_parser(
-        "run", help="emulator + controller as two processes on a fresh bus"))
-
-    from servohil.commands import control
-
-    control.add_arguments(sub.add_parser(
-        "control", help="the controller alone: a CiA 402 master running PTC + DOB"))
-
-    rec = sub.add_parser("recover", help="rewrite an unfinished recording (killed process) "
-                         "as a finished MCAP")
+def _recover_arguments(rec: argparse.ArgumentParser) -> None:
     rec.add_argument("log", help="a run directory or an .mcap file")
     rec.add_argument("--out", default=None, help="write here instead of in place (one file)")
     rec.add_argument("--json", action="store_true", help="print one JSON object")
 
-    rp = sub.add_parser("replay", help="a recorded run: to rerun, back onto a bus, or through "
-                        "a model")
+
+def _replay_arguments(rp: argparse.ArgumentParser) -> None:
     rp.add_argument("log", help="a run directory or an .mcap file")
     rp.add_argument("--rerun", action="store_true", help="show it in a rerun viewer we spawn")
     rp.add_argument("--rerun-save", default=None, metavar="FILE.rrd", help="write an .rrd")
@@ -95,7 +87,8 @@ def _build_parser() -> argparse.ArgumentParser:
                     help="k-step-ahead horizon in cycles (default 50)")
     rp.add_argument("--json", action="store_true", help="print one JSON object")
 
-    ex = sub.add_parser("export", help="a recording as CSV signals or candump/ASC frames")
+
+def _export_arguments(ex: argparse.ArgumentParser) -> None:
     ex.add_argument("log", help="a run directory or an .mcap file")
     ex.add_argument("--format", choices=("csv", "candump", "asc"), required=True)
     ex.add_argument("--out", required=True, help="output file")
@@ -103,33 +96,48 @@ def _build_parser() -> argparse.ArgumentParser:
                     help="whose log, in a run directory (default controller)")
     ex.add_argument("--json", action="store_true", help="print one JSON object")
 
-    from servohil.commands import diagnose
 
-    diagnose.add_arguments(sub.add_parser(
-        "diagnose", help="model vs measurement: compare, locate, explain, add"))
-
-    from servohil.commands import excite
-
-    excite.add_arguments(sub.add_parser(
-        "excite", help="design an identification reference within the model's safety "
-                       "limits"))
-
-    from servohil.commands import identify
-
-    identify.add_arguments(sub.add_parser(
-        "identify", help="closed-loop identification: run, diagnose, write the model, run "
-                         "again under it, until nothing new is claimed"))
-
-    from servohil.commands import import_log
-
-    import_log.add_arguments(sub.add_parser(
-        "import", help="a CiA 402 torque-mode run recorded by another master (CAN log) or a "
-                       "CSV of signals, as a log diagnose reads"))
-
-    paper = sub.add_parser("paper", help="reproduce the seed's figures 4-7 and a table of errors")
+def _paper_arguments(paper: argparse.ArgumentParser) -> None:
     paper.add_argument("--out", default="paper", help="output directory")
     paper.add_argument("--duration", type=positive_float, default=30.0, help="seconds per run")
+    add_cache_option(paper)
     paper.add_argument("--json", action="store_true", help="print the table as one JSON object")
+
+
+# name: (help, what adds its arguments); a subcommand's module is imported only when chosen
+SUBCOMMANDS = {
+    "simulate": ("closed loop of both axes in one process, no bus", _simulate_arguments),
+    "emulate": ("the drive emulator alone: two CiA 402 drives and their plants",
+                _module_arguments("emulate")),
+    "run": ("emulator + controller as two processes on a fresh bus", _module_arguments("run")),
+    "control": ("the controller alone: a CiA 402 master running PTC + DOB",
+                _module_arguments("control")),
+    "recover": ("rewrite an unfinished recording (killed process) as a finished MCAP",
+                _recover_arguments),
+    "replay": ("a recorded run: to rerun, back onto a bus, or through a model",
+               _replay_arguments),
+    "export": ("a recording as CSV signals or candump/ASC frames", _export_arguments),
+    "diagnose": ("model vs measurement: compare, locate, explain, add",
+                 _module_arguments("diagnose")),
+    "excite": ("design an identification reference within the model's safety limits",
+               _module_arguments("excite")),
+    "identify": ("closed-loop identification: run, diagnose, write the model, run again "
+                 "under it, until nothing new is claimed", _module_arguments("identify")),
+    "import": ("a CiA 402 torque-mode run recorded by another master (CAN log) or a CSV of "
+               "signals, as a log diagnose reads", _module_arguments("import_log")),
+    "paper": ("reproduce the seed's figures 4-7 and a table of errors", _paper_arguments),
+}
+
+
+def _build_parser(argv: Sequence[str]) -> argparse.ArgumentParser:
+    """Every subcommand listed; only the chosen one's arguments are built (and imported)."""
+    chosen = next((a for a in argv if not a.startswith("-")), None)
+    parser = _Parser(prog="servohil", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    for name, (text, add_arguments) in SUBCOMMANDS.items():
+        p = sub.add_parser(name, help=text)
+        if name == chosen:
+            add_arguments(p)
     return parser
 
 
@@ -296,8 +304,11 @@ COMMANDS = {"simulate": _cmd_simulate, "paper": _cmd_paper, "emulate": _cmd_emul
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    threadlimit.limit_environment()  # before any subcommand loads numpy
+    argv = sys.argv[1:] if argv is None else list(argv)
     try:
-        args = _build_parser().parse_args(argv)
+        args = _build_parser(argv).parse_args(argv)
+        apply_cache_option(args)
         return COMMANDS[args.command](args)
     except ServohilError as exc:
         print(f"servohil: error: {exc}", file=sys.stderr)

@@ -28,7 +28,9 @@ from dataclasses import replace
 
 import numpy as np
 
+from servohil import threadlimit
 from servohil.argtypes import positive_float, positive_int
+from servohil.commands.options import add_cache_option
 from servohil.commands.summary import summary_text
 from servohil.controller import cyclic, master, references
 from servohil.controller.busio import MasterPort
@@ -67,6 +69,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="boot the drives, read identity, scaling and state back, enable "
                         "nothing, and print what was found")
     add_log_arguments(p)
+    add_cache_option(p)
     p.add_argument("--json", action="store_true", help="print one JSON summary object")
 
 
@@ -342,6 +345,7 @@ def _summary(args, model, reference, drives, laws, rec, port: MasterPort) -> dic
                      "ignored": dict(port.ignored), "bad": dict(port.bad),
                      "echo_filter": port.echo_filter}
     out["emcy"] = [[node, f"0x{code:04X}"] for _t, node, code in port.emcy]
+    out["threadpools"] = threadlimit.report()
     out["settings"] = {"model": model.source, "reference": reference.name,
                        "duration_s": args.duration, "clock": args.clock, "delay_cycles": 1,
                        "quantize": args.quantize,

@@ -11,7 +11,7 @@ import json
 import signal
 import sys
 
-from servohil import realtime
+from servohil import realtime, threadlimit
 from servohil.emulator import faults
 from servohil.emulator.clock import CLOCKS, make_clock
 from servohil.emulator.process import Emulator
@@ -120,6 +120,7 @@ def main(args: argparse.Namespace) -> int:
         if log is not None and sys.exc_info()[0] is not None:
             log.close(None)
     summary = emulator.summary()
+    summary["threadpools"] = threadlimit.report()
     if log is not None:
         summary["recording"] = log.close(summary)
     if args.json:

@@ -19,6 +19,7 @@ import sys
 import time
 
 from servohil.argtypes import positive_int
+from servohil.commands.options import add_cache_option
 from servohil.errors import ServohilError
 from servohil.protocol.bus import multicast_spec
 from servohil.telemetry.common import CONTROLLER_FILE, EMULATOR_FILE, new_run_id, run_directory
@@ -61,6 +62,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="stream live to a running viewer (rerun+http://HOST:PORT/proxy)")
     p.add_argument("--rerun-save", default=None, metavar="FILE.rrd",
                    help="write the rerun recording to a file (headless)")
+    add_cache_option(p)
     p.add_argument("--json", action="store_true", help="print one JSON summary object")
 
 
@@ -148,6 +150,8 @@ def main(args: argparse.Namespace) -> int:
         controller_cmd += ["--dob", args.dob]
     if args.max_missing:
         controller_cmd += ["--max-missing", str(args.max_missing)]
+    if args.no_cache:
+        controller_cmd.append("--no-cache")
     controller_cmd += log_args
     live = None
     if args.rerun or args.rerun_connect or args.rerun_save:

@@ -4,9 +4,6 @@ Seed eq. (1) with the misprint mended: the damping entry of A_m is
 the viscous term −R²σ2/Jt, and Jt = J + R²M.  Eq. (6): zero-order-hold discretisation
 at Ts.  Eq. (7)-(8): discrete LQ, u = F x with
 F = −(R_cd + BᵀPB)⁻¹ BᵀPA, P from the discrete algebraic Riccati equation.
-
-scipy is imported where it is used: a run whose design comes from the design cache
-needs none of it, and it is a good part of a short run's start-up.
 """
 
 from __future__ import annotations
@@ -14,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg import expm, solve_discrete_are
 
 from servohil.plant.machine import Axis
 
@@ -27,8 +25,6 @@ def zoh(a: np.ndarray, b: np.ndarray, ts: float) -> tuple[np.ndarray, np.ndarray
     ``a`` (..., n, n) and ``b`` (..., n, m) may be stacks; each system's result is the
     same, bit for bit, as discretising it alone.
     """
-    from scipy.linalg import expm
-
     n, m = a.shape[-1], b.shape[-1]
     aug = np.zeros((*np.broadcast_shapes(a.shape[:-2], b.shape[:-2]), n + m, n + m))
     aug[..., :n, :n] = a
@@ -65,7 +61,5 @@ class NominalModel:
 def lq_gain(amd: np.ndarray, bmd: np.ndarray, q: np.ndarray = Q_CD,
             r: np.ndarray = R_CD) -> np.ndarray:
     """State feedback F (1×2) of eq. (7)-(8): u = F x minimises Σ xᵀQx + uᵀRu."""
-    from scipy.linalg import solve_discrete_are
-
     p = solve_discrete_are(amd, bmd, q, r)
     return -np.linalg.solve(r + bmd.T @ p @ bmd, bmd.T @ p @ amd)
