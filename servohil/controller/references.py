@@ -12,7 +12,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.interpolate import CubicSpline
 
 from servohil.errors import ServohilError
 
@@ -63,6 +62,8 @@ class Table(Reference):
     xy: np.ndarray
 
     def at(self, t):
+        from scipy.interpolate import CubicSpline  # a large import, for CSV references only
+
         tc = np.clip(t, self.t[0], self.t[-1])
         spline = CubicSpline(self.t, self.xy, axis=0)
         vel = spline(tc, 1)
