@@ -6,6 +6,8 @@ import sys
 
 import pytest
 
+pytestmark = pytest.mark.subprocess
+
 HEAVY = ("numpy", "scipy", "numba", "can", "rerun", "mcap", "matplotlib")
 
 _PROBE = """

@@ -134,6 +134,7 @@ def _design_in_child(cache: str) -> bytes:
     return d.dob.table.tobytes() + d.dob.poly.tobytes()
 
 
+@pytest.mark.subprocess
 def test_concurrent_runs_share_one_entry(cache_dir):
     """Processes designing the same axis at once all get the same bits and leave one entry."""
     ctx = multiprocessing.get_context("spawn")

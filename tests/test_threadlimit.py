@@ -35,6 +35,7 @@ def _clean_env() -> dict:
             if k not in threadlimit.POOL_VARIABLES and k != threadlimit.THREADS_ENV}
 
 
+@pytest.mark.subprocess
 @pytest.mark.parametrize("extra, expected", [({}, 1), ({"OPENBLAS_NUM_THREADS": "2"}, 2),
                                              ({threadlimit.THREADS_ENV: "2"}, 2)])
 def test_the_limit_holds_in_the_emulator_and_the_controller_of_a_run(extra, expected):
