@@ -35,7 +35,7 @@ from servohil.plant import params as P
 from servohil.plant.friction import bristle_rate_coefficient
 from servohil.plant.machine import Axis, Friction
 
-Q_LD = np.eye(3)  # seed section 5
+Q_LD = 1.0  # Q_Ld = Q_LD·I, seed section 5
 R_LD = 1e9
 GAIN_RANGE = 2.0  # rad/s, seed section 5
 POLY_DEGREE = 4
@@ -60,6 +60,8 @@ class DobDesign:
     bmgd1: np.ndarray  # (2,)
     bmgd2: np.ndarray  # (2,)
     ts: float
+    q: float  # the weights the gains were designed with: Q_Ld = q·I, R_Ld = r
+    r: float
     poly: np.ndarray  # (2, 3, POLY_DEGREE + 1): [0] for ω >= 0, [1] for ω < 0 (np.polyval order)
     grid: np.ndarray  # (2 * TABLE_POINTS - 1,) uniform over [-2, 2]
     table: np.ndarray  # (len(grid), 3) exact gains
@@ -79,7 +81,7 @@ class DobDesign:
                 self.ad_table, self.bd_table)
 
     def exact_gain(self, omega: float) -> np.ndarray:
-        return riccati_gain(self.a_ld(omega))
+        return riccati_gain(self.a_ld(omega), self.q, self.r)
 
     def poly_gain(self, omega: np.ndarray) -> np.ndarray:
         """Polynomial gains at each ω (clipped to ±2 rad/s), shape (len, 3)."""
@@ -140,23 +142,24 @@ def a_ld_matrix(omega, fric, amd, bmgd1, bmgd2, ts) -> np.ndarray:
     return a
 
 
-def riccati_gain(a: np.ndarray, q: np.ndarray | None = None, r: float = R_LD) -> np.ndarray:
-    """Predictor gain of eq. (15) from the filter Riccati equation (16), Q = I by default.
+def riccati_gain(a: np.ndarray, q: float = Q_LD, r: float = R_LD) -> np.ndarray:
+    """Predictor gain of eq. (15) from the filter Riccati equation (16), Q = q·I, R = r.
 
     ``a`` may be a stack (..., n, n) of A_Ld; returns (..., n).  Solved by doubling
     (`riccati`), all grid points at once: each gain agrees with the QZ solution of
     `scipy.linalg.solve_discrete_are` to within 1e-7 of its peak over the grid.
     """
-    q = np.eye(a.shape[-1]) if q is None else q
-    return predictor_gains(a, q, r)
+    return predictor_gains(a, q * np.eye(a.shape[-1]), r)
 
 
 def design(axis: Axis, mode: str, ts: float, exact_gain: bool = False,
-           discretisation: str = "seed", friction: Friction | None = None) -> DobDesign:
+           discretisation: str = "seed", friction: Friction | None = None,
+           q: float = Q_LD, r: float = R_LD) -> DobDesign:
     """Design the observer for an axis of the model; ``mode`` is none, sym or asym.
 
     ``sym`` uses eq. (4) with the positive-direction levels for both directions (the
-    seed: "let F_c and F_s be F_c+ and F_s+"); ``asym`` uses eq. (5).
+    seed: "let F_c and F_s be F_c+ and F_s+"); ``asym`` uses eq. (5).  ``q``, ``r``:
+    the weights of eq. (16), Q_Ld = q·I and R_Ld = r.
     """
     f = friction or axis.friction
     if mode == "asym" and not f.asymmetric:
@@ -164,17 +167,20 @@ def design(axis: Axis, mode: str, ts: float, exact_gain: bool = False,
     if mode == "sym":
         f = f.symmetric()
     fric, _cog = axis.kernel_params(f)
-    key = (fric.tobytes(), mode, ts, exact_gain, discretisation)
+    key = (fric.tobytes(), mode, ts, exact_gain, discretisation, q, r)
     if key not in _DESIGNS:
-        _DESIGNS[key] = _design(axis, fric, f, mode, ts, exact_gain, discretisation)
+        _DESIGNS[key] = _design(axis, fric, mode, ts, exact_gain, discretisation, (q, r))
+        while len(_DESIGNS) > _REMEMBERED:
+            _DESIGNS.pop(next(iter(_DESIGNS)))
     return _DESIGNS[key]
 
 
 _DESIGNS: dict[tuple, DobDesign] = {}  # axes often share a design
+_REMEMBERED = 8  # the last designs kept (a sweep's worker designs many)
 
 
-def _design(axis: Axis, fric: np.ndarray, f: Friction, mode: str, ts: float, exact_gain: bool,
-            discretisation: str) -> DobDesign:
+def _design(axis: Axis, fric: np.ndarray, mode: str, ts: float, exact_gain: bool,
+            discretisation: str, weights: tuple[float, float]) -> DobDesign:
     nominal = NominalModel.of(axis)
     amd, bmd = nominal.discrete(ts)
     r, jt = axis.screw_constant, axis.total_inertia
@@ -188,13 +194,13 @@ def _design(axis: Axis, fric: np.ndarray, f: Friction, mode: str, ts: float, exa
     if exact:
         ad_table, bd_table = exact_discretisations(grid, fric, ts)
     if mode == "none":
-        k2 = riccati_gain(amd, np.eye(2))
+        k2 = riccati_gain(amd, *weights)
         table = np.tile(np.r_[k2, 0.0], (grid.size, 1))
         poly[:, :, -1] = np.r_[k2, 0.0]
     else:
         mats = ad_table if exact else np.array(
             [a_ld_matrix(w, fric, amd, bmgd1[:, 0], bmgd2[:, 0], ts) for w in grid])
-        table = riccati_gain(mats)
+        table = riccati_gain(mats, *weights)
         mid = TABLE_POINTS - 1
         for side, sl in ((0, slice(mid, None)), (1, slice(None, mid + 1))):
             for j in range(3):
@@ -204,7 +210,8 @@ def _design(axis: Axis, fric: np.ndarray, f: Friction, mode: str, ts: float, exa
         gain_kind=GAIN_TABLE if exact_gain else GAIN_POLY,
         disc_kind=DISC_EXACT if exact else DISC_SEED,
         fric=fric, amd=amd, bmd=bmd[:, 0], bmgd1=bmgd1[:, 0], bmgd2=bmgd2[:, 0], ts=ts,
-        poly=poly, grid=grid, table=table, ad_table=ad_table, bd_table=bd_table,
+        q=weights[0], r=weights[1], poly=poly, grid=grid, table=table, ad_table=ad_table,
+        bd_table=bd_table,
     )
 
 

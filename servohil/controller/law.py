@@ -48,6 +48,9 @@ class Settings:
     quantize: str = "shaped"  # torque quantisation to the bus's per-mille steps
     discretisation: str = "exact"  # DOB model: exact ZOH (dob.py) or the seed's eq. (13)
     ts: float = TS
+    lq_weights: tuple[float, float, float] = (float(lq.Q_CD[0, 0]), float(lq.Q_CD[1, 1]),
+                                              float(lq.R_CD[0, 0]))  # Q = diag(θ, ω), R
+    dob_weights: tuple[float, float] = (dobmod.Q_LD, dobmod.R_LD)  # Q_Ld = q·I, R_Ld
 
     def __post_init__(self) -> None:
         if self.dob not in DOB_MODES:
@@ -58,6 +61,10 @@ class Settings:
             raise ValueError(f"discretisation must be one of {dobmod.DISCRETISATIONS}")
         if not 0 <= self.delay <= 10:
             raise ValueError(f"delay must be 0..10 cycles, got {self.delay}")
+        for name, n in (("lq_weights", 3), ("dob_weights", 2)):
+            w = getattr(self, name)
+            if len(w) != n or not all(math.isfinite(v) and v > 0 for v in w):
+                raise ValueError(f"{name} must be {n} finite numbers > 0, got {w!r}")
 
 
 def default_dob(axis: Axis) -> str:
@@ -99,9 +106,9 @@ def design(axis: Axis, settings: Settings) -> AxisDesign:
     """
     parts = ("axis-design", axis.kernel_params()[0], axis.screw_constant, axis.total_inertia,
              axis.friction.sigma2, settings.ts, settings.dob, settings.exact_gain,
-             settings.discretisation, lq.Q_CD, lq.R_CD, dobmod.Q_LD, dobmod.R_LD,
-             dobmod.GAIN_RANGE, dobmod.POLY_DEGREE, dobmod.TABLE_POINTS,
-             design_cache.code_version(_DESIGN_CODE))
+             settings.discretisation, *map(float, settings.lq_weights),
+             *map(float, settings.dob_weights), dobmod.GAIN_RANGE, dobmod.POLY_DEGREE,
+             dobmod.TABLE_POINTS, design_cache.code_version(_DESIGN_CODE))
     arrays = design_cache.cached("axis-design", parts, _DESIGN_ARRAYS,
                                  lambda: _design_arrays(axis, settings))
     dob = dobmod.DobDesign(**{n: _value(arrays[f"dob.{n}"]) for n in _DOB_FIELDS})
@@ -114,11 +121,13 @@ def _value(a: np.ndarray):
 
 def _design_arrays(axis: Axis, settings: Settings) -> dict[str, np.ndarray]:
     """A fresh design as C-contiguous arrays (the layout a cached one comes back in)."""
+    (q_theta, q_omega, r_u), (q_ld, r_ld) = settings.lq_weights, settings.dob_weights
     with threadlimit.limited():
         amd, bmd = lq.NominalModel.of(axis).discrete(settings.ts)
+        flq = lq.lq_gain(amd, bmd, np.diag([q_theta, q_omega]), np.array([[r_u]]))[0]
         d = dobmod.design(axis, settings.dob, settings.ts, settings.exact_gain,
-                          settings.discretisation)
-    arrays = {"amd": amd, "bmd": bmd[:, 0], "flq": lq.lq_gain(amd, bmd)[0],
+                          settings.discretisation, q=q_ld, r=r_ld)
+    arrays = {"amd": amd, "bmd": bmd[:, 0], "flq": flq,
               **{f"dob.{n}": getattr(d, n) for n in _DOB_FIELDS}}
     return {k: np.array(v, order="C") for k, v in arrays.items()}
 
