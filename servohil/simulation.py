@@ -21,7 +21,7 @@ from servohil.controller import references
 from servohil.controller.law import TS, AxisLaw, Settings, law_step
 from servohil.controller.tracking import AxisRun, Run
 from servohil.plant import dynamics
-from servohil.plant.machine import Axis, Machine
+from servohil.plant.machine import AXIS_NAMES, Axis, Machine
 
 SUBSTEPS = 10  # plant sub-steps per Ts (100 µs); see tests/test_plant.py for convergence
 
@@ -113,14 +113,19 @@ def run_axis(plant: Axis, model: Axis, settings: Settings, t: np.ndarray, ref_of
 
 def simulate(plant: Machine, model: Machine, reference: references.Reference,
              settings_by_axis: dict[str, Settings], duration: float,
-             nsub: int = SUBSTEPS) -> Run:
+             nsub: int = SUBSTEPS, threads: int = 2) -> Run:
+    """The closed loop of every axis the plant and model share, on up to ``threads`` threads
+    (one per axis; a sweep runs many processes of one thread each)."""
     n = round(duration / TS)
     t = np.arange(n) * TS
     jobs = {name: prepare_axis(plant.axis(name), model.axis(name), settings_by_axis[name], t,
                                reference.at, column, nsub)
-            for column, name in enumerate(("x", "y"))
+            for column, name in enumerate(AXIS_NAMES)
             if name in plant.axes and name in model.axes}
-    with ThreadPoolExecutor(max_workers=len(jobs) or 1) as pool:
-        futures = {name: pool.submit(job.run) for name, job in jobs.items()}
-        axes = {name: f.result() for name, f in futures.items()}
+    if threads <= 1 or len(jobs) <= 1:
+        axes = {name: job.run() for name, job in jobs.items()}
+    else:
+        with ThreadPoolExecutor(max_workers=min(threads, len(jobs))) as pool:
+            futures = {name: pool.submit(job.run) for name, job in jobs.items()}
+            axes = {name: f.result() for name, f in futures.items()}
     return Run.of(axes, {name: plant.axis(name).screw_constant for name in axes})

@@ -32,9 +32,11 @@ def _assert_same_bits(a: law.AxisDesign, b: law.AxisDesign) -> None:
 
 
 def _forbid_design(monkeypatch):
+    """From now on a design must come from the cache's file (not even the process's memory)."""
     def fail(*_args):
         raise AssertionError("designed afresh: the cache missed")
     monkeypatch.setattr(law, "_design_arrays", fail)
+    design_cache._recent.clear()
 
 
 @pytest.mark.parametrize("disc", ["seed", "exact"])

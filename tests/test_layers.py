@@ -4,7 +4,7 @@ Layers, bottom to top; a module imports only from its own package and the layers
 never from a sibling package of its own layer (controller and emulator meet on the bus):
 
     errors, argtypes, realtime, threadlimit  <  protocol, plant  <  controller, emulator
-    <  simulation, telemetry  <  analysis  <  commands  <  __main__
+    <  simulation, telemetry  <  analysis  <  sweep  <  commands  <  __main__
 
 Every import counts, the ones inside functions too; a private name (``_x``) of another
 module is neither imported nor reached through the module (``mod._x``).
@@ -24,6 +24,7 @@ LAYERS = (
     ("controller", "emulator"),
     ("simulation", "telemetry"),
     ("analysis",),
+    ("sweep",),
     ("commands",),
     ("__main__",),
 )

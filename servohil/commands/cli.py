@@ -126,6 +126,8 @@ SUBCOMMANDS = {
     "import": ("a CiA 402 torque-mode run recorded by another master (CAN log) or a CSV of "
                "signals, as a log diagnose reads", _module_arguments("import_log")),
     "paper": ("reproduce the seed's figures 4-7 and a table of errors", _paper_arguments),
+    "sweep": ("a grid or Monte-Carlo of offline runs, on all cores or a Dask cluster",
+              _module_arguments("sweep")),
 }
 
 
@@ -290,6 +292,12 @@ def _cmd_import(args: argparse.Namespace) -> int:
     return import_log.main(args)
 
 
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from servohil.commands import sweep
+
+    return sweep.main(args)
+
+
 def _cmd_diagnose(args: argparse.Namespace) -> int:
     from servohil.commands import diagnose
 
@@ -299,8 +307,8 @@ def _cmd_diagnose(args: argparse.Namespace) -> int:
 COMMANDS = {"simulate": _cmd_simulate, "paper": _cmd_paper, "emulate": _cmd_emulate,
             "control": _cmd_control, "run": _cmd_run, "recover": _cmd_recover,
             "replay": _cmd_replay, "export": _cmd_export, "diagnose": _cmd_diagnose,
-            "import": _cmd_import, "identify": _cmd_identify,
-            "excite": _cmd_excite}
+            "import": _cmd_import, "identify": _cmd_identify, "excite": _cmd_excite,
+            "sweep": _cmd_sweep}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -7,6 +7,8 @@ libraries it calls.  Changing any of them misses the cache; a hit returns the ar
 bit for bit as computed.  Entries are written to a temporary file in the cache
 directory and renamed into place (atomic on POSIX and Windows), so concurrent runs
 never read half an entry; an unreadable or inconsistent entry is ignored and rewritten.
+A process keeps the entries it used last and reads one again only if its file changed;
+the arrays it hands out are shared: read only.
 
 Where: ``$SERVOHIL_CACHE_DIR`` if set, else the user's cache directory
 (``platformdirs.user_cache_dir("servohil")``).  `disable` (the commands' ``--no-cache``)
@@ -36,12 +38,14 @@ _enabled = True
 
 def disable() -> None:
     """Neither read nor write the cache in this process (``--no-cache``)."""
+    set_enabled(False)
+
+
+def set_enabled(flag: bool) -> bool:
+    """Use the cache (or not) from now on in this process; returns what was in force."""
     global _enabled
-    _enabled = False
-
-
-def enabled() -> bool:
-    return _enabled
+    previous, _enabled = _enabled, flag
+    return previous
 
 
 def directory() -> Path:
@@ -132,11 +136,32 @@ def cached(kind: str, parts: Iterable, names: frozenset[str],
         return compute()
     key = digest(parts)
     path = directory() / f"{kind}-{key}.npz"
-    hit = _read(path, key, names) if path.is_file() else None
-    if hit is not None:
-        return hit
-    arrays = compute()
-    if set(arrays) != names:
-        raise ValueError(f"{kind}: computed {sorted(arrays)}, expected {sorted(names)}")
-    _write(path, key, arrays)
-    return arrays
+    stamp = _stamp(path)
+    seen = _recent.get(str(path))
+    hit = seen[1] if seen is not None and stamp is not None and seen[0] == stamp else None
+    if hit is None and stamp is not None:
+        hit = _read(path, key, names)
+    if hit is None:
+        hit = compute()
+        if set(hit) != names:
+            raise ValueError(f"{kind}: computed {sorted(hit)}, expected {sorted(names)}")
+        _write(path, key, hit)
+        stamp = _stamp(path)
+    if stamp is not None:
+        _recent[str(path)] = (stamp, hit)
+        while len(_recent) > _RECENT:
+            _recent.pop(next(iter(_recent)))
+    return hit
+
+
+_recent: dict[str, tuple[tuple[int, int, int], dict[str, np.ndarray]]] = {}  # file -> use
+_RECENT = 16
+
+
+def _stamp(path: Path) -> tuple[int, int, int] | None:
+    """What changes when the file is replaced or rewritten (None: no such file)."""
+    try:
+        st = path.stat()
+    except OSError:
+        return None
+    return st.st_ino, st.st_size, st.st_mtime_ns
