@@ -1,38 +1,67 @@
 """Simulated seconds per wall second of the full two-axis offline loop (PTC + DOB + plant).
 
-Run: ``.venv/bin/python bench/simulate.py [--duration S] [--repeat N]``.  Times the
-closed loop alone (numba kernels compiled and the observer designed beforehand) and,
-separately, the one-off observer design; prints the real-time ratio for each setting.
+Run: ``.venv/bin/python bench/simulate.py [--duration S] [--repeat N] [--markdown]``.
+Times `simulation.simulate` in this process (numba kernels loaded and the axes' design
+made beforehand), best and median of ``--repeat``, with the axes on two threads (as
+`servohil simulate` runs them) and on one (as a sweep's worker does); and, apart, one
+axis' design made afresh (design cache off): the 801-point observer gain table, its
+exact discretisation and the LQ gain.  Target: ≥ 500× real time for two axes with 10
+plant sub-steps per cycle.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
+import statistics
 import time
+from dataclasses import replace
 
-import numpy as np
+import benchdoc
 
 from servohil import simulation
-from servohil.controller import references
+from servohil.controller import design_cache, law, references
 from servohil.controller.law import Settings
 from servohil.plant import machine
 
+CASES = {
+    "asym, delay 1, shaped quantisation (simulate's default)": Settings(),
+    "asym, delay 0, continuous torque (the seed)": Settings(delay=0, quantize="none"),
+    "none (PTC alone)": Settings(dob="none"),
+}
 
-def measure(settings: Settings, duration: float, repeat: int, nsub: int) -> dict:
+
+def measure(settings: Settings, duration: float, repeat: int, nsub: int, threads: int) -> dict:
     plant, model = machine.load("plant"), machine.load("model")
     ref = references.get("paper1")
     cases = {"x": settings, "y": settings}
-    simulation.simulate(plant, model, ref, cases, 0.05, nsub)  # compile, design
+    simulation.simulate(plant, model, ref, cases, 0.05, nsub, threads)  # compile, design
     walls = []
     for _ in range(repeat):
         t0 = time.perf_counter()
-        simulation.simulate(plant, model, ref, cases, duration, nsub)
+        simulation.simulate(plant, model, ref, cases, duration, nsub, threads)
         walls.append(time.perf_counter() - t0)
-    best = min(walls)
-    return {"duration_s": duration, "best_wall_s": best, "median_wall_s": float(np.median(walls)),
-            "realtime_ratio_best": duration / best,
-            "realtime_ratio_median": duration / float(np.median(walls))}
+    best, median = min(walls), statistics.median(walls)
+    return {"duration_s": duration, "threads": threads, "best_wall_s": best,
+            "median_wall_s": median, "realtime_ratio_best": duration / best,
+            "realtime_ratio_median": duration / median}
+
+
+def design_time(repeat: int) -> float:
+    """Best wall time of one axis' design made afresh (each a slightly different model,
+    so that no cache of any kind answers)."""
+    axis = machine.load("model").axis("x")
+    was = design_cache.set_enabled(False)
+    try:
+        walls = []
+        for i in range(repeat + 1):
+            a = replace(axis, friction=replace(axis.friction, fc_neg=axis.friction.fc_neg
+                                               + 1e-9 * (i + 1)))
+            t0 = time.perf_counter()
+            law.design(a, Settings())
+            walls.append(time.perf_counter() - t0)
+    finally:
+        design_cache.set_enabled(was)
+    return min(walls[1:])  # the first loads the design's numba kernels
 
 
 def main() -> None:
@@ -40,27 +69,25 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--substeps", type=int, default=simulation.SUBSTEPS)
+    benchdoc.add_arguments(ap)
     args = ap.parse_args()
-    model = machine.load("model")
-    from servohil.controller import dob
-
-    t0 = time.perf_counter()
-    dob._DESIGNS.clear()
-    dob.design(model.axis("x"), "asym", 1e-3, discretisation="exact")
-    design_s = time.perf_counter() - t0
-    out = {"observer_design_s": design_s, "substeps": args.substeps, "cases": {}}
-    for name, s in {
-        "asym, delay 1, shaped quantisation (simulate's default)": Settings(),
-        "asym, delay 0, continuous torque (the seed)": Settings(delay=0, quantize="none"),
-        "none (PTC alone)": Settings(dob="none"),
-    }.items():
-        r = measure(s, args.duration, args.repeat, args.substeps)
-        out["cases"][name] = r
-        print(f"{name}: {r['realtime_ratio_best']:.0f}x real time best, "
-              f"{r['realtime_ratio_median']:.0f}x median ({args.duration:g} s simulated, "
-              f"both axes, {args.substeps} plant sub-steps/ms)")
-    print(f"observer design (Riccati table + exact discretisation, one axis): {design_s:.2f} s")
-    print(json.dumps(out))
+    out: dict = {"substeps": args.substeps, "cases": {}}
+    rows = []
+    for name, s in CASES.items():
+        for threads in (2, 1):
+            r = measure(s, args.duration, args.repeat, args.substeps, threads)
+            out["cases"][f"{name}, {threads} thread(s)"] = r
+            rows.append([name, threads, f"{r['realtime_ratio_best']:.0f}×",
+                         f"{r['realtime_ratio_median']:.0f}×"])
+    out["axis_design_s"] = design_time(3)
+    sec = benchdoc.Section(
+        "Offline loop: simulated time per wall time",
+        f"`simulation.simulate`, both axes, paper1, {args.duration:g} s simulated, "
+        f"{args.substeps} plant sub-steps per 1 ms cycle, best and median of {args.repeat}.")
+    sec.table(["controller", "threads", "real time × (best)", "(median)"], rows)
+    sec.line(f"one axis' design afresh (801-point observer gain table by doubling, its exact "
+             f"discretisation, the LQ gain): {out['axis_design_s'] * 1e3:.0f} ms")
+    sec.emit(args, out)
 
 
 if __name__ == "__main__":

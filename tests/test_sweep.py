@@ -9,7 +9,7 @@ from support.tasks import square_or_fail
 
 from servohil.commands import sweep as command
 from servohil.errors import ServohilError
-from servohil.sweep import engine, offline, spec, table
+from servohil.sweep import engine, offline, table
 
 SPEC = """
 name = "small"
@@ -31,7 +31,7 @@ quantize = ["shaped", "bogus"]
 
 
 def _spec(text: str = SPEC):
-    return spec.parse(text, "test.toml", command._machine_doc)
+    return command.from_text(text, "test.toml")
 
 
 def _csv(rows, s) -> str:

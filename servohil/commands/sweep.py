@@ -39,15 +39,20 @@ def _machine_doc(name: str) -> dict:
     return tomllib.loads(machine.load(name).text)
 
 
-def load(path: str):
-    """The specification at ``path``, its plant and model files read."""
+def from_text(text: str, source: str = "<spec>"):
+    """A specification from TOML text, its plant and model files read."""
     from servohil.sweep import spec as specmod
 
+    return specmod.parse(text, source, _machine_doc)
+
+
+def load(path: str):
+    """The specification in the file ``path``, its plant and model files read."""
     try:
         text = Path(path).read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise ServohilError(f"{path}: cannot read the sweep specification: {exc}") from None
-    return specmod.parse(text, path, _machine_doc)
+    return from_text(text, path)
 
 
 def sweep(spec, *, workers: int | None = None, scheduler: str | None = None,
