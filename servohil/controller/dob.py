@@ -257,7 +257,7 @@ def _interpolated_row(ad, bd, i, row, s, t, th, om, z, u, correction):
     return acc
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def observer_update(xhat, u, innovation, mode, gain_kind, disc_kind, fric, amd, bmd, bmgd1,
                     bmgd2, ts, poly, grid, table, ad_table, bd_table) -> None:
     """x̂ ← A_Ld(ω̂) x̂ + B_Ld u + K_Ld(ω̂) (θ − θ̂), eq. (13), in place."""

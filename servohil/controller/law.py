@@ -156,7 +156,7 @@ def _quantize(c, quantum, shaped, qerr, tmax) -> float:
     return q
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def law_step(theta, k, xhat, pend, qerr, out, u0, x0, flq, r, tmax, delay, quantum, shaped,
              mode, gain_kind, disc_kind, fric, amd, bmd, bmgd1, bmgd2, ts, poly, grid, table,
              ad_table, bd_table) -> float:

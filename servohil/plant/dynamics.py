@@ -20,6 +20,10 @@ static levels), an added table mass (in Jt), an encoder reading error, and a two
 model (compliance: spring and damper between motor and table; backlash: a dead band in
 that coupling), where the friction acts on the table side and the encoder reads the
 motor.  These are our additions; the seed's plant is rigid.
+
+The kernels are inlined into their callers (numba ``inline="always"``: a loop is one
+function, not a call per term); the two-mass rates and the delay's history lookup, off
+the default path, stay calls to keep the first compile short.
 """
 
 from __future__ import annotations
@@ -137,7 +141,7 @@ def coupling_torque(dtheta: float, domega: float, p) -> float:
     return 0.0
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _two_mass_rates(thm, omm, thl, oml, z, torque, p, tab):
     """(motor accel, load accel, F, a) of the two-mass axis."""
     jl = p[LOAD_SHARE] * p[JT]
@@ -149,7 +153,7 @@ def _two_mass_rates(thm, omm, thl, oml, z, torque, p, tab):
     return acc_m, acc_l, f, a
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _command_at(state, tau):
     """The command acting at plant time τ: the newest one started at or before τ."""
     best_t = -np.inf
