@@ -1,7 +1,7 @@
 """Whole-process wall time of the everyday commands, against importing numpy and scipy.linalg.
 
 Run: ``.venv/bin/python bench/startup.py [--repeat N] [--no-long] [--markdown]``.  Each
-command runs as a fresh process (the console script beside this interpreter) with the
+command runs as a fresh process (``python -m servohil``) with the
 design cache in a temporary directory: *cold* runs start with it empty, *warm* ones after
 a run filled it.  Each figure is the median of ``--repeat`` runs and also a ratio to
 ``python -c "import numpy, scipy.linalg"`` timed in the same run, so that loads and
@@ -29,8 +29,7 @@ BASELINE = "python -c 'import numpy, scipy.linalg'"
 
 
 def _servohil() -> list[str]:
-    script = os.path.join(os.path.dirname(sys.executable), "servohil")
-    return [script] if os.path.exists(script) else [sys.executable, "-m", "servohil"]
+    return [sys.executable, "-m", "servohil"]  # as bench/runs.py starts it
 
 
 def _time(argv: list[str], env: dict[str, str]) -> float:
