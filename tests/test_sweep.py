@@ -128,3 +128,27 @@ def test_the_command_writes_the_table_the_plot_and_the_summary(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "servohil", "sweep", str(tmp_path / "no.toml")],
                          capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.slow
+@pytest.mark.subprocess
+def test_many_logs_diagnosed_through_the_engine(tmp_path):
+    """A directory of runs: each log diagnosed on the pool, an unreadable one its own error,
+    the claimed effects counted over the rest."""
+    from servohil.sweep import logs
+
+    for name in ("a", "b"):
+        r = subprocess.run([sys.executable, "-m", "servohil", "run", "--clock", "lockstep",
+                            "--duration", "2", "--reference", "paper2", "--log-dir",
+                            str(tmp_path / name)], capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, r.stderr
+    (tmp_path / "c").mkdir()
+    (tmp_path / "c" / "controller.mcap").write_bytes(b"not an mcap")
+    found = logs.run_logs(tmp_path)
+    assert [p.name for p in found] == ["a", "b", "c"]
+    out = logs.diagnose_all(found, workers=2)
+    assert [o.error is None for o in out] == [True, True, False]
+    counts = logs.claimed_counts(out)
+    assert counts["logs"] == 3 and counts["diagnosed"] == 2 and list(counts["failed"]) == [2]
+    assert all(c["logs"] <= 2 for c in counts["claimed"])
+    assert out[0].value["settings"]["log"].endswith("controller.mcap")
