@@ -1,63 +1,100 @@
-"""Time and peak memory of `diagnose` on a long two-axis log (issue 5: 10 min in <= 30 s).
+"""Time and peak memory of `servohil diagnose` on a long two-axis log, as a user runs it.
 
-Run: ``.venv/bin/python bench/diagnose.py [--duration S] [--iterate N]``.  The log is the
-offline loop (counts and commands only, as `logs.measurement_from_log` gives them) of a plant
-with a load torque on X and cogging on Y against the shipped model, on a ±3 rad sweep;
-the kernels are compiled on a short run first.  Peak memory is the process' maximum
-resident set (ru_maxrss) before and after.
+Run: ``.venv/bin/python bench/diagnose.py [--duration S] [--markdown]``.  The log: the
+offline loop (which a lockstep run reproduces bit for bit) of a plant with a load torque on
+X and cogging on Y against the shipped model, on slow sines (x 3 sin(2πt/10),
+y 1.5 sin(2πt/7) rad), written as a controller log by `servohil import` from its counts and
+commands.  Timed: the whole process `servohil diagnose LOG --model model --json`, after
+one short run that leaves the numba kernels compiled in their cache; peak memory is the
+child's maximum resident set.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
+import benchdoc
 import numpy as np
 
 from servohil import simulation
-from servohil.analysis.diagnose import Options, diagnose
-from servohil.analysis.measurement import Measurement
 from servohil.controller import references
 from servohil.controller.law import Settings
 from servohil.plant import machine
+from servohil.telemetry.importer import import_log
 
 HIDDEN = ('\n[[axes.x.effects]]\ntype = "load_torque"\ntorque = 0.002\n'
           '\n[[axes.y.effects]]\ntype = "cogging"\namplitude = [0.001]\nharmonic = [6.0]\n'
           'phase = [0.5]\n')
 
 
-def log_of(duration: float) -> Measurement:
+def write_log(duration: float, directory: Path) -> Path:
+    """The run directory of a `duration`-second log of the hidden-effect plant."""
     model = machine.load("model")
     plant = machine.parse(model.text + HIDDEN)
     t = np.arange(0, duration + 1, 0.01)
-    ref = references.Table(name="sweep", t=t, xy=np.column_stack(
+    ref = references.Table(name="sines", t=t, xy=np.column_stack(
         [3 * np.sin(2 * np.pi * t / 10), 1.5 * np.sin(2 * np.pi * t / 7)]))
     run = simulation.simulate(plant, model, ref, {n: Settings() for n in ("x", "y")}, duration)
-    return Measurement.from_run(run, model)
+    n = run.axes["x"].t.size
+    cols = [np.arange(n) * 1e-3]
+    for a in ("x", "y"):
+        cols += [run.axes[a].data["counts"], run.axes[a].data["command"]]
+    csv = directory / "log.csv"
+    np.savetxt(csv, np.column_stack(cols), delimiter=",", fmt="%.10g",
+               header="t,x_counts,x_torque_nm,y_counts,y_torque_nm", comments="")
+    out = directory / f"run{duration:g}"
+    import_log(str(csv), model, str(out))
+    return out
 
 
-def rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+def diagnose_process(log: Path) -> tuple[float, dict]:
+    """(wall seconds, JSON) of `servohil diagnose LOG --model model --json` in a child."""
+    t0 = time.perf_counter()
+    r = subprocess.run([sys.executable, "-m", "servohil", "diagnose", str(log), "--model",
+                        "model", "--json", "--no-progress"], capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if r.returncode != 0:
+        raise SystemExit(f"bench/diagnose.py: diagnose failed: {r.stderr.strip()[-300:]}")
+    return wall, json.loads(r.stdout)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=600.0)
-    ap.add_argument("--iterate", type=int, default=2)
+    benchdoc.add_arguments(ap)
     args = ap.parse_args()
-    diagnose(log_of(5.0), Options(iterate=1))  # compile the kernels
-    meas = log_of(args.duration)
-    before = rss_mb()
-    t0 = time.perf_counter()
-    d = diagnose(meas, Options(iterate=args.iterate))
-    wall = time.perf_counter() - t0
-    print(json.dumps({"log_s": args.duration, "axes": len(meas.axes), "iterate": args.iterate,
-                      "diagnose_s": round(wall, 2), "peak_rss_mb_before": round(before),
-                      "peak_rss_mb": round(rss_mb()),
-                      "added": [f"{f.effect} ({f.axis})" for f in d.added],
-                      "waterfall_mnm": [round(w["torque_rms_mnm"], 4) for w in d.waterfall()]}))
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        diagnose_process(write_log(5.0, tmp))  # the kernels compiled into their cache
+        log = write_log(args.duration, tmp)
+        wall, out = diagnose_process(log)
+    rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    s = out["settings"]
+    data = {"log_s": args.duration, "process_s": round(wall, 2),
+            "analysis_s": round(out["seconds"], 2), "peak_rss_mb": round(rss),
+            "analysed_s": s["analysed_s"], "segments": len(s["segments_s"]),
+            "claims": out["claims"],
+            "waterfall_mnm": [round(w["torque_rms_mnm"], 4) for w in out["waterfall"]],
+            "load": os.getloadavg()[0]}
+    sec = benchdoc.Section(
+        "diagnose: a 10-minute two-axis log, whole process",
+        f"`servohil diagnose LOG --model model --json` on a {args.duration:g} s log (load "
+        "torque on x, cogging on y, slow sines), the numba kernels already in their cache.")
+    sec.table(["log", "analysed", "whole process", "of which analysis", "peak RSS", "claims"],
+              [[f"{args.duration:g} s", f"{s['analysed_s']:g} s in {len(s['segments_s'])} "
+                "segments", f"{wall:.1f} s", f"{out['seconds']:.1f} s", f"{rss:.0f} MB",
+                ", ".join(out["claims"]) or "none"]])
+    sec.line("torque residual after each round [mN·m]: "
+             + " → ".join(f"{w:.4f}" for w in data["waterfall_mnm"]))
+    sec.emit(args, data)
 
 
 if __name__ == "__main__":

@@ -1,155 +1,131 @@
-"""diagnose on the offline loop: a plant WITH a hidden effect, a model WITHOUT it.
+"""The analysis' parts on the offline loop: the reconstructed motion against the
+emulator's truth, the residual at the floor, the statistics, the long-log segments.
 
-Only counts and commands reach the analysis (`Measurement.from_run`), as on the bus.
-Each case checks that the true effect is named first on the right axis, its main
-parameter within 15 % of the truth, a held-out reduction of at least 0.5, and that the
-model written with the finding leaves at most half the squared error.
+The truth (the plant's bristle state, recorded by the offline loop) is used here to check
+the analysis, never by it: only counts and commands reach `diagnose`.
 """
 
-import itertools
 import math
 
 import numpy as np
 import pytest
+from support import battery
 
 from servohil import simulation
+from servohil.analysis import stats
+from servohil.analysis.confounding import information_condition
 from servohil.analysis.diagnose import Options, diagnose
 from servohil.analysis.measurement import Measurement
+from servohil.analysis.motion import reconstruct
+from servohil.analysis.residual import residual
 from servohil.controller import references
 from servohil.controller.law import Settings, default_dob
 from servohil.plant import machine
 
-DURATION = 8.0
+
+def _offline(plant_text: str, ref, duration: float, model: str = "model"):
+    m = machine.load(model)
+    settings = {n: Settings(dob=default_dob(m.axis(n))) for n in m.axes}
+    run = simulation.simulate(machine.parse(plant_text), m, ref, settings, duration)
+    return run, Measurement.from_run(run, m)
 
 
-def sweep(amplitude: float, period: float, t_end: float = DURATION + 1) -> references.Table:
-    """x: A·sin(2πt/T), y: A/2·sin(2πt/0.7T) [rad] (the PTC needs |ω| <= 2 rad/s)."""
-    t = np.arange(0, t_end, 0.01)
-    xy = np.column_stack([amplitude * np.sin(2 * np.pi * t / period),
-                          0.5 * amplitude * np.sin(2 * np.pi * t / (0.7 * period))])
-    return references.Table(name="sweep", t=t, xy=xy)
+@pytest.fixture(scope="module")
+def paper1_itself():
+    model = machine.load("model")
+    return _offline(model.text, references.get("paper1"), 30.0)
 
 
-TRAVEL = sweep(3.0, 10.0)  # ±3 rad: angle-periodic and position effects
-SHAKE = sweep(0.05, 0.2)  # 5 Hz, ±40 rad/s²: inertia
-
-
-def effect(axis: str, body: str) -> str:
-    return f"\n[[axes.{axis}.effects]]\n{body}\n"
-
-
-def measure(plant_text: str, model: machine.Machine, ref, duration: float = DURATION):
-    plant = machine.parse(plant_text, "hidden-plant")
-    settings = {n: Settings(dob=default_dob(model.axis(n))) for n in ("x", "y")}
-    run = simulation.simulate(plant, model, ref, settings, duration)
-    return Measurement.from_run(run, model)
-
-
-def _model(name):
-    return machine.load(name)
-
-
-CASES = {
-    "load_torque": ("model", effect("x", 'type = "load_torque"\ntorque = 0.002'), TRAVEL,
-                    "x", "torque", 0.002),
-    "cogging": ("model", effect("y", 'type = "cogging"\namplitude = [0.001]\n'
-                                'harmonic = [6.0]\nphase = [0.5]'), TRAVEL,
-                "y", "amplitude", 0.001),
-    "torque_gain": ("model", effect("x", 'type = "torque_gain"\ngain = 0.9'), TRAVEL,
-                    "x", "gain", 0.9),
-    "inertia": ("model", effect("x", 'type = "inertia"\nadded_mass = 20.0'), SHAKE,
-                "x", "added_mass", 20.0),
-    "viscous": ("model", "viscous", TRAVEL, "x", "sigma2", 2500.0),
-    "position_friction": ("model", effect("x", 'type = "position_friction"\n'
-                                          'position = [-0.001, 0.001]\nscale = [0.8, 1.3]'),
-                          TRAVEL, "x", "scale", None),
-    "asymmetric_friction": ("model_sym", "plant", TRAVEL, "x", "fs_neg", 27.0),
-}
-
-
-def _plant_text(model: machine.Machine, spec: str) -> str:
-    if spec == "plant":
-        return machine.load("plant").text
-    if spec == "viscous":  # σ2 of the x axis only
-        return model.text.replace("sigma2 = 1083.0", "sigma2 = 2500.0", 1)
-    return model.text + spec
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("name", list(CASES))
-def test_hidden_effect_named_and_error_falls(name):
-    model_name, spec, ref, axis, param, truth = CASES[name]
-    model = _model(model_name)
-    meas = measure(_plant_text(model, spec), model, ref)
-    d = diagnose(meas)
-    top = d.added[0] if d.added else d.rounds[0].findings[0]
-    assert (top.effect, top.axis) == (name, axis), [f.describe() for f in d.rounds[0].findings]
-    assert top.significant
-    key, value, _sigma = top.main
-    if name == "position_friction":  # the largest departure, against the true line
-        key, i = key.rstrip("]").split("[")
-        truth = float(np.interp(top.params["position"][int(i)], [-0.001, 0.001], [0.8, 1.3]))
-    assert key == param
-    assert value == pytest.approx(truth, rel=0.15)
-    assert top.reduction >= 0.5
-    written = machine.parse(machine.dumps(d.model), "written")
-    again = diagnose(meas.with_model(written))
-    before = d.waterfall()[0]["torque_rms_mnm"]
-    after = again.waterfall()[0]["torque_rms_mnm"]
-    assert 1 - (after / before) ** 2 >= 0.5
-    assert not any(f.significant and f.effect == name and f.axis == axis
-                   for f in again.rounds[0].findings)
-
-
-def test_identical_plant_claims_nothing():
-    model = _model("model")
-    d = diagnose(measure(model.text, model, TRAVEL))
-    assert not any(f.significant for f in d.rounds[0].findings)
-    assert not d.added
-    assert not d.unexplained["structured"]
-    out = d.to_json()
-    assert set(out["baseline"]) >= {"prediction_rms_counts", "torque_rms_mnm", "fit_percent"}
-    for f in out["findings"]:
-        assert set(f) >= {"effect", "axis", "params", "reduction", "significant"}
-
-
-def test_backlash_is_left_unexplained():
-    """No candidate models a dead band: nothing is claimed, the residual is reported."""
-    model = _model("model")
-    d = diagnose(measure(model.text + effect("x", 'type = "backlash"\nwidth = 0.002'),
-                         model, TRAVEL))
-    assert not any(f.significant for f in d.rounds[0].findings)
-    u = d.unexplained
-    assert u["structured"] and u["axes"]["x"]["structured"]
-    assert u["axes"]["x"]["torque_rms_mnm"] > 3 * u["axes"]["y"]["torque_rms_mnm"]
-    assert u["axes"]["x"]["spectrum_peaks_hz"]
-
-
-def test_two_hidden_effects_iterate_waterfall():
-    model = _model("model")
-    text = model.text + effect("x", 'type = "load_torque"\ntorque = 0.002') + effect(
-        "y", 'type = "cogging"\namplitude = [0.001]\nharmonic = [6.0]\nphase = [0.5]')
-    d = diagnose(measure(text, model, TRAVEL), Options(iterate=3))
-    found = {(f.effect, f.axis) for f in d.added}
-    assert {("load_torque", "x"), ("cogging", "y")} <= found
-    w = [s["torque_rms_mnm"] for s in d.waterfall()]
-    assert len(w) >= 3
-    drops = [1 - b / a for a, b in itertools.pairwise(w)][:2]
-    assert all(x > 0.1 for x in drops), w
-    assert w[2] < 0.5 * w[0]
+def test_the_bristle_state_follows_the_truth_through_reversals(paper1_itself):
+    """The stiff pre-sliding: one count of table travel is worth ~0.07 mN·m of friction
+    torque, and the sub-count vibration the quantised torque excites decides the
+    bristles' hysteresis; the reconstructed z stays within a tenth of a count."""
+    run, meas = paper1_itself
+    axis = meas.model.axis("x")
+    sig = meas.signals("x", 50.0)
+    p, tab = axis.kernel_params()
+    res = residual(sig, axis, reconstruct(sig.measured, sig.applied, sig.dt, p, tab))
+    m = sig.mask & res.determined
+    count_m = axis.screw_constant * 2 * math.pi / axis.encoder_counts  # table travel
+    z_err = res.z[m] - run.axes["x"].data["z"][m]
+    assert np.sqrt(np.mean(z_err**2)) < 0.1 * count_m  # was 3.8 counts
+    rms, peak = np.sqrt(np.mean(res.r[m] ** 2)), np.abs(res.r[m]).max()
+    assert rms < 0.005e-3 and peak < 0.03e-3, (rms, peak)  # N m; was 0.26 / 1.6 mN·m
 
 
 def test_measurement_alignment():
     """u_k = c_{k-1}: the torque acting during [k, k+1) is the previous cycle's command."""
-    model = _model("model")
-    meas = measure(model.text, model, TRAVEL, duration=1.0)
+    model = machine.load("model")
+    _run, meas = _offline(model.text, references.get("paper2"), 1.0)
     a = meas.axes["x"]
     assert a.applied[0] == 0 and np.array_equal(a.applied[1:], a.command[:-1])
     assert math.isclose(meas.ts, 1e-3)
 
 
+def test_a_long_log_is_analysed_on_segments_with_the_same_answer():
+    case = battery.case("load x, sines")
+    meas = battery.measure(case, duration=80.0)
+    d = diagnose(meas, Options(analysed_s=30.0, segment_s=10.0))
+    out = d.to_json()["settings"]
+    assert len(out["segments_s"]) == 3 and out["analysed_s"] == pytest.approx(30.0)
+    assert [(f.effect, f.axis) for f in d.added] == [("load_torque", "x")]
+    assert d.added[0].params["torque"] == pytest.approx(0.002, rel=0.01)
+
+
+def test_information_condition_names_what_a_run_cannot_separate():
+    """The excitation's figure of merit: on slow sines the torque needed is nearly all
+    friction, so a torque gain and the friction levels are nearly one direction; a shake
+    adds inertia torque and separates them."""
+    model = machine.load("model")
+    slow = battery.measure(battery.case("model itself, sines"), duration=6.0)
+    shaken = battery.measure(battery.case("model itself, shaken"), duration=6.0)
+    a, b = information_condition(slow), information_condition(shaken)
+    for info in (a, b):
+        assert set(info) == {"x", "y"}
+        assert {"condition", "columns", "least_separable", "smallest_claimable"} <= set(
+            info["x"])
+    assert a["x"]["smallest_claimable"]["added_mass"] > 5 * b["x"]["smallest_claimable"][
+        "added_mass"]
+    assert model.axes
+
+
+def test_hac_intervals_hold_on_correlated_noise():
+    """The sandwich with Andrews' bandwidth on AR(1) errors: the 95 % interval of a mean
+    holds the truth about 95 % of the time, where the i.i.d. formula would not."""
+    rng = np.random.default_rng(7)
+    hits = naive = 0
+    trials = 300
+    for _ in range(trials):
+        e = np.empty(2000)
+        e[0] = rng.normal()
+        for k in range(1, e.size):
+            e[k] = 0.9 * e[k - 1] + rng.normal()
+        x = np.ones((e.size, 1))
+        beta = float(e.mean())
+        cov, dof = stats.hac(x, e - beta)
+        t = stats.t_quantile(0.95, dof)
+        hits += abs(beta) <= t * math.sqrt(cov[0, 0])
+        naive += abs(beta) <= 1.96 * e.std() / math.sqrt(e.size)
+    assert hits / trials >= 0.9
+    assert naive / trials < 0.6
+
+
+def test_backlash_is_left_unexplained():
+    """No candidate models a dead band: nothing is claimed for it, its residual is
+    reported as structure on its axis."""
+    model = machine.load("model")
+    ref = battery.REFERENCES["sines"][0](8.0)
+    _run, meas = _offline(model.text + battery.effect("x", 'type = "backlash"\nwidth = 0.002'),
+                          ref, 8.0)
+    d = diagnose(meas)
+    assert not d.written or all(f.axis == "x" for f in d.added)
+    u = d.unexplained
+    assert u["structured"] and u["axes"]["x"]["structured"]
+    assert not u["axes"]["y"]["structured"]
+
+
 def test_progress_bar_on_stderr(capsys):
-    model = _model("model")
-    diagnose(measure(model.text, model, TRAVEL, duration=2.0), Options(progress=True))
+    meas = battery.measure(battery.case("model itself, sines"), duration=2.0)
+    diagnose(meas, Options(progress=True))
     err = capsys.readouterr().err
     assert "diagnose [" in err and "100%" in err

@@ -80,7 +80,7 @@ def test_diagnose_text_iterate_rerun(run_dir, tmp_path, capsys):
     rc, out, err = _diagnose(capsys, run_dir, "--iterate", "2", "--rerun-save", rrd)
     assert rrd.stat().st_size > 1000
     assert rc == 0, err
-    assert "waterfall:" in out and "load_torque (x)" in out
+    assert "waterfall" in out and "load_torque (x)" in out and "CLAIMED" in out
     assert "negative lags" in out  # the closed-loop warning
 
 

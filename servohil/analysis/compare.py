@@ -1,9 +1,12 @@
 """Compare: the model driven by the recorded torque against the measured motion.
 
-- simulation: the model's plant kernel (`plant.dynamics.advance`, as the emulator runs
-  it) from rest, fed the torque the drive applied, u_k = c_{k−1};
-- k-step-ahead prediction: from the measured state at k (smoothed θ, ω; the model's
-  bristle state along the measured motion) H cycles ahead with the recorded torque;
+- k-step-ahead prediction: from the reconstructed state at k (`motion`: θ̂, ω̂; the
+  model's bristle state along the motion) H cycles ahead with the recorded torque,
+  compared with the reading at k + H;
+- windowed simulation: the same over windows of ``WINDOW_S``, the error taken along the
+  whole window (a friction axis fed the torque of a closed loop drifts without bound
+  from rest, so a free run says little about the model; the free run from rest is
+  still given, ``simulation_*``);
 - fit % as MATLAB's ``compare``: 100·(1 − ‖y − ŷ‖/‖y − mean y‖), RMS in counts;
 - residual tests as MATLAB's ``resid``: autocorrelation of the torque residual and its
   cross-correlation with the input, with 99 % bounds ±2.58/√N, on the residual
@@ -18,15 +21,19 @@ import numpy as np
 from numba import njit
 
 from servohil.analysis import stats
+from servohil.analysis.motion import Motion
 from servohil.analysis.residual import Residual, Signals
 from servohil.plant import dynamics
+from servohil.plant import params as P
 from servohil.plant.machine import Axis
 
 CLOSED_LOOP_WARNING = ("closed-loop data: the torque depends on past errors, so residual and "
                        "input correlate at negative lags (input after residual) even for a "
                        "perfect model; read only the lags >= 0")
-PREDICTION_NSUB = 2  # plant sub-steps per cycle in simulation and predictions (exact
-# bristles, RK2 at 0.5 ms: the pre-sliding mode at |hλ| ≈ 0.4)
+PREDICTION_NSUB = 5  # plant sub-steps per cycle in simulation and predictions
+WINDOW_S = 0.2  # windowed simulation
+MAX_STARTS = 2000  # k-step predictions per evaluation
+MAX_WINDOWS = 100
 
 
 @njit(cache=True, nogil=True)
@@ -40,7 +47,10 @@ def _simulate(u, ts, nsub, p, tab, out):
 
 
 @njit(cache=True, nogil=True)
-def _predict(theta, omega, z, u, starts, horizon, ts, nsub, p, tab, out):
+def _paths(theta, omega, z, u, meas, starts, horizon, ts, nsub, p, tab, end_err, path_sse,
+           path_n):
+    """From each start: the reading error at the end and the summed squared reading
+    error along the path (NaN readings skipped)."""
     for j in range(starts.size):
         k = starts[j]
         state = np.zeros(dynamics.STATE_SIZE)
@@ -55,9 +65,25 @@ def _predict(theta, omega, z, u, starts, horizon, ts, nsub, p, tab, out):
         state[0] = state[3] = theta[k]
         state[1] = state[4] = omega[k]
         state[2] = z[k]
+        sse = 0.0
+        cnt = 0
+        e = np.nan
         for m in range(k, k + horizon):
             dynamics.advance(state, u[m], ts, nsub, p, tab)
-        out[j] = state[0]
+            y = meas[m + 1]
+            if not np.isnan(y):
+                th = state[0]
+                for i in range(tab.shape[0]):
+                    if tab[i, 0] == P.TAB_ENCODER:
+                        th += tab[i, 1] * math.sin(tab[i, 2] * state[0] + tab[i, 3])
+                e = y - th
+                sse += e * e
+                cnt += 1
+            else:
+                e = np.nan
+        end_err[j] = e
+        path_sse[j] = sse
+        path_n[j] = cnt
 
 
 def fit_percent(y: np.ndarray, yhat: np.ndarray) -> float:
@@ -66,23 +92,53 @@ def fit_percent(y: np.ndarray, yhat: np.ndarray) -> float:
 
 
 def simulation(axis: Axis, applied: np.ndarray, ts: float) -> np.ndarray:
-    """θ [rad] of the model from rest, driven by the applied torque."""
+    """θ [rad] of the model from rest, driven by the applied torque (two sub-steps a
+    cycle: a free run drifts away from the motion anyway)."""
     p, tab = axis.kernel_params()
     out = np.empty(applied.size)
-    _simulate(np.ascontiguousarray(applied, dtype=np.float64), ts, PREDICTION_NSUB, p, tab, out)
+    _simulate(np.ascontiguousarray(applied, dtype=np.float64), ts, 2, p, tab, out)
     return out
 
 
-def prediction(axis: Axis, sig: Signals, res: Residual, applied: np.ndarray, horizon: int,
-               max_starts: int = 20_000) -> tuple[np.ndarray, np.ndarray]:
-    """(end indices, predicted θ there) of H-step predictions from the masked samples."""
+def starts_in(mask: np.ndarray, horizon: int, lo: int, hi: int, count: int) -> np.ndarray:
+    """Up to ``count`` evenly spread starts k in [lo, hi − horizon) whose whole path
+    k..k+horizon is masked-in (no gap, cut or end on the way)."""
+    c = np.concatenate([[0], np.cumsum(~mask)])
+    k = np.arange(lo, max(hi - horizon - 1, lo))
+    ok = k[c[k + horizon + 1] - c[k] == 0]
+    if ok.size == 0:
+        return ok.astype(np.int64)
+    return ok[:: max(1, -(-ok.size // count))].astype(np.int64)
+
+
+def paths(axis: Axis, motion: Motion, z: np.ndarray, sig: Signals, starts: np.ndarray,
+          horizon: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(end error, path SSE, path samples) [rad, rad², 1] of predictions from ``starts``."""
     p, tab = axis.kernel_params()
-    ok = np.flatnonzero(sig.mask[: sig.n - horizon])
-    starts = ok[:: max(1, -(-ok.size // max_starts))].astype(np.int64)
-    out = np.empty(starts.size)
-    _predict(sig.theta_f, sig.omega, res.z, np.ascontiguousarray(applied, dtype=np.float64),
-             starts, horizon, sig.ts, PREDICTION_NSUB, p, tab, out)
-    return starts + horizon, out
+    end = np.empty(starts.size)
+    sse = np.empty(starts.size)
+    cnt = np.empty(starts.size, np.int64)
+    _paths(motion.theta, motion.omega, np.ascontiguousarray(z), sig.applied, sig.measured,
+           starts, horizon, sig.ts, PREDICTION_NSUB, p, tab, end, sse, cnt)
+    return end, sse, cnt
+
+
+def prediction_errors(axis: Axis, motion: Motion, z: np.ndarray, sig: Signals,
+                      horizon: int, lo: int = 0, hi: int | None = None,
+                      max_starts: int = MAX_STARTS, max_windows: int = MAX_WINDOWS,
+                      mask: np.ndarray | None = None) -> dict:
+    """k-step and windowed-simulation squared errors [rad²] from starts in [lo, hi)."""
+    hi = sig.n if hi is None else hi
+    mask = sig.mask if mask is None else mask
+    window = max(round(WINDOW_S / sig.ts), horizon)
+    ks = starts_in(mask, horizon, lo, hi, max_starts)
+    e, _s, _c = paths(axis, motion, z, sig, ks, horizon)
+    e = e[np.isfinite(e)]
+    ws = starts_in(mask, window, lo, hi, max_windows)
+    ws = ws[np.concatenate([[True], np.diff(ws) >= window])] if ws.size else ws
+    _e, s, c = paths(axis, motion, z, sig, ws, window)
+    return {"kstep_sse": float(e @ e), "kstep_n": int(e.size),
+            "window_sse": float(s.sum()), "window_n": int(c.sum())}
 
 
 def resid_tests(r: np.ndarray, u: np.ndarray, mask: np.ndarray, fc: float, ts: float,
@@ -108,19 +164,27 @@ def resid_tests(r: np.ndarray, u: np.ndarray, mask: np.ndarray, fc: float, ts: f
             "warning": CLOSED_LOOP_WARNING}
 
 
-def compare(axis: Axis, sig: Signals, res: Residual, applied: np.ndarray, counts_per_rad: float,
+def compare(axis: Axis, sig: Signals, res: Residual, counts_per_rad: float,
             horizon: int) -> dict:
     """The compare figures of one axis (counts, mN·m, fit %)."""
-    sim = simulation(axis, applied, sig.ts)
-    m = sig.mask
+    sim = simulation(axis, sig.applied, sig.ts)
+    m = sig.mask if res.determined is None else sig.mask & res.determined
     y = sig.theta
-    ends, pred = prediction(axis, sig, res, applied, horizon)
-    e_pred = (y[ends] - pred) * counts_per_rad
+    ks = starts_in(m, horizon, 0, sig.n, MAX_STARTS)
+    e, _s, _c = paths(axis, res.motion, res.z, sig, ks, horizon)
+    ok = np.isfinite(e)
+    ends = ks[ok] + horizon
+    e_pred = e[ok] * counts_per_rad
+    pred = y[ends] - e[ok]
+    dy = (y[ends] - res.motion.theta[ends - horizon]) * counts_per_rad
+    pe = prediction_errors(axis, res.motion, res.z, sig, horizon, mask=m)
     e_sim = (y[m] - sim[m]) * counts_per_rad
-    dy = (y[ends] - sig.theta_f[ends - horizon]) * counts_per_rad
     return {
         "simulation_rms_counts": float(np.sqrt(np.mean(e_sim**2))),
         "simulation_fit_percent": fit_percent(y[m], sim[m]),
+        "window_simulation_rms_counts": math.sqrt(pe["window_sse"] / max(pe["window_n"], 1))
+        * counts_per_rad,
+        "window_s": WINDOW_S,
         "prediction_horizon_cycles": horizon,
         "prediction_rms_counts": float(np.sqrt(np.mean(e_pred**2))),
         "prediction_fit_percent": fit_percent(y[ends], pred),

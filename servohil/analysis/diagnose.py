@@ -1,11 +1,23 @@
-"""`servohil diagnose`: compare, locate, explain, add, and the waterfall of the error.
+"""`servohil diagnose`: compare, locate, explain, and claim one effect at a time.
 
-One round: per axis the model's torque residual and compare figures, every candidate of
-every axis fitted and scored (`explain`); the best claimed finding is added to the model
-and, with ``iterate`` > 1, the next round starts from that model (greedy).  The
-waterfall is the error after each addition; what is left after the last round is
-located and reported as ``unexplained``.  The signals (smoothing, derivatives) do not
-depend on the model and are computed once.
+Per axis the motion is reconstructed with the model (`motion`), the torque residual
+computed along it (`residual`), and every candidate of the catalogue fitted, cross-
+validated and tested on it (`explain`).  Claims are made by forward selection: the
+best candidate that passes every test is added to the model, the residual of its axis
+is recomputed with it, and the next claim must pass the same tests on what is left;
+selection stops when none does.  A candidate is claimed only when
+
+- its fit is validated on every held-out time block and significant (HAC Wald test,
+  Bonferroni over the candidates and harmonics tried),
+- it removes at least ``min_reduction`` of the held-out squared residual and explains
+  more than `explain.FLOOR_FACTOR` times this run's noise floor (`floor`),
+- no other candidate explains the same part of the residual (`confounding`), and
+- the model with it, refitted without each time block, predicts that block better,
+  both k steps ahead and over windowed simulations (`compare`).
+
+The last model's claims are refitted jointly (`confounding.joint_fit`): their values
+and 95 % intervals are the joint ones.  An axis whose prediction the written model
+would make worse gets none of its claims written.
 """
 
 from __future__ import annotations
@@ -19,23 +31,32 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy import signal as sps
 
+from servohil import threadlimit
 from servohil.analysis import compare as cmp
-from servohil.analysis import explain, locate
-from servohil.analysis.candidates import NOT_CANDIDATES, Context, candidates, context
+from servohil.analysis import confounding, explain, floor, locate
+from servohil.analysis import motion as motion_mod
+from servohil.analysis import residual as res_mod
+from servohil.analysis.candidates import NOT_CANDIDATES, Context, ProfileC, candidates, context
 from servohil.analysis.measurement import Measurement
-from servohil.analysis.residual import DEFAULT_BANDWIDTH_HZ, Signals, signals
-from servohil.plant.machine import Machine
+from servohil.analysis.residual import DEFAULT_BANDWIDTH_HZ, Signals
+from servohil.plant.machine import Axis, Machine
+
+MAX_CLAIMS = 6
+WARM_UP_S = 1.0  # friction integrated this long before a held-out block's predictions
 
 
 @dataclass
 class Options:
     bandwidth: float = DEFAULT_BANDWIDTH_HZ
     horizon: int = 10  # cycles of the k-step-ahead prediction
-    iterate: int = 1
+    iterate: int = MAX_CLAIMS  # most claims the forward selection makes
     alpha: float = explain.ALPHA
     min_reduction: float = explain.MIN_REDUCTION
-    min_torque: float = explain.MIN_TORQUE
     folds: int = explain.FOLDS
+    observer_hz: float = motion_mod.BANDWIDTH_HZ
+    substeps: int = motion_mod.SUBSTEPS
+    analysed_s: float = 60.0  # a longer log is analysed on segments of it, this long in all
+    segment_s: float = 10.0
     progress: bool = False
 
 
@@ -69,7 +90,8 @@ class Round:
     model: Machine
     contexts: dict[str, Context]
     figures: dict[str, dict]  # per axis compare figures
-    findings: list[explain.Finding]
+    findings: list[explain.Finding]  # every candidate fitted, claimable first
+    n_tried: int = 0
 
 
 @dataclass
@@ -77,49 +99,73 @@ class Diagnosis:
     measurement: Measurement
     signals: dict[str, Signals]
     rounds: list[Round]
-    added: list[explain.Finding]
+    added: list[explain.Finding]  # the claims, in the order they were made
     final: Round
     unexplained: dict
     located: dict[str, dict]  # per axis, of the first round's residual
     options: Options
     seconds: float = 0.0
     extra: dict = field(default_factory=dict)
+    floors: dict[str, float] = field(default_factory=dict)  # N m RMS per axis
+    confounded: list[dict] = field(default_factory=list)
+    joint: dict = field(default_factory=dict)
+    unobservable: list[dict] = field(default_factory=list)
+    information: dict = field(default_factory=dict)
+    written: Machine | None = None
+    withheld: list[dict] = field(default_factory=list)  # claims not written, and why
+    steps: list[list] = field(default_factory=list)  # the claims made in each round
+    segments: list = field(default_factory=list)  # cycles analysed, when the log was cut
 
     @property
     def model(self) -> Machine:
-        """The model with every added finding."""
-        return self.final.model
+        """The model to write: the claims added, except those of an axis whose prediction
+        they would make worse."""
+        return self.written or self.final.model
 
     def waterfall(self) -> list[dict]:
-        """Errors of the model after 0, 1, ... additions (round i has i findings added)."""
-        steps = [None, *self.added]
-        return [{"added": None if f is None else f"{f.effect} ({f.axis})", **_errors(r.figures)}
-                for f, r in zip(steps, self.rounds, strict=True)]
+        """Errors of the model after each round of claims (round 0: the model as given)."""
+        steps = [None, *self.steps]
+        return [{"added": None if s is None else ", ".join(f"{f.effect} ({f.axis})" for f in s),
+                 **_errors(r.figures)} for s, r in zip(steps, self.rounds, strict=True)]
 
     def to_json(self) -> dict:
         base = _errors(self.rounds[0].figures)
         findings = [f.to_json() for f in self.added]
         seen = {(f.effect, f.axis) for f in self.added}
-        findings += [f.to_json() for f in self.rounds[-1].findings
+        findings += [f.to_json() for f in self.final.findings
                      if (f.effect, f.axis) not in seen]
         return {
             "baseline": base,
             "findings": findings,
+            "claims": [f"{f.effect} ({f.axis})" for f in self.added],
             "unexplained": self.unexplained,
             "waterfall": self.waterfall(),
             "axes": {n: _public(fig) for n, fig in self.rounds[0].figures.items()},
+            "axes_final": {n: _public(fig) for n, fig in self.final.figures.items()},
             "located": {n: {"best": loc["best"], "explained": locate.summary(loc)}
                         for n, loc in self.located.items()},
+            "confounded": self.confounded,
+            "unobservable": self.unobservable,
+            "information": self.information,
+            "joint_fit": self.joint,
+            "floor_mnm": {n: v * 1e3 for n, v in self.floors.items()},
+            "not_written": self.withheld,
             "not_candidates": NOT_CANDIDATES,
             "model_written": None,
             "settings": {"bandwidth_hz": self.options.bandwidth,
                          "horizon_cycles": self.options.horizon,
                          "iterate": self.options.iterate, "alpha": self.options.alpha,
                          "min_reduction": self.options.min_reduction,
-                         "min_torque_mnm": self.options.min_torque * 1e3,
+                         "floor_factor": explain.FLOOR_FACTOR,
+                         "observer_hz": self.options.observer_hz,
+                         "substeps": self.options.substeps,
                          "folds": self.options.folds, "model": self.measurement.model.source,
                          "log": self.measurement.source,
-                         "duration_s": self.measurement.n * self.measurement.ts},
+                         "duration_s": self.measurement.n * self.measurement.ts,
+                         "analysed_s": next(iter(self.signals.values())).n
+                         * self.measurement.ts,
+                         "segments_s": [[a * self.measurement.ts, b * self.measurement.ts]
+                                        for a, b in self.segments]},
             "seconds": self.seconds,
             **self.extra,
         }
@@ -137,44 +183,145 @@ def _errors(figures: dict[str, dict]) -> dict:
     given, says little)."""
     def rms(key):
         return float(math.sqrt(np.mean([f[key] ** 2 for f in figures.values()])))
+
     def mean(key):
         return float(np.mean([f[key] for f in figures.values()]))
     return {"prediction_rms_counts": rms("prediction_rms_counts"),
+            "window_simulation_rms_counts": rms("window_simulation_rms_counts"),
             "torque_rms_mnm": rms("torque_rms_mnm"),
             "fit_percent": mean("prediction_increment_fit_percent"),
             "simulation_fit_percent": mean("simulation_fit_percent"),
             "simulation_rms_counts": rms("simulation_rms_counts")}
 
 
-def _round(meas: Measurement, sigs: dict[str, Signals], model: Machine, opts: Options,
-           progress: Progress) -> Round:
-    contexts, figures, cands = {}, {}, []
-    for name, sig in sigs.items():
-        axis = model.axis(name)
-        ctx = context(name, axis, sig)
-        contexts[name] = ctx
-        cpr = axis.encoder_counts / (2 * math.pi)
-        figures[name] = cmp.compare(axis, sig, ctx.base, meas.axes[name].applied, cpr,
-                                    opts.horizon)
-        progress.step(f"compare {name}")
-        cands += candidates(ctx)
-    def one(c):
-        return explain.evaluate(c, n_tried=len(cands), alpha=opts.alpha,
-                                min_reduction=opts.min_reduction, min_torque=opts.min_torque,
-                                folds=opts.folds)
+OWN_MOTION_LEADS = 3  # leading findings per axis judged along their own model's motion
+SCREEN = 0.7  # a nonlinear candidate explaining less than this share of the best linear
+# one's RMS at first order is not iterated
+MECHANICAL = ("torque_gain", "inertia", "delay")  # effects that change the motion's fine
+# structure (the vibration the quantised torque excites), so the motion is reconstructed
+# again with them before they are judged
 
-    findings = []
-    with ThreadPoolExecutor(max_workers=min(len(sigs), 4) or 1) as pool:  # kernels drop the GIL
-        for c, f in zip(cands, pool.map(one, cands), strict=True):
-            progress.step(f"explain {c.effect} ({c.ctx.name})")
-            if f is not None:
-                findings.append(f)
-    best: dict[tuple[str, str], explain.Finding] = {}
-    for f in findings:
-        k = (f.effect, f.axis)
-        if k not in best or f.delta_bic < best[k].delta_bic:
-            best[k] = f
-    return Round(model, contexts, figures, explain.order(list(best.values())))
+
+@dataclass
+class _Axis:
+    """One axis' analysis under one model (the unit a round recomputes)."""
+
+    ctx: Context
+    figures: dict
+    findings: list
+
+
+def _motion(axis: Axis, sig: Signals, opts: Options) -> motion_mod.Motion:
+    p, tab = axis.kernel_params()
+    return motion_mod.reconstruct(sig.measured, sig.applied, sig.dt, p, tab, opts.observer_hz,
+                                  opts.substeps, sig.restart)
+
+
+class _Engine:
+    """Rounds of the forward selection; an axis is recomputed only when its model changed."""
+
+    def __init__(self, meas: Measurement, sigs: dict[str, Signals], opts: Options,
+                 progress: Progress) -> None:
+        self.meas, self.sigs, self.opts, self.progress = meas, sigs, opts, progress
+        with ThreadPoolExecutor(max_workers=2) as pool:
+            self.floors = dict(zip(sigs, pool.map(
+                lambda n: floor.noise_floor(meas.model.axis(n), sigs[n]), sigs), strict=True))
+        self.cache: dict[str, tuple[Axis, _Axis]] = {}
+        self.n_tried = 0
+
+    def _evaluate(self, c, fl: float, baseline: np.ndarray | None = None,
+                  screen: float = 0.0):
+        return explain.evaluate(c, n_tried=self.n_tried, alpha=self.opts.alpha,
+                                min_reduction=self.opts.min_reduction, floor=fl,
+                                folds=self.opts.folds, baseline=baseline, screen=screen)
+
+    def _axis(self, name: str, axis: Axis) -> _Axis:
+        sig, opts = self.sigs[name], self.opts
+        ctx = context(name, axis, sig, _motion(axis, sig, opts))
+        figures = cmp.compare(axis, sig, ctx.base, axis.encoder_counts / (2 * math.pi),
+                              opts.horizon)
+        cands = candidates(ctx)
+        if not self.n_tried:
+            self.n_tried = len(cands) * len(self.sigs)
+        fl = self.floors[name]
+        # the linear candidates first: the best of them screens the nonlinear fits
+        found = [f for f in (self._evaluate(c, fl) for c in cands if c.linear) if f is not None]
+        best_lin = max((f.explained_rms for f in found), default=0.0)
+        found += [f for f in (self._evaluate(c, fl, screen=SCREEN * best_lin)
+                              for c in cands if not c.linear) if f is not None]
+        top = max((f.reduction for f in found), default=0.0)
+        for i, f in enumerate(found):
+            if f.effect in MECHANICAL and f.validated and f.reduction >= max(
+                    opts.min_reduction, 0.5 * top) and \
+                    f.explained_rms >= explain.FLOOR_FACTOR * fl:
+                g = self._refine(name, axis, ctx, f)
+                if g is not None and g.rms_after < f.rms_after:
+                    found[i] = g
+        best: dict[str, explain.Finding] = {}
+        for f in found:
+            if f.effect not in best or _better(f, best[f.effect]):
+                best[f.effect] = f
+        self._own_motion(name, axis, ctx, list(best.values()))
+        return _Axis(ctx, figures, list(best.values()))
+
+    def _own_motion(self, name: str, axis: Axis, ctx: Context, found: list) -> None:
+        """The leading claimable findings judged on equal terms: each refitted along the
+        motion rebuilt under the model with it (``own_left``: the share of the squared
+        residual it then leaves).  Along the motion of the model without it, an effect
+        that changes how the axis creeps or vibrates would carry the reconstruction's
+        error of that model, and its rivals would look better or worse than they are."""
+        lead = sorted((f for f in found if f.significant), key=lambda f: -f.reduction)
+        if not lead:
+            return
+        best = lead[0].reduction
+        for f in lead[:OWN_MOTION_LEADS]:
+            if f.reduction < 0.5 * best or (1 - f.reduction) > 2 * (1 - best) + 0.05:
+                continue
+            r0 = ctx.r[f.candidate.idx]
+            n0 = float(r0 @ r0)
+            if isinstance(f.candidate, ProfileC):  # fitted along its own motion already
+                r = f.candidate.new_residual(f.theta)[f.candidate.idx]
+                f.own_left = float(r @ r) / n0 if n0 > 0 else 0.0
+                continue
+            sig = self.sigs[name]
+            ctx_1 = context(name, axis, sig, _motion(f.candidate.apply(axis, f.theta), sig,
+                                                     self.opts))
+            g = self._evaluate(f.candidate.rebind(ctx_1), self.floors[name], baseline=ctx.r)
+            if g is not None and n0 > 0:  # refitted once along the motion of its model
+                f.own_left = (g.rms_after / f.rms_before) ** 2
+
+    def _refine(self, name: str, axis: Axis, ctx: Context, f: explain.Finding):
+        """A mechanical finding fitted again with the motion reconstructed for each value."""
+        sig, opts = self.sigs[name], self.opts
+        c = ProfileC(f.candidate, lambda a: _motion(a, sig, opts), float(f.theta[0]))
+        return self._evaluate(c, self.floors[name])
+
+    def round(self, model: Machine) -> Round:
+        todo = [n for n in self.sigs if n not in self.cache or self.cache[n][0] != model.axis(n)]
+        with ThreadPoolExecutor(max_workers=min(len(todo), 2) or 1) as pool:
+            done = dict(zip(todo, pool.map(lambda n: self._axis(n, model.axis(n)), todo),
+                            strict=True))
+        for name, ax in done.items():
+            self.cache[name] = (model.axis(name), ax)
+            self.progress.step(f"round on axis {name}")
+        contexts = {n: self.cache[n][1].ctx for n in self.sigs}
+        figures = {n: self.cache[n][1].figures for n in self.sigs}
+        findings = explain.order([f for n in self.sigs for f in self.cache[n][1].findings])
+        return Round(model, contexts, figures, findings, self.n_tried)
+
+
+def _rank(f: explain.Finding) -> tuple:
+    """Claimable first; among them the least residual left along their own motion, then
+    the largest held-out reduction."""
+    own = f.own_left if f.own_left is not None else math.inf
+    return (not f.significant, own, -f.reduction)
+
+
+def _better(a: explain.Finding, b: explain.Finding) -> bool:
+    """Of two forms of one effect: the claimable one, else the larger held-out reduction."""
+    if a.significant != b.significant:
+        return a.significant
+    return a.reduction > b.reduction
 
 
 def with_finding(model: Machine, f: explain.Finding) -> Machine:
@@ -184,24 +331,112 @@ def with_finding(model: Machine, f: explain.Finding) -> Machine:
     return replace(model, axes=axes, source=f"{model.source} + {f.effect} ({f.axis})", text="")
 
 
-def unexplained(rnd: Round, baseline: dict, opts: Options) -> dict:
-    """What the last model leaves: size, where it lives, its spectrum, per axis."""
+def _fold_spans(ctx: Context, folds: int) -> list[tuple[int, int]]:
+    block = explain.fold_blocks(ctx.idx.size, folds)
+    spans = []
+    for f in range(folds):
+        i = ctx.idx[block == f]
+        spans.append((int(i[0]), int(i[-1]) + 1))
+    return spans
+
+
+def held_out_prediction(base: Context, f: explain.Finding, opts: Options) -> dict:
+    """Prediction errors [counts RMS] of the model as it is and with the finding refitted
+    without each time block, on that block: k steps ahead and windowed simulation."""
+    cand = f.candidate.ctx
+    sig = base.sig
+    cpr = base.axis.encoder_counts / (2 * math.pi)
+    tot = {"kstep_sse": [0.0, 0.0], "kstep_n": [0, 0], "window_sse": [0.0, 0.0],
+           "window_n": [0, 0]}
+    warm = int(WARM_UP_S / sig.ts)
+    per_fold = max(1, cmp.MAX_STARTS // opts.folds)
+    mask = sig.mask & base.base.determined
+    motion, z_cand = cand.motion, cand.base.z
+    if isinstance(f.candidate, ProfileC):  # its motion depends on it (at the full fit)
+        motion, z_cand = f.candidate.motion(f.theta), f.candidate.z(f.theta)
+    for (lo, hi), th in zip(_fold_spans(base, opts.folds), f.fold_thetas, strict=True):
+        axis = f.candidate.apply(cand.axis, th)
+        z = z_cand
+        if axis.friction != cand.axis.friction or any(
+                e.type == "position_friction" for e in axis.effects):
+            k0 = max(0, lo - warm)
+            p, tab = axis.kernel_params()
+            _f, zs, _d = res_mod.friction_along(motion, p, tab, span=(k0, hi),
+                                                z0=float(z_cand[k0]))
+            z = z_cand.copy()
+            z[k0:hi] = zs
+        for j, (ax, mo, zz) in enumerate(((base.axis, base.motion, base.base.z),
+                                          (axis, motion, z))):
+            e = base.cache.get(("prediction", lo, hi)) if j == 0 else None
+            if e is None:
+                e = cmp.prediction_errors(ax, mo, zz, sig, opts.horizon, lo, hi,
+                                          max_starts=per_fold,
+                                          max_windows=max(1, cmp.MAX_WINDOWS // opts.folds),
+                                          mask=mask)
+                if j == 0:
+                    base.cache[("prediction", lo, hi)] = e
+            for k in tot:
+                tot[k][j] += e[k]
+
+    def rms(key, j):
+        return math.sqrt(tot[key + "_sse"][j] / max(tot[key + "_n"][j], 1)) * cpr
+    out = {"kstep_rms_counts": [rms("kstep", 0), rms("kstep", 1)],
+           "window_rms_counts": [rms("window", 0), rms("window", 1)]}
+    out["improved"] = bool(out["kstep_rms_counts"][1] < out["kstep_rms_counts"][0]
+                           and out["window_rms_counts"][1] < out["window_rms_counts"][0])
+    return out
+
+
+def _claimable(rnd: Round, f: explain.Finding, opts: Options, engine: _Engine,
+               confounded: list[dict], refinement: bool) -> bool:
+    """The tests beyond `explain`'s: not confounded with a rival (unless it refines an
+    effect already claimed), and the prediction."""
+    clash = [] if refinement else confounding.rivals(rnd, f, engine.floors[f.axis])
+    if clash:
+        f.significant = False
+        f.confounded = [c["rival"] for c in clash]
+        for c in clash:
+            if not any(set(x["effects"]) == {f.effect, c["rival"]} and x["axis"] == f.axis
+                       for x in confounded):
+                confounded.append(confounding.statement(f.axis, f.effect, c))
+        f.note = "; ".join([f.note] * bool(f.note) + [
+            f"cannot be separated from {', '.join(f.confounded)} on this run"])
+        return False
+    if not f.prediction:
+        f.prediction = held_out_prediction(rnd.contexts[f.axis], f, opts)
+    if not f.prediction["improved"]:
+        f.significant = False
+        k0, k1 = f.prediction["kstep_rms_counts"]
+        w0, w1 = f.prediction["window_rms_counts"]
+        f.note = "; ".join([f.note] * bool(f.note) + [
+            f"the model with it predicts held-out data no better (k-step {k0:.2f} -> {k1:.2f},"
+            f" windowed simulation {w0:.1f} -> {w1:.1f} counts)"])
+        return False
+    return True
+
+
+def unexplained(rnd: Round, baseline: dict, floors: dict[str, float]) -> dict:
+    """What the last model leaves: size against the floor, where it lives, its spectrum."""
     per_axis = {}
     structured = False
     for name, ctx in rnd.contexts.items():
         sig = ctx.sig
-        r = ctx.r
-        loc = locate.locate(sig, r, ctx.screw, ctx.idx, ctx.orders)
-        m = sig.mask
-        f, p = sps.welch(r[m], fs=1.0 / sig.ts, nperseg=min(4096, int(m.sum())))
+        loc = locate.locate(sig, ctx.r, ctx.screw, ctx.idx, ctx.orders)
+        m = sig.mask & ctx.base.determined
+        f, p = sps.welch(ctx.r[m], fs=1.0 / sig.ts, nperseg=min(4096, int(m.sum())))
         p[0] = 0.0
         top = np.argsort(p)[::-1][:5]
         angle = loc["conditionings"].get("motor_angle", {}).get("profile", {})
         rms = ctx.base.rms(m)
         best = loc["conditionings"][loc["best"]]
-        big = rms > 2 * opts.min_torque or (rms > opts.min_torque and best["adjusted"] > 0.2)
+        big = rms > explain.FLOOR_FACTOR * floors[name]  # the floor is the noise
         structured |= big
-        per_axis[name] = {"torque_rms_mnm": rms * 1e3, "where": loc["best"],
+        fig = rnd.figures[name]
+        per_axis[name] = {"torque_rms_mnm": rms * 1e3, "floor_mnm": floors[name] * 1e3,
+                          "times_floor": rms / floors[name] if floors[name] else math.inf,
+                          "prediction_rms_counts": fig["prediction_rms_counts"],
+                          "window_simulation_rms_counts": fig["window_simulation_rms_counts"],
+                          "where": loc["best"],
                           "where_explained": best["explained"],
                           "explained": locate.summary(loc),
                           "spectrum_peaks_hz": [float(f[i]) for i in top],
@@ -209,39 +444,99 @@ def unexplained(rnd: Round, baseline: dict, opts: Options) -> dict:
                           "structured": bool(big)}
     tot = _errors(rnd.figures)
     frac = tot["torque_rms_mnm"] / baseline["torque_rms_mnm"] if baseline["torque_rms_mnm"] else 0
+    note = ("residual structure that no candidate explains: see where it lives and its "
+            "spectrum" if structured else
+            "what is left is at this run's noise floor; effects without a torque "
+            "signature on this run are listed under unobservable")
     return {"torque_rms_mnm": tot["torque_rms_mnm"], "fraction_of_baseline_rms": frac,
-            "structured": bool(structured), "axes": per_axis,
-            "note": ("residual structure that no candidate explains: see where it lives and "
-                     "its spectrum" if structured else "what is left is at the method's "
-                     "resolution")}
+            "structured": bool(structured), "axes": per_axis, "note": note}
 
 
 def diagnose(meas: Measurement, opts: Options | None = None) -> Diagnosis:
+    """The diagnosis of a measurement (module docstring); the BLAS pools held to one
+    thread (`threadlimit`): the axes run on threads of their own."""
+    with threadlimit.limited():
+        return _diagnose(meas, opts)
+
+
+def _diagnose(meas: Measurement, opts: Options | None) -> Diagnosis:
     opts = opts or Options()
     t0 = time.monotonic()
+    whole = meas
+    if meas.n * meas.ts > opts.analysed_s:
+        meas = meas.segmented(opts.analysed_s, opts.segment_s)
     n_axes = len(meas.axes)
-    per_round = n_axes * 12
-    progress = Progress(n_axes + per_round * (opts.iterate + 1), opts.progress)
+    progress = Progress(n_axes * (2 * (min(opts.iterate, 3) + 1) + 1), opts.progress)
     sigs = {}
-    for name, a in meas.axes.items():
-        sigs[name] = signals(meas.radians(name), a.applied, meas.ts, opts.bandwidth)
+    for name in meas.axes:
+        sigs[name] = meas.signals(name, opts.bandwidth)
         progress.step(f"signals {name}")
-    rounds = [_round(meas, sigs, meas.model, opts, progress)]
+    engine = _Engine(meas, sigs, opts, progress)
+    rounds = [engine.round(meas.model)]
     located = {n: locate.locate(c.sig, c.r, c.screw, c.idx, c.orders)
                for n, c in rounds[0].contexts.items()}
-    added: list[explain.Finding] = []
-    for _ in range(max(opts.iterate, 1)):
+    claims: dict[tuple[str, str], explain.Finding] = {}
+    steps: list[list[explain.Finding]] = []
+    confounded: list[dict] = []
+    while len(steps) < opts.iterate:
         cur = rounds[-1]
-        claimed = [f for f in cur.findings if f.significant]
-        if not claimed:
+        picks: dict[str, explain.Finding] = {}
+        for f in sorted(cur.findings, key=_rank):
+            if f.significant and f.axis not in picks and _claimable(
+                    cur, f, opts, engine, confounded, (f.effect, f.axis) in claims):
+                picks[f.axis] = f
+        if not picks:
             break
-        # the waterfall adds the finding that removes the most squared error, all axes
-        top = max(claimed, key=lambda f: f.reduction * f.rms_before ** 2)
-        added.append(top)
-        rounds.append(_round(meas, sigs, with_finding(cur.model, top), opts, progress))
-    progress.close()
+        model = cur.model
+        for f in picks.values():
+            model = with_finding(model, f)
+            key = (f.effect, f.axis)
+            if key in claims:
+                f.note = "; ".join([f.note] * bool(f.note) + [f"refined in round {len(steps) + 1}"])
+            claims[key] = f
+        steps.append(list(picks.values()))
+        rounds.append(engine.round(model))
+    added = list(claims.values())
     final = rounds[-1]
-    d = Diagnosis(meas, sigs, rounds, added, final,
-                  unexplained(final, _errors(rounds[0].figures), opts), located, opts)
+    joint, joint_steps = confounding.joint_fit(final, added, engine.floors)
+    joint_model = final.model
+    for name, axis_steps in joint_steps.items():
+        axes = dict(joint_model.axes)
+        for c, d in axis_steps:
+            axes[name] = c.apply(axes[name], d)
+        joint_model = replace(joint_model, axes=axes, text="")
+    written, withheld = written_model(rounds, added, joint_model)
+    progress.close()
+    d = Diagnosis(whole, sigs, rounds, added, final,
+                  unexplained(final, _errors(rounds[0].figures), engine.floors), located, opts,
+                  floors=engine.floors, confounded=confounded, joint=joint,
+                  written=written, withheld=withheld, steps=steps,
+                  segments=meas.segments or [])
+    d.unobservable = floor.unobservable(final, engine.floors)
+    d.information = {n: confounding.information(c, engine.floors[n])
+                     for n, c in rounds[0].contexts.items()}
     d.seconds = time.monotonic() - t0
     return d
+
+
+def written_model(rounds: list[Round], added: list[explain.Finding], joint: Machine
+             ) -> tuple[Machine | None, list[dict]]:
+    """The model with the claims of every axis whose prediction they do not make worse."""
+    first, last = rounds[0].figures, rounds[-1].figures
+    worse = []
+    for name in first:
+        k0, k1 = first[name]["prediction_rms_counts"], last[name]["prediction_rms_counts"]
+        w0 = first[name]["window_simulation_rms_counts"]
+        w1 = last[name]["window_simulation_rms_counts"]
+        if any(f.axis == name for f in added) and (k1 > k0 or w1 > w0):
+            worse.append((name, k0, k1, w0, w1))
+    if not worse:
+        return (joint if added else None), []
+    bad = {w[0] for w in worse}
+    model = replace(joint, axes={n: (rounds[0].model.axis(n) if n in bad else a)
+                                 for n, a in joint.axes.items()})
+    withheld = [{"axis": n, "claims": [f"{f.effect} ({f.axis})" for f in added if f.axis == n],
+                 "why": f"the model with them predicts axis {n} worse (k-step {k0:.2f} -> "
+                        f"{k1:.2f}, windowed simulation {w0:.1f} -> {w1:.1f} counts)"}
+                for n, k0, k1, w0, w1 in worse]
+    return model, withheld

@@ -83,4 +83,4 @@ def _axis(ch, axis, names) -> AxisMeasurement:
     if "reference_rad" in names:
         ref = np.full(n, np.nan)
         ref[pos] = np.asarray(ch["reference_rad"], dtype=np.float64)
-    return AxisMeasurement(counts, command, ref, delay=1)
+    return AxisMeasurement(counts, command, ref, delay=1, first_cycle=k0)

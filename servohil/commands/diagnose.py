@@ -33,8 +33,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", default=None, help="the model (TOML or shipped name; default: "
                    "the model recorded in the log)")
     p.add_argument("--horizon", type=_count, default=10, help="k-step prediction horizon [cycles]")
-    p.add_argument("--iterate", type=_count, default=1,
-                   help="add up to N findings greedily and print the waterfall")
+    p.add_argument("--iterate", type=_count, default=None,
+                   help="at most N rounds of claims (forward selection: each round claims "
+                        "the best effect per axis that passes every test; default 6)")
     p.add_argument("--write-model", metavar="OUT", help="write the model with the findings added")
     p.add_argument("--report", metavar="DIR", help="write PNG plots and index.html")
     p.add_argument("--rerun", action="store_true", help="stream the plots to a rerun viewer")
@@ -52,8 +53,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def options(args: argparse.Namespace, long_log: bool):
     from servohil.analysis.diagnose import Options
 
-    o = Options(horizon=args.horizon, iterate=args.iterate,
-                progress=long_log and not args.no_progress)
+    o = Options(horizon=args.horizon, progress=long_log and not args.no_progress)
+    if args.iterate is not None:
+        o.iterate = args.iterate
     if args.bandwidth is not None:
         o.bandwidth = args.bandwidth
     if args.min_reduction is not None:
@@ -75,10 +77,6 @@ def main(args: argparse.Namespace) -> int:
     meas = measurement_from_log(args.log, model)
     d = diagnose(meas, options(args, meas.n * meas.ts >= LONG_LOG_S))
     out = d.to_json()
-    if not out.get("information"):
-        from servohil.analysis.excite import measurement_information
-
-        out["information"] = measurement_information(meas)
     if args.write_model:
         from servohil.analysis.model_writer import write_text
 
@@ -116,9 +114,11 @@ def information_lines(info: dict) -> list[str]:
                                      f"(correlation {pair['correlation']:+.2f})"
                                      if len(cols) == 2 else ""))
         small = a.get("smallest_claimable", {})
+        units = a.get("units", {})
         if small:
             lines.append("     smallest claimable change: " + ", ".join(
-                f"{e} {s['parameter']} {s['smallest_change']:.3g}" for e, s in small.items()))
+                f"{p} {v:.3g}{' ' + units[p] if p in units else ''}"
+                for p, v in small.items() if v is not None and math.isfinite(v)))
     return lines
 
 
@@ -133,17 +133,22 @@ def finite(x):
     return x
 
 
+MAX_NOT_CLAIMED = 6  # candidates listed beside the claims in the text output
+
+
 def text(out: dict) -> str:
     s = out["settings"]
-    lines = [f"diagnose {s['log']} against {s['model']}: {s['duration_s']:.1f} s, "
+    cut = (f" (analysed on {len(s['segments_s'])} segments, {s['analysed_s']:.0f} s)"
+           if s.get("segments_s") else "")
+    lines = [f"diagnose {s['log']} against {s['model']}: {s['duration_s']:.1f} s{cut}, "
              f"{len(out['axes'])} axes, {out['seconds']:.1f} s of analysis"]
     lines.append("compare (model driven by the recorded torque):")
     for n, a in out["axes"].items():
-        lines.append(f"  {n}: torque residual {a['torque_rms_mnm']:.4f} mN·m RMS; "
-                     f"{a['prediction_horizon_cycles']}-step prediction "
-                     f"{a['prediction_rms_counts']:.2f} counts RMS (fit "
-                     f"{a['prediction_increment_fit_percent']:.1f} % of the increments); "
-                     f"simulation {a['simulation_rms_counts']:.0f} counts RMS")
+        lines.append(f"  {n}: torque residual {a['torque_rms_mnm']:.4f} mN·m RMS (floor "
+                     f"{out['floor_mnm'][n]:.4f}); {a['prediction_horizon_cycles']}-step "
+                     f"prediction {a['prediction_rms_counts']:.2f} counts RMS; "
+                     f"{a['window_s']:.2g} s simulations {a['window_simulation_rms_counts']:.1f}"
+                     " counts RMS")
         r = a["resid"]
         lines.append(f"     residual whiteness: {r['outside_bound_autocorrelation']} of 25 lags "
                      f"outside ±{r['bound']:.3f}; residual-input: "
@@ -154,17 +159,32 @@ def text(out: dict) -> str:
     for n, loc in out["located"].items():
         parts = ", ".join(f"{k} {v:.0%}" for k, v in loc["explained"].items())
         lines.append(f"  {n}: best {loc['best']}: {parts}")
-    lines.append("explain (held-out reduction, best first):")
+    lines.append("explain (claims first, each with its 95 % interval from the joint fit):")
+    shown = 0
     for f in out["findings"]:
+        if not f["claimed"]:
+            shown += 1
+            if shown > MAX_NOT_CLAIMED:
+                continue
         m = f["main"]
-        mark = "CLAIMED" if f["significant"] else "-"
+        mark = "CLAIMED" if f["claimed"] else "-"
+        iv = m.get("interval_95")
+        iv = f" [{iv[0]:.4g}, {iv[1]:.4g}]" if isinstance(iv, list) and len(iv) == 2 else ""
         lines.append(f"  {mark:<7} {f['axis']}: {f['effect']:<21} {m['name']} = {m['value']:.4g}"
-                     f" ± {_fmt(m['sigma'])}  reduction {f['reduction']:6.1%}  "
-                     f"p {f['p_value']:.1e}{'  (' + f['note'] + ')' if f['note'] else ''}")
-    lines.append("waterfall:")
+                     f" ± {_fmt(m['sigma'])}{iv}  held-out reduction {f['reduction']:6.1%}"
+                     f"{'  (' + f['note'] + ')' if f['note'] else ''}")
+    if shown > MAX_NOT_CLAIMED:
+        lines.append(f"  ... {shown - MAX_NOT_CLAIMED} more candidates not claimed (--json)")
+    for c in out["confounded"]:
+        lines.append(f"  cannot separate: {c['message']}; {c['excitation']}")
+    for u in out["unobservable"]:
+        lines.append(f"  {u['effect']} {u['axis']}: {u['message']}; {u['reveal']} would "
+                     "reveal it")
+    lines.append("waterfall (after each round of claims):")
     for w in out["waterfall"]:
         lines.append(f"  {w['added'] or 'model as given':<30} torque {w['torque_rms_mnm']:.4f} "
-                     f"mN·m   prediction {w['prediction_rms_counts']:.2f} counts")
+                     f"mN·m   prediction {w['prediction_rms_counts']:.2f} counts   simulations "
+                     f"{w['window_simulation_rms_counts']:.1f} counts")
     if out.get("information"):
         lines.append("information (condition of the candidates' joint information):")
         lines += information_lines(out["information"])
@@ -174,10 +194,13 @@ def text(out: dict) -> str:
         if a["structured"]:
             where = (f"lives in {a['where']} ({a['where_explained']:.0%})"
                      if a["where_explained"] >= 0.1 else "no conditioning holds it")
-            lines.append(f"  {n}: {a['torque_rms_mnm']:.4f} mN·m RMS, {where}; spectrum peaks "
+            lines.append(f"  {n}: {a['torque_rms_mnm']:.4f} mN·m RMS ({a['times_floor']:.0f}× "
+                         f"the floor), {where}; spectrum peaks "
                          f"{', '.join(f'{f:.2f}' for f in a['spectrum_peaks_hz'][:3])} Hz")
+    for w in out.get("not_written", []):
+        lines.append(f"not written: {', '.join(w['claims'])}: {w['why']}")
     if out.get("model_written"):
-        lines.append(f"model with the findings written to {out['model_written']}")
+        lines.append(f"model with the claims written to {out['model_written']}")
     if out.get("report"):
         lines.append(f"report written to {out['report']}")
     return "\n".join(lines)

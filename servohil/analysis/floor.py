@@ -1,0 +1,81 @@
+"""This run's noise floor, and the effects the run cannot see.
+
+The floor is the RMS torque residual that the measurement's own noise leaves with a
+perfect model: the encoder's quantisation (uniform, one count wide) through the
+inverse dynamics (Jt·D²S[n]/g) and through the reconstructed motion (the observer fed
+the noise, the model's friction along what it reconstructs).  It is measured on the
+run itself, for this axis' model, filter, observer and counts per revolution: the
+reading already carries one draw of quantisation noise; a seeded second draw is
+added, the residual computed again, and the RMS difference of the two residuals is
+the effect of one draw.  Claims must explain `explain.FLOOR_FACTOR` times the floor.
+
+Unobservable: an encoder's cyclic reading error changes what the controller sees, not
+the motion; its only trace in torque is the acceleration the model infers from the
+reading error, Jt·d²e/dt² = −Jt·(h·ω)²·a·sin(hθ), and none in position (the reading is
+all there is).  Where that trace stays under the claim threshold for any plausible
+amplitude, the error is reported as unobservable from torque and position, with what
+would reveal it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from servohil.analysis import explain
+from servohil.analysis import motion as motion_mod
+from servohil.analysis.candidates import MAX_ENCODER_ERROR, MAX_ORDER
+from servohil.analysis.residual import Signals, derivatives, residual, signals
+from servohil.plant.machine import Axis
+
+FLOOR_SPAN_S = 10.0  # of the run the floor is measured on
+SEED = 20240613
+
+
+def noise_floor(axis: Axis, sig: Signals) -> float:
+    """The floor [N m RMS] of the residual on this axis of this run."""
+    q = 2 * math.pi / axis.encoder_counts
+    n = min(sig.n, max(int(FLOOR_SPAN_S / sig.ts), 2000))
+    noise = np.random.default_rng(SEED).uniform(-0.5 * q, 0.5 * q, n)
+    p, tab = axis.kernel_params()
+    sub, noisy = (signals(theta, sig.applied[:n], sig.ts, sig.fc, sig.dt[:n], sig.restart[:n])
+                  for theta in (sig.measured[:n], sig.measured[:n] + noise))
+    r = [residual(s, axis, motion_mod.reconstruct(s.measured, s.applied, s.dt, p, tab,
+                                                  restart=s.restart)).r for s in (sub, noisy)]
+    return float(np.sqrt(np.mean((r[1] - r[0])[sub.mask] ** 2)))
+
+
+def encoder_threshold(ctx, floor: float, order: float) -> float:
+    """The smallest cyclic reading error [rad] of this order whose torque trace on this
+    run would reach the claim threshold."""
+    th = ctx.sig.theta_f
+    jt = ctx.axis.total_inertia
+    trace = jt * derivatives(np.sin(order * th), ctx.sig.ts)[1] / ctx.gain
+    rms = float(np.sqrt(np.mean(trace[ctx.idx] ** 2)))
+    return explain.FLOOR_FACTOR * floor / rms if rms > 0 else math.inf
+
+
+def unobservable(rnd, floors: dict[str, float]) -> list[dict]:
+    """Effects this run cannot see on each axis, with what would reveal them."""
+    out = []
+    for name, ctx in rnd.contexts.items():
+        lo = encoder_threshold(ctx, floors[name], 1.0)
+        hi = encoder_threshold(ctx, floors[name], float(MAX_ORDER))
+        if min(lo, hi) > MAX_ENCODER_ERROR:
+            what = (f"unobservable from torque and position on this run: a reading error "
+                    f"would need {lo:.2g} rad at order 1 ({hi:.2g} rad at order {MAX_ORDER}) "
+                    f"to leave a torque trace above the claim threshold, beyond any working "
+                    f"encoder ({MAX_ENCODER_ERROR:g} rad)")
+        else:
+            what = (f"seen only through its torque trace, from {lo:.2g} rad at order 1 and "
+                    f"{hi:.2g} rad at order {MAX_ORDER}; smaller errors are unobservable from "
+                    "torque and position on this run")
+        out.append({"effect": "encoder_cyclic_error", "axis": name,
+                    "threshold_rad": {"order_1": lo, f"order_{MAX_ORDER}": hi},
+                    "message": what,
+                    "reveal": "an independent measurement of the table position (a linear "
+                              "scale, a laser interferometer, a ballbar) against the encoder, "
+                              "or fast constant-speed moves, where the trace grows as "
+                              "(order × speed)²"})
+    return out
