@@ -58,8 +58,7 @@ def tracking(model) -> dict:
     return json.loads(r.stdout)
 
 
-SEED_CASE = battery.Case("asymmetric, sines", "sines", "truth", ("asymmetric_friction", "xy"),
-                         "fs_neg", 27.0, model="model_sym", duration=DURATION)
+SEED_CASE = battery.case("asymmetric, sines")  # 8 s: x moves negative for 5 of them
 
 
 @pytest.fixture(scope="module")
