@@ -56,6 +56,7 @@ MAX_ORDER = 200  # highest order looked for [cycles per motor revolution]
 POSITION_KNOTS = 5
 DELAY_REVERSAL_GUARD_S = 0.05
 MAX_ENCODER_ERROR = 2e-3  # rad (0.11°, 80 counts): beyond it the encoder is broken
+MIN_FIT_SAMPLES = 200  # fit samples an axis needs to be analysed
 
 
 @dataclass
@@ -100,6 +101,12 @@ class Context:
     @property
     def motion(self) -> Motion:
         return self.base.motion
+
+    @property
+    def usable(self) -> bool:
+        """Enough samples with a known bristle state to fit anything (an axis that never
+        moves keeps its unknown start: nothing can be said about it)."""
+        return self.idx.size >= MIN_FIT_SAMPLES
 
     @property
     def r(self) -> np.ndarray:

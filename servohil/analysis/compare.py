@@ -148,6 +148,12 @@ def resid_tests(r: np.ndarray, u: np.ndarray, mask: np.ndarray, fc: float, ts: f
     idx = np.flatnonzero(mask)[::step]
     e, x = r[idx], u[idx]
     n = e.size
+    if n < lags + 2:
+        return {"lag_s": step * ts, "bound": math.nan, "autocorrelation": [],
+                "white": False, "outside_bound_autocorrelation": 0, "cross_correlation": [],
+                "cross_lags": [], "independent_of_input": False,
+                "outside_bound_cross_nonneg_lags": 0, "outside_bound_cross_neg_lags": 0,
+                "warning": CLOSED_LOOP_WARNING}
     bound = stats.BOUND_Z / math.sqrt(n)
     ac = stats.autocorrelation(e, lags)
     lag, xc = stats.cross_correlation(e, x, lags)
@@ -169,6 +175,8 @@ def compare(axis: Axis, sig: Signals, res: Residual, counts_per_rad: float,
     """The compare figures of one axis (counts, mN·m, fit %)."""
     sim = simulation(axis, sig.applied, sig.ts)
     m = sig.mask if res.determined is None else sig.mask & res.determined
+    if m.sum() < 50:  # the bristle state never known (the axis did not move)
+        m = sig.mask
     y = sig.theta
     ks = starts_in(m, horizon, 0, sig.n, MAX_STARTS)
     e, _s, _c = paths(axis, res.motion, res.z, sig, ks, horizon)

@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 
-from servohil.analysis import explain
+from servohil.analysis import explain, stats
 from servohil.analysis.candidates import Context, ProfileC
 
 DEPENDS = {
@@ -111,6 +111,31 @@ def rivals(rnd, f: explain.Finding, floor: float) -> list[dict]:
                     "canonical_correlation": canonical_correlation(f.fit.jac[ia],
                                                                    g.fit.jac[ib])})
     return out
+
+
+def beyond_claims(rnd, f: explain.Finding, claims: list[explain.Finding], floor: float
+                  ) -> tuple[float, float]:
+    """(RMS [N m], p-value) of what finding f explains beyond the effects already claimed
+    on its axis: its Jacobian orthogonalised to theirs (refined on this round's model),
+    fitted to this round's residual (HAC Wald test with the floor's systematic term).  A
+    second claim must explain a part the first ones cannot."""
+    ctx = rnd.contexts[f.axis]
+    i = f.candidate.idx
+    ia, ib = _common(i, ctx.idx)
+    xa = f.fit.jac[ia]
+    xb = np.hstack([c.candidate.rebind_claimed(ctx).X[ctx.idx][ib] for c in claims])
+    qb = _basis(xb)
+    z = xa - qb @ (qb.T @ xa)
+    z = _basis(z, rtol=1e-6 * max(float(np.linalg.norm(xa)), 1e-300) / max(
+        float(np.linalg.norm(z)), 1e-300)) if np.any(z) else z[:, :0]
+    if not z.shape[1]:
+        return 0.0, 1.0
+    r = ctx.r[i][ia]
+    g = z.T @ r
+    e = r - z @ g
+    cov, dof = explain.covariance(z, e, floor)
+    _w, p = stats.wald(g, cov, dof)
+    return math.sqrt(max(float(r @ r - e @ e), 0.0) / r.size), p
 
 
 def statement(axis: str, effect: str, clash: dict) -> dict:

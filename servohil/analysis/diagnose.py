@@ -194,6 +194,7 @@ def _errors(figures: dict[str, dict]) -> dict:
             "simulation_rms_counts": rms("simulation_rms_counts")}
 
 
+UNCHANGED = 0.005  # a prediction error this much larger counts as unchanged (refinements)
 OWN_MOTION_LEADS = 3  # leading findings per axis judged along their own model's motion
 SCREEN = 0.7  # a nonlinear candidate explaining less than this share of the best linear
 # one's RMS at first order is not iterated
@@ -240,9 +241,9 @@ class _Engine:
         ctx = context(name, axis, sig, _motion(axis, sig, opts))
         figures = cmp.compare(axis, sig, ctx.base, axis.encoder_counts / (2 * math.pi),
                               opts.horizon)
-        cands = candidates(ctx)
+        cands = candidates(ctx) if ctx.usable else []
         if not self.n_tried:
-            self.n_tried = len(cands) * len(self.sigs)
+            self.n_tried = max(len(cands), 11) * len(self.sigs)
         fl = self.floors[name]
         # the linear candidates first: the best of them screens the nonlinear fits
         found = [f for f in (self._evaluate(c, fl) for c in cands if c.linear) if f is not None]
@@ -261,25 +262,29 @@ class _Engine:
         for f in found:
             if f.effect not in best or _better(f, best[f.effect]):
                 best[f.effect] = f
-        self._own_motion(name, axis, ctx, list(best.values()))
-        return _Axis(ctx, figures, list(best.values()))
+        return _Axis(ctx, figures, self._own_motion(name, axis, ctx, list(best.values())))
 
-    def _own_motion(self, name: str, axis: Axis, ctx: Context, found: list) -> None:
-        """The leading claimable findings judged on equal terms: each refitted along the
+    def _own_motion(self, name: str, axis: Axis, ctx: Context, found: list) -> list:
+        """The leading claimable findings judged on equal terms: each fitted along the
         motion rebuilt under the model with it (``own_left``: the share of the squared
-        residual it then leaves).  Along the motion of the model without it, an effect
-        that changes how the axis creeps or vibrates would carry the reconstruction's
-        error of that model, and its rivals would look better or worse than they are."""
+        residual it then leaves) — by a profile fit for one parameter, a refit once for
+        more.  Along the motion of the model without it, an effect that changes how the
+        axis sticks, creeps or vibrates would carry that model's reconstruction error,
+        and its rivals would look better or worse than they are."""
         lead = sorted((f for f in found if f.significant), key=lambda f: -f.reduction)
         if not lead:
-            return
+            return found
         best = lead[0].reduction
         for f in lead[:OWN_MOTION_LEADS]:
             if f.reduction < 0.5 * best or (1 - f.reduction) > 2 * (1 - best) + 0.05:
                 continue
             r0 = ctx.r[f.candidate.idx]
             n0 = float(r0 @ r0)
-            if isinstance(f.candidate, ProfileC):  # fitted along its own motion already
+            if f.theta.size == 1 and not isinstance(f.candidate, ProfileC):
+                g = self._refine(name, axis, ctx, f)
+                if g is not None and g.significant:
+                    found[found.index(f)] = f = g
+            if isinstance(f.candidate, ProfileC):  # fitted along its own motion
                 r = f.candidate.new_residual(f.theta)[f.candidate.idx]
                 f.own_left = float(r @ r) / n0 if n0 > 0 else 0.0
                 continue
@@ -289,9 +294,11 @@ class _Engine:
             g = self._evaluate(f.candidate.rebind(ctx_1), self.floors[name], baseline=ctx.r)
             if g is not None and n0 > 0:  # refitted once along the motion of its model
                 f.own_left = (g.rms_after / f.rms_before) ** 2
+        return found
 
     def _refine(self, name: str, axis: Axis, ctx: Context, f: explain.Finding):
-        """A mechanical finding fitted again with the motion reconstructed for each value."""
+        """A one-parameter finding fitted again with the motion reconstructed for each
+        value (`candidates.ProfileC`)."""
         sig, opts = self.sigs[name], self.opts
         c = ProfileC(f.candidate, lambda a: _motion(a, sig, opts), float(f.theta[0]))
         return self._evaluate(c, self.floors[name])
@@ -388,10 +395,22 @@ def held_out_prediction(base: Context, f: explain.Finding, opts: Options) -> dic
 
 
 def _claimable(rnd: Round, f: explain.Finding, opts: Options, engine: _Engine,
-               confounded: list[dict], refinement: bool) -> bool:
-    """The tests beyond `explain`'s: not confounded with a rival (unless it refines an
-    effect already claimed), and the prediction."""
-    clash = [] if refinement else confounding.rivals(rnd, f, engine.floors[f.axis])
+               confounded: list[dict], claims: list[explain.Finding]) -> bool:
+    """The tests beyond `explain`'s: a part of the residual the axis' claims (``claims``)
+    do not explain already, not confounded with a rival (unless it refines an effect
+    already claimed), and the prediction."""
+    refinement = any(c.effect == f.effect for c in claims)
+    floor_ = engine.floors[f.axis]
+    if claims and not refinement:
+        beyond, p = confounding.beyond_claims(rnd, f, claims, floor_)
+        if beyond < max(explain.FLOOR_FACTOR * floor_, 0.5 * f.explained_rms) or \
+                p >= opts.alpha / rnd.n_tried:
+            f.significant = False
+            f.note = "; ".join([f.note] * bool(f.note) + [
+                f"explains what {', '.join(c.effect for c in claims)} already does "
+                f"({beyond * 1e3:.4f} mN·m RMS beyond it)"])
+            return False
+    clash = [] if refinement else confounding.rivals(rnd, f, floor_)
     if clash:
         f.significant = False
         f.confounded = [c["rival"] for c in clash]
@@ -404,10 +423,12 @@ def _claimable(rnd: Round, f: explain.Finding, opts: Options, engine: _Engine,
         return False
     if not f.prediction:
         f.prediction = held_out_prediction(rnd.contexts[f.axis], f, opts)
-    if not f.prediction["improved"]:
+    k0, k1 = f.prediction["kstep_rms_counts"]
+    w0, w1 = f.prediction["window_rms_counts"]
+    # a refinement of a claim may leave predictions at their floor unchanged; never worse
+    kept = refinement and k1 <= k0 * (1 + UNCHANGED) and w1 <= w0 * (1 + UNCHANGED)
+    if not (f.prediction["improved"] or kept):
         f.significant = False
-        k0, k1 = f.prediction["kstep_rms_counts"]
-        w0, w1 = f.prediction["window_rms_counts"]
         f.note = "; ".join([f.note] * bool(f.note) + [
             f"the model with it predicts held-out data no better (k-step {k0:.2f} -> {k1:.2f},"
             f" windowed simulation {w0:.1f} -> {w1:.1f} counts)"])
@@ -421,6 +442,19 @@ def unexplained(rnd: Round, baseline: dict, floors: dict[str, float]) -> dict:
     structured = False
     for name, ctx in rnd.contexts.items():
         sig = ctx.sig
+        fig = rnd.figures[name]
+        if not ctx.usable:
+            rms = ctx.base.rms(sig.mask) if sig.mask.any() else math.nan
+            per_axis[name] = {
+                "usable": False, "structured": False, "torque_rms_mnm": rms * 1e3,
+                "floor_mnm": floors[name] * 1e3, "times_floor": math.nan,
+                "prediction_rms_counts": fig["prediction_rms_counts"],
+                "window_simulation_rms_counts": fig["window_simulation_rms_counts"],
+                "where": "-", "where_explained": 0.0, "explained": {},
+                "spectrum_peaks_hz": [], "angle_orders": [],
+                "note": f"axis {name} did not move enough on this run for its friction state "
+                        "to be known: nothing can be said about it"}
+            continue
         loc = locate.locate(sig, ctx.r, ctx.screw, ctx.idx, ctx.orders)
         m = sig.mask & ctx.base.determined
         f, p = sps.welch(ctx.r[m], fs=1.0 / sig.ts, nperseg=min(4096, int(m.sum())))
@@ -431,8 +465,8 @@ def unexplained(rnd: Round, baseline: dict, floors: dict[str, float]) -> dict:
         best = loc["conditionings"][loc["best"]]
         big = rms > explain.FLOOR_FACTOR * floors[name]  # the floor is the noise
         structured |= big
-        fig = rnd.figures[name]
-        per_axis[name] = {"torque_rms_mnm": rms * 1e3, "floor_mnm": floors[name] * 1e3,
+        per_axis[name] = {"usable": True, "torque_rms_mnm": rms * 1e3,
+                          "floor_mnm": floors[name] * 1e3,
                           "times_floor": rms / floors[name] if floors[name] else math.inf,
                           "prediction_rms_counts": fig["prediction_rms_counts"],
                           "window_simulation_rms_counts": fig["window_simulation_rms_counts"],
@@ -474,7 +508,7 @@ def _diagnose(meas: Measurement, opts: Options | None) -> Diagnosis:
     engine = _Engine(meas, sigs, opts, progress)
     rounds = [engine.round(meas.model)]
     located = {n: locate.locate(c.sig, c.r, c.screw, c.idx, c.orders)
-               for n, c in rounds[0].contexts.items()}
+               for n, c in rounds[0].contexts.items() if c.usable}
     claims: dict[tuple[str, str], explain.Finding] = {}
     steps: list[list[explain.Finding]] = []
     confounded: list[dict] = []
@@ -483,7 +517,8 @@ def _diagnose(meas: Measurement, opts: Options | None) -> Diagnosis:
         picks: dict[str, explain.Finding] = {}
         for f in sorted(cur.findings, key=_rank):
             if f.significant and f.axis not in picks and _claimable(
-                    cur, f, opts, engine, confounded, (f.effect, f.axis) in claims):
+                    cur, f, opts, engine, confounded,
+                    [c for c in claims.values() if c.axis == f.axis]):
                 picks[f.axis] = f
         if not picks:
             break
@@ -513,8 +548,13 @@ def _diagnose(meas: Measurement, opts: Options | None) -> Diagnosis:
                   written=written, withheld=withheld, steps=steps,
                   segments=meas.segments or [])
     d.unobservable = floor.unobservable(final, engine.floors)
+    for f in added:  # what else this run would have seen as the same constant
+        h = floor.lowest_order(final.contexts[f.axis])
+        if f.effect == "load_torque" and h > 1:
+            f.note = "; ".join([f.note] * bool(f.note) + [
+                f"a cogging below order {h}/rev would look the same on this run"])
     d.information = {n: confounding.information(c, engine.floors[n])
-                     for n, c in rounds[0].contexts.items()}
+                     for n, c in rounds[0].contexts.items() if c.usable}
     d.seconds = time.monotonic() - t0
     return d
 

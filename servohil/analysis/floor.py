@@ -56,10 +56,36 @@ def encoder_threshold(ctx, floor: float, order: float) -> float:
     return explain.FLOOR_FACTOR * floor / rms if rms > 0 else math.inf
 
 
+def ctx_span(ctx) -> float:
+    """The motor angle the axis covered on the fit samples [rad]."""
+    return float(np.ptp(ctx.sig.theta_f[ctx.idx])) if ctx.idx.size else 0.0
+
+
+def lowest_order(ctx) -> int:
+    """The lowest motor-angle order with two periods over the angle covered (`candidates`
+    searches from there: a lower one is a constant or a slope over the span)."""
+    span = ctx_span(ctx)
+    return max(1, math.ceil(4 * math.pi / span)) if span > 0 else MAX_ORDER + 1
+
+
 def unobservable(rnd, floors: dict[str, float]) -> list[dict]:
     """Effects this run cannot see on each axis, with what would reveal them."""
     out = []
     for name, ctx in rnd.contexts.items():
+        if not ctx.usable:
+            out.append({"effect": "any", "axis": name, "message": (
+                f"axis {name} did not move enough on this run for its bristle state to be "
+                "known (while an axis sticks, a constant torque and a bristle deflection are "
+                "the same thing): nothing is claimed for it"),
+                "reveal": "a move of the axis in both directions"})
+            continue
+        h_min = lowest_order(ctx)
+        if h_min > 1:
+            out.append({"effect": "cogging", "axis": name, "lowest_order": h_min, "message": (
+                f"cogging below order {h_min}/rev: over the {ctx_span(ctx):.2g} rad the motor "
+                "turned on this run it looks like a constant torque or a slope along the "
+                "travel (a load torque, a friction that varies along the travel)"),
+                "reveal": "moves over several motor revolutions"})
         lo = encoder_threshold(ctx, floors[name], 1.0)
         hi = encoder_threshold(ctx, floors[name], float(MAX_ORDER))
         if min(lo, hi) > MAX_ENCODER_ERROR:

@@ -37,8 +37,16 @@ def shaken(t_end: float) -> references.Table:
     return references.Table(name="shaken", t=a.t, xy=a.xy + b.xy)
 
 
+def parked(t_end: float) -> references.Table:
+    """x on the slow sines, y held at rest (one axis parked while the other moves)."""
+    a = sines(3.0, 10.0, t_end, "parked")
+    a.xy[:, 1] = 0.0
+    return a
+
+
 REFERENCES = {
     "sines": (lambda d: sines(3.0, 10.0, d + 2, "sines"), 8.0),  # slow sines, ±3 rad
+    "parked": (lambda d: parked(d + 2), 6.0),
     "shaken": (lambda d: shaken(d + 2), 6.0),  # a sweep with a 5 Hz shake
     "circle": (lambda d: references.get("circle"), 20.0),  # x reverses at 7.5 s, y at 15 s
     "paper1": (lambda d: references.get("paper1"), 20.0),
@@ -107,14 +115,16 @@ CASES = [
     Case("asymmetric, sines", "sines", "truth", ("asymmetric_friction", "xy"), "fs_neg", 27.0,
          model="model_sym"),
     Case("asymmetric, paper1", "paper1", "truth", ("asymmetric_friction", "xy"), "fs_neg",
-         27.0, model="model_sym", expect="bounded"),
+         27.0, model="model_sym"),
     Case("encoder error x, sines", "sines", effect(
         "x", 'type = "encoder_cyclic_error"\namplitude = [5e-5]\nharmonic = [1.0]\n'
         'phase = [0.3]'), ("encoder_cyclic_error", "x"), expect="unobservable"),
     Case("load x + cogging y, sines", "sines", LOAD_X + COG_Y, ("load_torque", "x"), "torque",
          0.002, also=(("cogging", "y"),)),
+    Case("load y, y parked", "parked", effect("y", 'type = "load_torque"\ntorque = 0.001'),
+         ("load_torque", "y"), "torque", 0.001),
 ] + [Case(f"model itself, {ref}", ref, "", None, expect="nothing")
-     for ref in ("sines", "shaken", "circle", "paper1")]
+     for ref in ("sines", "shaken", "circle", "paper1", "parked")]
 
 
 @dataclass
