@@ -129,3 +129,44 @@ def test_progress_bar_on_stderr(capsys):
     diagnose(meas, Options(progress=True))
     err = capsys.readouterr().err
     assert "diagnose [" in err and "100%" in err
+
+
+def _finding(effect, x, r0, params):
+    from types import SimpleNamespace
+
+    from servohil.analysis.explain import Finding, Fit
+
+    theta = np.linalg.lstsq(x, r0, rcond=None)[0]
+    r = r0 - x @ theta
+    red = 1 - float(r @ r) / float(r0 @ r0)
+    cand = SimpleNamespace(idx=np.arange(r0.size), derived=frozenset())
+    return Finding(effect, "y", params, {}, red, red, 1e-9, -10.0, 100.0,
+                   float(np.sqrt(np.mean(r0**2))), float(np.sqrt(np.mean(r**2))),
+                   float(np.sqrt(max(np.mean(r0**2) - np.mean(r**2), 0))), ("p", 0.0, 0.0),
+                   significant=True, candidate=cand, theta=theta, fit=Fit(theta, r, x))
+
+
+def test_two_candidates_that_explain_the_same_residual_are_named_not_claimed():
+    """The rivals test and its sentence: two regressors that are one direction on this run
+    (a load and a friction level while the axis moves one way) explain the same residual;
+    a regressor of its own (a harmonic) is not a rival."""
+    from types import SimpleNamespace
+
+    from servohil.analysis import confounding
+
+    rng = np.random.default_rng(3)
+    n = 4000
+    const = np.ones((n, 1))
+    one_way = const * (1 + 1e-5 * rng.normal(size=(n, 1)))
+    harmonic = np.sin(np.linspace(0, 60, n))[:, None]
+    r0 = 2e-3 * const[:, 0] + 1e-6 * rng.normal(size=n)
+    a = _finding("load_torque", const, r0, {"torque": 2e-3})
+    b = _finding("asymmetric_friction", one_way, r0, {"fc_neg": 1.0, "fs_neg": 1.0})
+    c = _finding("cogging", harmonic, r0, {"amplitude": [0.0]})
+    rnd = SimpleNamespace(findings=[a, b, c], contexts={"y": SimpleNamespace(r=r0)})
+    clash = confounding.rivals(rnd, a, floor=1e-7)
+    assert [x["rival"] for x in clash] == ["asymmetric_friction"]
+    s = confounding.statement("y", "load_torque", clash[0])
+    assert s["message"].startswith("load_torque y and asymmetric_friction y explain the same "
+                                   "residual; this run cannot separate them")
+    assert "both directions" in s["excitation"]

@@ -102,8 +102,8 @@ def test_unobservable_is_not_below_resolution():
     assert not d.added
     note = d.unexplained["note"]
     assert "resolution" not in note
-    msg = next(u for u in d.unobservable if u["axis"] == "x")
-    assert msg["effect"] == "encoder_cyclic_error"
+    msg = next(u for u in d.unobservable
+               if u["axis"] == "x" and u["effect"] == "encoder_cyclic_error")
     assert "unobservable from torque and position" in msg["message"] and msg["reveal"]
 
 

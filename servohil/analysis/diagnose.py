@@ -195,7 +195,7 @@ def _errors(figures: dict[str, dict]) -> dict:
 
 
 UNCHANGED = 0.005  # a prediction error this much larger counts as unchanged (refinements)
-OWN_MOTION_LEADS = 3  # leading findings per axis judged along their own model's motion
+OWN_MOTION_LEADS = 4  # leading findings per axis judged along their own model's motion
 SCREEN = 0.7  # a nonlinear candidate explaining less than this share of the best linear
 # one's RMS at first order is not iterated
 MECHANICAL = ("torque_gain", "inertia", "delay")  # effects that change the motion's fine
@@ -276,7 +276,7 @@ class _Engine:
             return found
         best = lead[0].reduction
         for f in lead[:OWN_MOTION_LEADS]:
-            if f.reduction < 0.5 * best or (1 - f.reduction) > 2 * (1 - best) + 0.05:
+            if f.reduction < 0.5 * best:
                 continue
             r0 = ctx.r[f.candidate.idx]
             n0 = float(r0 @ r0)

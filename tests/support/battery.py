@@ -44,9 +44,18 @@ def parked(t_end: float) -> references.Table:
     return a
 
 
+def ramp(t_end: float) -> references.Table:
+    """x one way at 0.3 rad/s after a 1 s start, y on the slow sines."""
+    a = sines(3.0, 10.0, t_end, "ramp")
+    t = a.t
+    a.xy[:, 0] = -0.3 * np.where(t < 1, t**2 / 2, t - 0.5)
+    return a
+
+
 REFERENCES = {
     "sines": (lambda d: sines(3.0, 10.0, d + 2, "sines"), 8.0),  # slow sines, ±3 rad
     "parked": (lambda d: parked(d + 2), 6.0),
+    "ramp": (lambda d: ramp(d + 2), 6.0),
     "shaken": (lambda d: shaken(d + 2), 6.0),  # a sweep with a 5 Hz shake
     "circle": (lambda d: references.get("circle"), 20.0),  # x reverses at 7.5 s, y at 15 s
     "paper1": (lambda d: references.get("paper1"), 20.0),
@@ -121,10 +130,11 @@ CASES = [
         'phase = [0.3]'), ("encoder_cyclic_error", "x"), expect="unobservable"),
     Case("load x + cogging y, sines", "sines", LOAD_X + COG_Y, ("load_torque", "x"), "torque",
          0.002, also=(("cogging", "y"),)),
+    Case("load x, one-way ramp", "ramp", LOAD_X, ("load_torque", "x"), "torque", 0.002),
     Case("load y, y parked", "parked", effect("y", 'type = "load_torque"\ntorque = 0.001'),
          ("load_torque", "y"), "torque", 0.001),
 ] + [Case(f"model itself, {ref}", ref, "", None, expect="nothing")
-     for ref in ("sines", "shaken", "circle", "paper1", "parked")]
+     for ref in ("sines", "shaken", "circle", "paper1", "parked", "ramp")]
 
 
 @dataclass
