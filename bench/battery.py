@@ -42,7 +42,8 @@ def main() -> None:
     false = sum(len(r["false"]) for r in data)
     sec = benchdoc.Section(
         "diagnose: the hidden-effect battery",
-        "Each case: the offline loop (bit for bit a lockstep run) of the shipped model with "
+        "Each case: the offline loop (a lockstep run bit for bit, where the plant is at rest "
+        "until the first cycle) of the shipped model with "
         "one hidden effect (or the shipped asymmetric truth against `model_sym`, or the "
         "model itself), diagnosed from counts and commands; the claims, the main "
         "parameter's error against the truth, whether its 95 % interval holds the truth, "

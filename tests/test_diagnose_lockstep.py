@@ -1,8 +1,11 @@
 """Hidden effects through real logs: lockstep runs of the two processes, then diagnose.
 
 - The battery (`test_diagnose_battery.py`) runs the offline loop; here a two-process
-  lockstep run over the bus of a battery case is shown to give the same measurement,
-  counts and applied torques bit for bit, and so the same diagnosis.
+  lockstep run over the bus is shown to give the same measurement, counts and applied
+  torques bit for bit, and so the same diagnosis.  That holds for a plant at rest until
+  the first cycle, as the offline loop starts it: a load torque or a cogging already
+  moves a lockstep plant during the drives' enable phase (a few counts of a different
+  start), which the run with two hidden effects below meets on a real log.
 - Two hidden effects at once on a real log: both claimed, in one round (the axes are
   independent), the error falling.
 - The seed's story: the symmetric model against the asymmetric truth, diagnosed from a
@@ -32,6 +35,11 @@ SEED_STORY_S = 15.0  # paper1: the symmetric DOB's error builds after the 7.5 s 
 TWO = battery.Case("load x + cogging y, sines", "sines", battery.LOAD_X + battery.COG_Y,
                    ("load_torque", "x"), "torque", 0.002, also=(("cogging", "y"),),
                    duration=DURATION)
+# effects that exert no torque at rest: the plant is at rest through the drives' enable
+# phase, as the offline loop starts it (a load or a cogging moves it there already)
+AT_REST = battery.Case("gain 0.9 x, shaken", "shaken", battery.effect(
+    "x", 'type = "torque_gain"\ngain = 0.9'), ("torque_gain", "x"), "gain", 0.9,
+    duration=DURATION)
 
 
 def lockstep(tmp: Path, case: battery.Case) -> Path:
@@ -66,6 +74,7 @@ def runs(tmp_path_factory):
     """The module's lockstep runs, two at a time, started on first use."""
     with ThreadPoolExecutor(max_workers=2) as pool:
         futures = {"two": pool.submit(lockstep, tmp_path_factory.mktemp("two"), TWO),
+                   "at rest": pool.submit(lockstep, tmp_path_factory.mktemp("rest"), AT_REST),
                    "seed": pool.submit(lockstep, tmp_path_factory.mktemp("seed"), SEED_CASE),
                    "paper1 model_sym": pool.submit(tracking, "model_sym")}
         yield lambda name: futures[name].result()
@@ -80,10 +89,11 @@ def diagnose_json(capsys, *argv) -> dict:
     return json.loads(cap.out)
 
 
-def test_a_lockstep_log_is_the_offline_loop_bit_for_bit(runs):
-    """What the battery analyses is what a lockstep run over the bus records."""
-    logged = measurement_from_log(runs("two"), machine.load("model"))
-    offline = battery.measure(TWO)
+def test_a_lockstep_log_is_the_offline_loop_bit_for_bit(runs, capsys):
+    """What the battery analyses is what a lockstep run over the bus records, and so is
+    its diagnosis (for a plant at rest before the first cycle: see AT_REST)."""
+    logged = measurement_from_log(runs("at rest"), machine.load("model"))
+    offline = battery.measure(AT_REST)
     assert set(logged.axes) == set(offline.axes) == {"x", "y"}
     for name in ("x", "y"):
         a, b = logged.axes[name], offline.axes[name]
@@ -91,6 +101,10 @@ def test_a_lockstep_log_is_the_offline_loop_bit_for_bit(runs):
         assert a.counts.size == n
         assert np.array_equal(a.counts, b.counts)
         assert np.array_equal(a.applied, b.applied)
+    j = diagnose_json(capsys, runs("at rest"), "--model", "model")
+    d = battery.run(AT_REST).diagnosis
+    assert j["claims"] == [f"{f.effect} ({f.axis})" for f in d.added] == ["torque_gain (x)"]
+    assert j["findings"][0]["params"] == d.added[0].params
 
 
 def test_two_hidden_effects_on_a_real_log(runs, capsys):

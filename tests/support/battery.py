@@ -3,8 +3,10 @@
 A case is a plant (the shipped model with one hidden effect, or the shipped asymmetric
 truth), the model the controller and the analysis believe, a reference and a duration.
 The run is the offline loop (`servohil.simulation`), which a lockstep run over the bus
-reproduces bit for bit (`test_diagnose_lockstep.py` checks it for the logs' arrays);
-only counts and commands reach the analysis.  Shared by the battery's tests and by
+reproduces bit for bit for a plant at rest until the first cycle (`test_diagnose_lockstep.py`
+checks the logs' arrays; a load or a cogging moves a lockstep plant during the drives'
+enable phase already, a start a few counts away); only counts and commands reach the
+analysis.  Shared by the battery's tests and by
 ``bench/battery.py``, which prints the table.
 """
 
