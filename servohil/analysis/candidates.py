@@ -186,6 +186,7 @@ class Candidate:
     searched = 1  # alternatives the candidate's form was chosen from (for the test's size)
     resolution: tuple[float, ...] | None = None  # per θ: the step the method resolves
     derived: frozenset[str] = frozenset()  # parameters moved with θ, not determined by it
+    chord = False  # Gauss-Newton keeps the first Jacobian (each one costs passes of its own)
 
     def __init__(self, ctx: Context) -> None:
         self.ctx = ctx
@@ -699,9 +700,11 @@ class ProfileC(Candidate):
     motion reconstructed again for each value: the effect changes the vibration the
     quantised torque excites, and so the bristle state, which a residual along a fixed
     motion would leave out.  ``motion_of(axis)`` reconstructs the motion under a model;
-    the Jacobian is a central difference of such residuals."""
+    the Jacobian is a central difference of such residuals, taken once (its start is the
+    fit along the model's own motion, close to the end)."""
 
     linear = False
+    chord = True
 
     def __init__(self, inner: Candidate, motion_of, start: float) -> None:
         self.inner, self.motion_of = inner, motion_of

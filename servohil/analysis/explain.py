@@ -93,8 +93,9 @@ def fit(c: Candidate, screen: float = 0.0) -> Fit:
             break
         if np.all(np.abs(lam * step) < 1e-3 * np.asarray(c.scale)):
             break
-        jac = c.jacobian(theta)[i]
-    return Fit(theta, r, c.jacobian(theta)[i], None)
+        if not c.chord:
+            jac = c.jacobian(theta)[i]
+    return Fit(theta, r, jac if c.chord else c.jacobian(theta)[i], None)
 
 
 def fold_blocks(n: int, folds: int) -> np.ndarray:
