@@ -1,11 +1,13 @@
-"""Shared fixtures (the shipped machine descriptions, temporary log and design-cache roots)
-and the markers' one rule.
+"""Shared fixtures (the shipped machine descriptions, temporary log and design-cache roots,
+a canopen network on a virtual bus) and the markers' one rule.
 
 A test parametrised with the value ``"realtime"`` (a clock) runs a realtime loop and is
 marked ``realtime``; the other markers are set where the tests are written.
 """
 
+import itertools
 import os
+import uuid
 
 import pytest
 
@@ -59,3 +61,19 @@ def pytest_collection_modifyitems(items):
         callspec = getattr(item, "callspec", None)
         if callspec is not None and "realtime" in callspec.params.values():
             item.add_marker(pytest.mark.realtime)
+
+
+_channels = itertools.count()
+
+
+@pytest.fixture
+def glue_bus():
+    """A canopen network on a fresh python-can virtual channel: (network, channel); the
+    drives of `support.canopen_drive` join it."""
+    import canopen
+
+    channel = f"servohil-test-canopen-{next(_channels)}-{uuid.uuid4().hex[:8]}"
+    network = canopen.Network()
+    network.connect(interface="virtual", channel=channel)
+    yield network, channel
+    network.disconnect()

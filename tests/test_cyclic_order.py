@@ -16,7 +16,7 @@ import uuid
 import can
 import numpy as np
 
-from servohil.controller import cyclic, master
+from servohil.controller import configuration, cyclic, inspection, master
 from servohil.controller.busio import MasterPort
 from servohil.controller.law import TS, AxisLaw, settings_for
 from servohil.controller.references import get as reference
@@ -81,9 +81,9 @@ def test_each_axis_is_served_as_its_tpdo_arrives():
     try:
         with running(emu):
             master.boot(port)
-            drives = [master.inspect(port, n, a) for n, a in ((1, "x"), (2, "y"))]
+            drives = [inspection.inspect(port, n, a) for n, a in ((1, "x"), (2, "y"))]
             for d in drives:
-                master.configure(port, d, 0, 0)
+                configuration.configure(port, d, 0, 0)
             master.start(port, [1, 2])
             rec = cyclic.run(port, drives, laws, CYCLES, TS, realtime=False)
     finally:

@@ -17,7 +17,7 @@ import pytest
 from support.emulator import Script, make_emulator, rpdo, tpdo_fields
 from test_emulator_interop import WAIT_S, master_and_emulator  # noqa: F401 (a fixture)
 
-from servohil.controller import master
+from servohil.controller import configuration, inspection, master
 from servohil.controller.busio import MasterPort
 from servohil.emulator.clock import make_clock
 from servohil.emulator.process import Emulator, running
@@ -184,15 +184,15 @@ def test_canopen_master_sets_limits_and_sees_the_fault(master_and_emulator):  # 
 
 
 def test_hard_limits_are_the_safety_window_widened():
-    d = master.Drive(node_id=1, axis="x", counts_per_rev=250_000)
-    assert master.position_limits(d, Safety()) == (-2_750_000, 2_750_000)  # ±11 rev
+    d = inspection.Drive(node_id=1, axis="x", counts_per_rev=250_000)
+    assert configuration.position_limits(d, Safety()) == (-2_750_000, 2_750_000)  # ±11 rev
     # [0, 1 rev]: centre 0.5 rev, half-width 0.55 rev
-    assert master.position_limits(d, Safety(position_min=0.0, position_max=2 * math.pi)) == (
+    assert configuration.position_limits(d, Safety(position_min=0.0, position_max=2 * math.pi)) == (
         -12_500, 262_500)
-    tiny = master.position_limits(d, Safety(position_min=0.0, position_max=1e-9))
+    tiny = configuration.position_limits(d, Safety(position_min=0.0, position_max=1e-9))
     assert tiny != (0, 0) and tiny[0] < tiny[1]  # (0, 0) would switch them off
     huge = Safety(position_min=-1e12, position_max=1e12)
-    assert master.position_limits(d, huge) == (-(1 << 31), (1 << 31) - 1)
+    assert configuration.position_limits(d, huge) == (-(1 << 31), (1 << 31) - 1)
 
 
 def test_configure_writes_the_hard_limits_the_drive_then_holds():
@@ -207,9 +207,9 @@ def test_configure_writes_the_hard_limits_the_drive_then_holds():
         with running(emu):
             master.boot(port)
             for name in ("x", "y"):
-                d = master.inspect(port, plant.axis(name).node_id, name)
-                master.configure(port, d, 0, 0, safety)
-                want = master.position_limits(d, safety)
+                d = inspection.inspect(port, plant.axis(name).node_id, name)
+                configuration.configure(port, d, 0, 0, safety)
+                want = configuration.position_limits(d, safety)
                 assert want == (-150_000, 400_000)  # centre 0.5 rev, half 1.1 rev
                 got = tuple(port.read(d.node_id, *key, DataType.INTEGER32)
                             for key in (obj.SOFTWARE_POSITION_LIMIT_MIN,

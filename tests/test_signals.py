@@ -1,7 +1,7 @@
 """SIGINT and SIGTERM at any moment of `servohil control` end in a safe stop.
 
 Two layers.  In this process, against canopen LocalNode drives (the glue of
-test_controller_process), a drive sends the signal to the controller at an exact
+support.canopen_drive), a drive sends the signal to the controller at an exact
 protocol moment: NMT reset, the identity read, the watchdog write of one drive, NMT
 start, each controlword of the enable sequence, mid-run, and a second signal during
 the stop sequence.  As processes, `servohil control` against `servohil emulate` on a
@@ -21,18 +21,16 @@ import signal
 import time
 
 import pytest
-import test_controller_process as glue
-from test_controller_process import GlueDrive, _args, _wait_for
+from support.canopen_drive import CanopenDrive, wait_for
+from support.control_runs import control_args
 from test_recording import _end, _pair
 
 from servohil.commands import control
 
-glue_bus = glue.glue_bus  # the fixture: a canopen network on a virtual bus
-OPERATION_ENABLED = 0x0027
 SIGNALS = [signal.SIGINT, signal.SIGTERM]
 
 
-class SignallingDrive(GlueDrive):
+class SignallingDrive(CanopenDrive):
     """A glue drive that sends ``sig`` to this process when ``moment`` comes, once
     (``times`` signals in a row: a second one hits the stop that the first started)."""
 
@@ -69,12 +67,12 @@ class SignallingDrive(GlueDrive):
 
     def _on_rpdo(self, can_id, data, timestamp):
         super()._on_rpdo(can_id, data, timestamp)
-        self._fire({0x06: "shutdown", 0x07: "switch_on", 0x0F: "enable_operation"}.get(
-            data[0], ""))
+        self._fire({0x06: "shutdown", 0x07: "switch_on", 0x0F: "enable_operation",
+                    0x02: "quick_stop"}.get(data[0], ""))
 
     def _on_sync(self, can_id, data, timestamp):
         super()._on_sync(can_id, data, timestamp)
-        if self.statusword == OPERATION_ENABLED:
+        if self.state == "enabled":
             self.enabled_syncs += 1
             if self.enabled_syncs == 50:
                 self._fire("running")
@@ -86,22 +84,22 @@ CONFIGURED = {"watchdog_armed", "nmt_start", "shutdown", "switch_on", "enable_op
               "running"}  # the first drive's watchdog is armed by then
 
 
-def _heartbeat_writes(d: GlueDrive) -> list[int]:
-    return [int.from_bytes(v, "little") for i, sub, v in d.writes if (i, sub) == (0x1016, 1)]
+def _heartbeat_writes(d: CanopenDrive) -> list[int]:
+    return d.written(0x1016, 1)
 
 
-def _check_safe(drives: list[GlueDrive], configured: bool) -> None:
+def _check_safe(drives: list[CanopenDrive], configured: bool) -> None:
     for d in drives:
         armed = _heartbeat_writes(d)
         if not armed:  # never configured: sent nothing that moves it
             assert not configured or d.id != 1
             assert d.controlwords == [] and d.torques == [] and 0x01 not in d.nmt
             continue
-        _wait_for(lambda d=d: d.nmt and d.nmt[-1] == 0x80)  # canopen's thread hears it
+        wait_for(lambda d=d: d.nmt and d.nmt[-1] == 0x80)  # canopen's thread hears it
         assert d.nmt[-1] == 0x80, f"node {d.id}: not back to pre-operational: {d.nmt}"
         assert armed[-1] == 0, f"node {d.id}: heartbeat watchdog left armed"
         assert d.controlwords[-2:] == [0x02, 0x00], d.controlwords  # quick stop, disable
-        assert d.statusword != OPERATION_ENABLED
+        assert d.state != "enabled"
         assert not d.torques or d.torques[-1] == 0
 
 
@@ -109,8 +107,8 @@ def _check_safe(drives: list[GlueDrive], configured: bool) -> None:
 @pytest.mark.parametrize("moment", MOMENTS)
 def test_a_signal_at_any_moment_stops_safely(glue_bus, capsys, moment, sig):
     network, channel = glue_bus
-    drives = [SignallingDrive(network, 1, moment, sig), GlueDrive(network, 2)]
-    rc = control.main(_args(channel, "--duration", "5"))
+    drives = [SignallingDrive(network, 1, moment, sig), CanopenDrive(network, 2)]
+    rc = control.main(control_args(channel, "--duration", "5"))
     out = capsys.readouterr()
     assert rc == 128 + sig, out.err
     assert out.err.strip() == (f"servohil control: interrupted by {sig.name}; "
@@ -126,8 +124,8 @@ def test_a_signal_at_any_moment_stops_safely(glue_bus, capsys, moment, sig):
 @pytest.mark.parametrize("moment", ["switch_on", "running"])
 def test_a_second_signal_does_not_cut_the_stop_short(glue_bus, capsys, moment, sig):
     network, channel = glue_bus
-    drives = [SignallingDrive(network, 1, moment, sig, times=2), GlueDrive(network, 2)]
-    rc = control.main(_args(channel, "--duration", "5"))
+    drives = [SignallingDrive(network, 1, moment, sig, times=2), CanopenDrive(network, 2)]
+    rc = control.main(control_args(channel, "--duration", "5"))
     out = capsys.readouterr()
     assert rc == 128 + sig, out.err
     assert drives[0].left == 0  # the second signal came, during the quick stop
@@ -136,18 +134,39 @@ def test_a_second_signal_does_not_cut_the_stop_short(glue_bus, capsys, moment, s
 
 
 def test_a_signal_before_the_bus_is_opened(capsys, monkeypatch):
-    """Interrupted while it plans the reference: a one-line note, nothing touched."""
+    """Interrupted while it loads the reference: a one-line note, nothing touched."""
+    from servohil.controller import references
+
+    real = references.get
+
+    def interrupted(name):
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0)  # let the handler run
+        return real(name)
+
+    monkeypatch.setattr(references, "get", interrupted)
+    rc = control.main(control_args("servohil-test-signals-unused", "--no-record"))
+    err = capsys.readouterr().err
+    assert rc == 143
+    assert err.strip() == "servohil control: interrupted by SIGTERM; nothing was enabled"
+
+
+def test_a_signal_while_the_laws_are_designed(glue_bus, capsys, monkeypatch):
+    """The drives are configured (not armed) when the laws are designed: nothing enabled."""
     from servohil.controller import law
 
     def interrupted(self, pos, vel):
         os.kill(os.getpid(), signal.SIGTERM)
-        time.sleep(0)  # let the handler run
+        time.sleep(0)
 
+    network, channel = glue_bus
+    drives = [CanopenDrive(network, 1), CanopenDrive(network, 2)]
     monkeypatch.setattr(law.AxisLaw, "plan", interrupted)
-    rc = control.main(_args("servohil-test-signals-unused", "--no-record"))
+    rc = control.main(control_args(channel, "--no-record"))
     err = capsys.readouterr().err
     assert rc == 143
     assert err.strip() == "servohil control: interrupted by SIGTERM; nothing was enabled"
+    _check_safe(drives, configured=False)
 
 
 # --- as processes: servohil control against servohil emulate ---------------------------

@@ -14,7 +14,7 @@ import uuid
 import can
 import pytest
 
-from servohil.controller import master
+from servohil.controller import inspection, master
 from servohil.controller.busio import MasterPort
 from servohil.controller.cyclic import _Cycle
 from servohil.emulator.clock import make_clock
@@ -61,7 +61,7 @@ def test_a_tpdo_that_arrived_before_the_sync_is_not_its_answer():
     try:
         with running(emu):
             master.boot(port)
-            drives = [master.inspect(port, n, a) for n, a in ((1, "x"), (2, "y"))]
+            drives = [inspection.inspect(port, n, a) for n, a in ((1, "x"), (2, "y"))]
             master.start(port, [1, 2])
             cyc = _Cycle(port, drives, TS, realtime=True)
             cyc.t0 = time.perf_counter() - 1.0  # the SYNC is overdue: it goes out at once

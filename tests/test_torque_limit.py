@@ -11,13 +11,12 @@ import json
 import math
 
 import pytest
-import test_controller_process as glue
-from test_controller_process import GlueDrive, _args
+from support.canopen_drive import CanopenDrive
+from support.control_runs import control_args
 
 from servohil.commands import cli, control
 from servohil.plant import machine
 
-glue_bus = glue.glue_bus  # the fixture: a canopen network on a virtual bus
 QUANTUM_NM = 0.64e-3  # one per mille of the EDS's rated torque 0x6076 = 640 mN m
 
 
@@ -36,8 +35,8 @@ def test_the_cap_lowers_the_model_file_limit_never_raises_it():
 @pytest.mark.parametrize("extra, limit_nm", [((), 1.9), (("--torque-limit", "0.1"), 0.1)])
 def test_dry_run_reports_the_torque_limit(glue_bus, capsys, extra, limit_nm):
     network, channel = glue_bus
-    drives = [GlueDrive(network, 1), GlueDrive(network, 2)]
-    assert control.main(_args(channel, "--dry-run", *extra)) == 0
+    drives = [CanopenDrive(network, 1), CanopenDrive(network, 2)]
+    assert control.main(control_args(channel, "--dry-run", *extra)) == 0
     out = json.loads(capsys.readouterr().out)
     for d in out["drives"]:
         assert d["torque_limit_nm"] == limit_nm
@@ -48,8 +47,8 @@ def test_dry_run_reports_the_torque_limit(glue_bus, capsys, extra, limit_nm):
 def test_a_run_never_commands_more_than_the_cap(glue_bus, capsys):
     """The control law feeds forward the model's friction, 3.5-8.6 mN m: above the cap."""
     network, channel = glue_bus
-    drives = [GlueDrive(network, 1), GlueDrive(network, 2)]
-    rc = control.main(_args(channel, "--duration", "0.5", "--torque-limit", "0.002"))
+    drives = [CanopenDrive(network, 1), CanopenDrive(network, 2)]
+    rc = control.main(control_args(channel, "--duration", "0.5", "--torque-limit", "0.002"))
     out = json.loads(capsys.readouterr().out)
     assert rc in (0, 1)  # a following-error stop is fine; the torque is what is checked
     assert out["settings"]["torque_limit_nm"] == {"x": 0.002, "y": 0.002}

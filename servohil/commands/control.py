@@ -1,10 +1,15 @@
 """`servohil control`: the controller process, a CiA 402 master running PTC + DOB at 1 kHz.
 
-Boot the drives, check identity and scaling, configure mode 10 and the watchdogs,
-enable, run the cyclic loop with delay = 1 cycle, then zero torque, quick stop,
-disable and NMT pre-operational.  Exit 0 after a clean run; 1 when the run was cut
-short (a drive faulted or went silent); 2 for bad input or a drive that cannot be used;
-130 after SIGINT and 143 after SIGTERM (128 + the signal's number).
+Boot the drives (NMT reset communication, per node), check identity, state, faults and
+units, configure them by SDO (PDO mapping in CiA 301's order, mode 10, torque limits,
+`controller.master`), check the bus load, arm the watchdogs, enable, run the cyclic loop
+with delay = 1 cycle, then stop: zero torque and quick stop through the RPDOs, the
+statusword's confirmation, disable, the watchdogs disarmed, NMT pre-operational.
+`--dry-run` sends no NMT command and writes nothing: it reads and prints the plan.
+`--configure-only` writes the configuration, reads it back, prints it and enables nothing.
+Exit 0 after a clean run; 1 when the run was cut short (a drive faulted or went silent);
+2 for bad input or a drive that cannot be used; 130 after SIGINT and 143 after SIGTERM
+(128 + the signal's number).
 
 Signals, at any moment: until the drives are started, SIGINT/SIGTERM interrupt at once
 (nothing moves yet; drives already configured still get the stop sequence), though
@@ -32,13 +37,16 @@ from servohil import threadlimit
 from servohil.argtypes import positive_float, positive_int
 from servohil.commands.options import add_cache_option
 from servohil.commands.summary import summary_text
-from servohil.controller import cyclic, master, references
+from servohil.controller import configuration, cyclic, inspection, master, references
 from servohil.controller.busio import MasterPort
 from servohil.controller.law import TS, AxisLaw, settings_for
 from servohil.controller.tracking import AxisRun, Run
 from servohil.errors import ServohilError
 from servohil.plant import machine
-from servohil.protocol.bus import open_bus
+from servohil.plant.machine import AXIS_NAMES
+from servohil.protocol import busload, scaling
+from servohil.protocol import objects as obj
+from servohil.protocol.bus import open_bus, parse_bus_spec
 from servohil.telemetry.common import add_log_arguments
 
 HEARTBEAT_PERIOD_S = 0.02
@@ -64,10 +72,32 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-missing", type=positive_int, default=cyclic.MAX_MISSING, metavar="N",
                    help="stop safely after N cycles in a row without a drive's TPDO (fewer "
                         "are bridged from the observer; default %(default)s)")
-    p.add_argument("--boot-timeout", type=positive_float, default=10.0)
+    p.add_argument("--max-ignored", type=positive_int, default=cyclic.MAX_IGNORED,
+                   metavar="N", help="stop safely after N cycles in a row in which a drive "
+                   "ignores or limits our torque (statusword bits 9, 11, 12; default "
+                   "%(default)s)")
+    p.add_argument("--boot-timeout", type=positive_float, default=10.0, metavar="S",
+                   help="seconds to wait for the drives' boot-up (default %(default)s)")
     p.add_argument("--dry-run", action="store_true",
-                   help="boot the drives, read identity, scaling and state back, enable "
-                        "nothing, and print what was found")
+                   help="find the drives by SDO, read identity, state, faults, units and "
+                        "PDOs, print the configuration a run would write and the bus load; "
+                        "no NMT command, nothing written or enabled")
+    p.add_argument("--boot", action="store_true",
+                   help="with --dry-run: reset communication on the configured nodes first "
+                        "and wait for their boot-up, as a run does")
+    p.add_argument("--configure-only", action="store_true",
+                   help="boot, check, configure, read back and print the configuration; "
+                        "exit 0 without enabling")
+    p.add_argument("--reset-faults", action="store_true",
+                   help="reset a drive found in Fault (controlword bit 7); without it such a "
+                        "drive is refused, with its 0x603F, 0x1001 and 0x1003")
+    p.add_argument("--nmt-broadcast", action="store_true",
+                   help="send NMT reset communication to all nodes (node 0), not only to ours")
+    p.add_argument("--bitrate", type=positive_int, default=None, metavar="BIT_S",
+                   help="the bus's bitrate for the bus-load check (default: the bus spec's "
+                        "bitrate=, the interface's, else 1 Mbit/s)")
+    p.add_argument("--force", action="store_true",
+                   help=f"run even above {100 * busload.LOAD_LIMIT:g} %% bus load")
     add_log_arguments(p)
     add_cache_option(p)
     p.add_argument("--json", action="store_true", help="print one JSON summary object")
@@ -76,10 +106,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 class _Stop(BaseException):
     """SIGINT/SIGTERM before the drives were started (BaseException, like
     KeyboardInterrupt, so that no ``except Exception`` on the way swallows it)."""
-
-
-class _DryRunDone(Exception):
-    """The dry run has read everything it reads; nothing is enabled."""
 
 
 class _Signals:
@@ -137,13 +163,13 @@ class _Port(MasterPort):
         super().__init__(bus, node_ids)
         self.signals = signals
 
-    def read(self, node, index, subindex, data_type):
+    def read(self, node, index, subindex, data_type, **bounds):
         with self.signals.deferred():
-            return super().read(node, index, subindex, data_type)
+            return super().read(node, index, subindex, data_type, **bounds)
 
-    def write(self, node, index, subindex, data_type, value) -> None:
+    def write(self, node, index, subindex, data_type, value, **bounds) -> None:
         with self.signals.deferred():
-            super().write(node, index, subindex, data_type, value)
+            super().write(node, index, subindex, data_type, value, **bounds)
 
 
 def exit_code(signal_name: str) -> int:
@@ -173,32 +199,27 @@ def capped(model: machine.Machine, torque_limit: float | None) -> machine.Machin
 
 
 def _main(args: argparse.Namespace, signals: _Signals) -> int:
+    if args.boot and not args.dry_run:
+        raise ServohilError("--boot is for --dry-run (a run always boots the drives)")
+    if args.dry_run and args.configure_only:
+        raise ServohilError("--dry-run and --configure-only: choose one")
     model = capped(machine.load(args.model), args.torque_limit)
     reference = references.get(args.reference)
-    names = [a for a in ("x", "y") if a in model.axes]
-    laws = [AxisLaw(model.axis(name),
-                    settings_for(model.axis(name), model.source, args.dob,
-                                 exact_gain=args.dob_gain == "exact", delay=1,
-                                 quantize=args.quantize, discretisation=args.dob_discretisation))
-            for name in names]
+    names = [a for a in AXIS_NAMES if a in model.axes]
+    settings = [settings_for(model.axis(name), model.source, args.dob,
+                             exact_gain=args.dob_gain == "exact", delay=1,
+                             quantize=args.quantize, discretisation=args.dob_discretisation)
+                for name in names]
     n = round(args.duration / TS)
-    tf = AxisLaw.frame_times(n, 1)
-    pos, vel = reference.at(tf)
-    for name, law in zip(names, laws, strict=True):
-        col = ("x", "y").index(name)
-        law.plan(pos[:, col], vel[:, col])
-        law.warm_up()
-    # a full collection can take longer than the drives' heartbeat timeout: do it now, before
-    # any watchdog is armed, and keep what is built out of later collections
-    gc.collect()
-    gc.freeze()
+    laws: list[AxisLaw] = []
     log = bus = port = None
-    drives: list[master.Drive] = []
-    touched: list[master.Drive] = []  # configured (watchdogs armed): they get the stop
+    drives: list[inspection.Drive] = []
+    loop: cyclic.Loop | None = None
     rec = None
-    cycling = False  # the cyclic phase began: a drive may be enabled
+    load = None
     failure: ServohilError | None = None
     problems: list[str] = []  # met by the stop sequence: reported on the one stderr line
+    finished = ""  # "dry run" / "configure only": left before enabling, as asked
     try:
         log = _open_log(args, model, names, reference, n)
         bus = open_bus(args.bus)
@@ -207,66 +228,93 @@ def _main(args: argparse.Namespace, signals: _Signals) -> int:
             log.echoes_of(port.own)
             port.on_frame = log.frame
             log.event(0, "start", " ".join(sys.argv[1:]))
-        master.boot(port, args.boot_timeout)
+        if args.dry_run and not args.boot:
+            master.find(port, args.boot_timeout)
+        else:
+            master.boot(port, args.boot_timeout, broadcast=args.nmt_broadcast)
+        cycle_us = 1000 if args.clock == "realtime" else 0
         for name in names:
-            drives.append(master.inspect(port, model.axis(name).node_id, name))
-        port.sends_also(d.rpdo.cob_id for d in drives if d.rpdo is not None)
+            a = model.axis(name)
+            d = inspection.inspect(port, a.node_id, name, a.polarity)
+            configuration.plan(d, cycle_us, HEARTBEAT_TIMEOUT_MS, a.torque_limit, a.safety)
+            drives.append(d)
+        load = _bus_load(args, drives)
         if log is not None:
             log.echoes_of(port.own)
             log.drives(drives, port.nodes)
         if args.dry_run:
-            for d in drives:
-                d.state = master.read_state(port, d.node_id)
-            raise _DryRunDone
+            finished = "dry run"
+            _check_all(args, drives, load, report=True)
+            raise _Finished
+        _check_all(args, drives, load)
+        for d in drives:
+            configuration.apply(port, d)
+        port.sends_also(d.rpdo.cob_id for d in drives if d.rpdo is not None)
+        if log is not None:
+            log.echoes_of(port.own)
+            log.drives(drives, port.nodes)
+        if args.configure_only:
+            finished = "configure only"
+            raise _Finished
+        laws = _laws(model, names, settings, reference, n)
         for d, law in zip(drives, laws, strict=True):
             law.quantum = d.torque_quantum if law.quantum else 0.0
-            touched.append(d)
-            master.configure(port, d, 1000 if args.clock == "realtime" else 0,
-                             HEARTBEAT_TIMEOUT_MS, model.axis(d.axis).safety)
+            configuration.apply(port, d, at_start=True)
         port.heartbeat_period = HEARTBEAT_PERIOD_S
         signals.hold()  # from the NMT start on, a signal ends the loop at its next cycle
         master.start(port, [d.node_id for d in drives])
         for law in laws:
             law.reset(0.0)
-        cols = [("x", "y").index(d.axis) for d in drives]
-        cycling = True
-        rec = cyclic.run(port, drives, laws, n, TS, args.clock == "realtime",
-                         max_missing=args.max_missing, log=log,
-                         reference=reference.at(np.arange(n) * TS)[0][:, cols],
-                         stop_requested=signals.requested)
-    except _DryRunDone:
+        cols = [AXIS_NAMES.index(d.axis) for d in drives]
+        loop = cyclic.Loop(port, drives, laws, n, TS, args.clock == "realtime",
+                           max_missing=args.max_missing, max_ignored=args.max_ignored,
+                           log=log, reference=reference.at(np.arange(n) * TS)[0][:, cols],
+                           stop_requested=signals.requested, reset_faults=args.reset_faults)
+        rec = loop.run()
+    except _Finished:
         pass
     except _Stop:
         pass  # signals.first says which
     except ServohilError as exc:
         failure = exc
-        raise
+        if not finished:
+            raise
     finally:
         signals.hold()  # the stop sequence runs to its end
-        if touched:
-            if cycling:  # torque zero at the next SYNC, before the quick stop over SDO
-                cyclic.zero_torque(port, touched if rec is None else
-                                   [d for d, on in zip(drives, rec.enabled, strict=True) if on])
-            problems = master.stop(port, [d.node_id for d in touched])
+        touched = [d for d in drives if d.armed]
+        if touched and port is not None:
+            problems = master.stop(port, touched,
+                                   cycled=loop.disabled if loop is not None else set(),
+                                   silent=loop.silent if loop is not None else set())
             if problems and failure is not None:  # one line: the failure, then these
                 failure.args = (f"{failure}; while stopping: {'; '.join(problems)}",)
         if port is not None:
             port.heartbeat_period = None
         if bus is not None:
             bus.shutdown()
-        if log is not None and (failure is not None or port is None):
+        if log is not None and (failure is not None or port is None) and not finished:
             log.event(0, "stop", f"error: {failure}" if failure else "interrupted",
                       port.syncs if port is not None else 0)
             log.close({"error": str(failure)} if failure else {"stop_reason": "interrupted"})
     interrupted = signals.first
     if port is None:  # interrupted while the bus was being opened
         raise _Stop(interrupted)
-    if args.dry_run and interrupted is None:
+    if finished and interrupted is None:
+        report = _configuration_report(args, drives, model, load, finished)
         if log is not None:
-            log.event(0, "stop", "dry run", port.syncs)
-            log.close({"dry_run": [d.as_dict() for d in drives]})
-        return _dry_run_report(args, drives, model)
-    summary = _summary(args, model, reference, drives, laws, rec, port)
+            log.event(0, "stop", finished, port.syncs)
+            log.close(report)
+        _print_configuration(args, report)
+        if failure is not None:
+            raise failure
+        return 0
+    summary = _summary(args, model, reference, drives, dict(zip(names, settings, strict=True)),
+                       rec, port)
+    if load is not None:
+        summary["bus_load"] = load.as_dict()
+    if loop is not None:
+        summary["stop"] = {"drives": {str(k): v for k, v in loop.stop_outcome.items()},
+                           "silent": sorted(loop.silent)}
     if problems:
         summary["stop_problems"] = problems
     if interrupted:
@@ -280,32 +328,164 @@ def _main(args: argparse.Namespace, signals: _Signals) -> int:
         print(f"servohil control: stopped: {rec.stop_reason}{also}", file=sys.stderr)
         return 1
     if interrupted:
-        what = "drives stopped" if touched else "nothing was enabled"
+        what = "drives stopped" if any(d.armed for d in drives) else "nothing was enabled"
         print(f"servohil control: interrupted by {interrupted}; {what}{also}", file=sys.stderr)
         return exit_code(interrupted)
     return 0
 
 
-def _dry_run_report(args, drives: list[master.Drive], model: machine.Machine) -> int:
-    """What was read back, and the torque limit an enabled run would command within."""
+def _laws(model, names, settings, reference, n: int) -> list[AxisLaw]:
+    """Each axis' control law, designed, planned and compiled; then the heap collected and
+    frozen, since a full collection can take longer than the drives' heartbeat timeout:
+    this runs before any watchdog is armed."""
+    laws = [AxisLaw(model.axis(name), s) for name, s in zip(names, settings, strict=True)]
+    pos, vel = reference.at(AxisLaw.frame_times(n, 1))
+    for name, law in zip(names, laws, strict=True):
+        col = AXIS_NAMES.index(name)
+        law.plan(pos[:, col], vel[:, col])
+        law.warm_up()
+    gc.collect()
+    gc.freeze()
+    return laws
+
+
+class _Finished(Exception):
+    """The dry run or --configure-only has done what it does; nothing is enabled."""
+
+
+def _check_all(args, drives: list[inspection.Drive], load: busload.BusLoad,
+               report: bool = False) -> None:
+    """Every refusal before anything is written: the drives' own, then the bus load.
+    With ``report`` (the dry run) the plan is still printed, the refusal after it."""
+    for d in drives:
+        inspection.check(d, args.reset_faults)
+    if load.load > busload.LOAD_LIMIT and not args.force:
+        raise ServohilError(f"{load.line()} is above {100 * busload.LOAD_LIMIT:g} %: the "
+                            "cycle would not fit reliably (a faster bus, fewer drives, or "
+                            "--force)")
+
+
+def _bitrate(args) -> tuple[int, str]:
+    """The bitrate for the bus-load figure, and where it came from."""
+    if args.bitrate:
+        return args.bitrate, "--bitrate"
+    interface, channel, options = parse_bus_spec(args.bus)
+    if isinstance(options.get("bitrate"), int):
+        return int(options["bitrate"]), "bus spec"
+    if interface == "socketcan" and channel:
+        rate = _socketcan_bitrate(channel)
+        if rate:
+            return rate, f"{channel}'s bit timing"
+    return busload.DEFAULT_BITRATE, "assumed: give --bitrate"
+
+
+def _socketcan_bitrate(channel: str) -> int | None:
+    """The bitrate `ip -details link show` reports for a SocketCAN interface, if any."""
+    import subprocess
+
+    try:
+        out = subprocess.run(["ip", "-json", "-details", "link", "show", "dev", channel],
+                             capture_output=True, text=True, timeout=2.0, check=True).stdout
+        info = json.loads(out)[0]["linkinfo"]["info_data"]
+        return int(info["bittiming"]["bitrate"])
+    except (OSError, subprocess.SubprocessError, ValueError, KeyError, IndexError, TypeError):
+        return None
+
+
+def _bus_load(args, drives: list[inspection.Drive]) -> busload.BusLoad:
+    """The frames of one cycle as configured: SYNC, each drive's RPDO1 and TPDO1 (their
+    mapped lengths), the master's heartbeat and the drives' own where they produce one."""
+    frames_: list[tuple[str, int, float]] = [("SYNC", 0, 1.0)]
+    for d in drives:
+        rpdo = sum(_mapped_bytes(s) for s in d.steps if s.index == 0x1600 and s.subindex
+                   and not s.count) if any(s.index == 0x1600 for s in d.steps) else None
+        tpdo = sum(_mapped_bytes(s) for s in d.steps if s.index == 0x1A00 and s.subindex
+                   and not s.count) if any(s.index == 0x1A00 for s in d.steps) else None
+        frames_.append((f"RPDO1 node {d.node_id}", rpdo if rpdo is not None else
+                        (d.rpdo.length if d.rpdo else 8), 1.0))
+        frames_.append((f"TPDO1 node {d.node_id}", tpdo if tpdo is not None else
+                        (d.tpdo.length if d.tpdo else 8), 1.0))
+        hb = d.found.get(obj.PRODUCER_HEARTBEAT_TIME)
+        if hb:
+            frames_.append((f"heartbeat node {d.node_id}", 1, TS / (hb / 1000.0)))
+    frames_.append(("master heartbeat", 1, TS / HEARTBEAT_PERIOD_S))
+    rate, source = _bitrate(args)
+    return busload.BusLoad(tuple(frames_), TS, rate, source)
+
+
+def _mapped_bytes(step: configuration.Step) -> int:
+    return (step.value & 0xFF) // 8
+
+
+def _configuration_report(args, drives: list[inspection.Drive], model: machine.Machine,
+                          load: busload.BusLoad | None, finished: str) -> dict:
+    """What was read, the configuration (found, written, read back), the bus load."""
     found = []
     for d in drives:
         limit = model.axis(d.axis).torque_limit
-        found.append({**d.as_dict(), "cia402": d.state, "torque_limit_nm": limit,
-                      "torque_limit_permille": int(limit / d.torque_quantum)})
+        found.append({**d.as_dict(), "torque_limit_nm": limit,
+                      "torque_limit_permille": scaling.permille_within(
+                          limit, scaling.rated_torque_nm(d.rated_mnm)),
+                      "configuration": [s.row() for s in d.steps]})
+    return {"dry_run": finished == "dry run", "configure_only": finished == "configure only",
+            "drives": found, "bus_load": load.as_dict() if load is not None else None}
+
+
+def _print_configuration(args, report: dict) -> None:
     if args.json:
-        print(json.dumps({"dry_run": True, "drives": found}, sort_keys=True))
-    else:
-        for d in found:
-            print(f"node {d['node_id']} ({d['axis']}): {d['name']}, device type "
-                  f"{d['device_type']}, modes {d['supported_modes']}, identity (vendor/product/"
-                  f"revision/serial) {'/'.join(d['identity'])}, {d['counts_per_rev']} "
-                  f"counts/rev, rated {d['rated_torque_mNm']} mN m, max "
-                  f"{d['max_torque_permille']} per mille, "
-                  f"{d['cia402']}; our torque limit {d['torque_limit_nm']:g} N m = "
-                  f"{d['torque_limit_permille']} per mille")
-        print("dry run: nothing was enabled")
-    return 0
+        print(json.dumps(report, sort_keys=True))
+        return
+    written = report["configure_only"]
+    for d in report["drives"]:
+        for line in _drive_lines(d, written):
+            print(line)
+    if report["bus_load"]:
+        b = report["bus_load"]
+        print(busload.BusLoad(tuple((f["frame"], f["bytes"], f["per_cycle"])
+                                    for f in b["frames"]),
+                              b["period_s"], b["bitrate"], b["bitrate_source"]).line())
+    print("configured and read back; nothing was enabled" if written
+          else "dry run: nothing was written or enabled")
+
+
+def _drive_lines(d: dict, written: bool) -> list[str]:
+    """One drive of the configuration report: what was found, then the table."""
+    ident = "/".join(v or "-" for v in d["identity"])
+    history = d["error_history"]
+    units = ", ".join(f"{k} {v[0]}/{v[1]}" if isinstance(v, list | tuple) else f"{k} 0x{v:02X}"
+                      for k, v in d["units"].items())
+    lines = [
+        f"node {d['node_id']} ({d['axis']}): {d['name'] or '(no 0x1008 name)'}, device type "
+        f"{d['device_type']}, modes {d['supported_modes']}, identity (vendor/product/"
+        f"revision/serial) {ident}",
+        f"  {d['cia402']} (statusword {d['statusword']}); error code 0x603F "
+        f"{d['error_code'] or '-'}, error register 0x1001 {d['error_register'] or '-'}, "
+        f"error history 0x1003 {'absent' if history is None else history or 'empty'}",
+        f"  {d['counts_per_rev']} counts per motor revolution ({units}), rated torque "
+        f"{d['rated_torque_mNm']} mN m; our torque limit {d['torque_limit_nm']:g} N m = "
+        f"{d['torque_limit_permille']} per mille"]
+    rows = d["configuration"]
+    if not rows:
+        return [*lines, "  configuration: nothing to write (the drive already holds it)"]
+    head = ["object", "name", "found", "written" if written else "to write"]
+    head += ["read back"] * written + ["why"]
+    table = [head]
+    for r in rows:
+        if r["at_start"] and r["read_back"] is None:
+            wrote = f"{r['write']} at start"
+        elif written and r["read_back"] is None:
+            wrote = "refused" if r["note"].startswith("left out") else "not written"
+        else:
+            wrote = r["write"]
+        cells = [r["object"], r["name"], r["found"] if r["found"] is not None else "-", wrote]
+        cells += [r["read_back"] or "-"] * written
+        table.append([*cells, r["why"] + (f" [{r['note']}]" if r["note"] else "")])
+    widths = [max(len(str(row[c])) for row in table) for c in range(len(head) - 1)]
+    for row in table:
+        cells = [str(v).ljust(w) if c < 2 else str(v).rjust(w)
+                 for c, (v, w) in enumerate(zip(row[:-1], widths, strict=True))]
+        lines.append("  " + "  ".join(cells) + "  " + row[-1])
+    return lines
 
 
 def _open_log(args, model, names, reference, n):
@@ -317,22 +497,22 @@ def _open_log(args, model, names, reference, n):
 
     run_id = args.run_id or common.new_run_id()
     directory = common.run_directory(args.log_dir, run_id)
-    cols = [("x", "y").index(a) for a in names]
+    cols = [AXIS_NAMES.index(a) for a in names]
     ref = reference.at(np.arange(n) * TS)[0][:, cols]
     tb = common.TimeBase(args.clock == "lockstep", TS, args.run_start_ns)
     return ControllerLog(os.path.join(directory, common.CONTROLLER_FILE), run_id, args, model,
                          names, ref, tb)
 
 
-def _summary(args, model, reference, drives, laws, rec, port: MasterPort) -> dict:
+def _summary(args, model, reference, drives, settings: dict, rec, port: MasterPort) -> dict:
     out: dict = {"drives": [d.as_dict() for d in drives]}
     if rec is not None and rec.cycles:
         t = np.arange(rec.cycles) * TS
         ref = reference.at(t)[0]
         axes = {}
         for i, d in enumerate(drives):
-            col = ("x", "y").index(d.axis)
-            counts = rec.counts[: rec.cycles, i].astype(float)
+            col = AXIS_NAMES.index(d.axis)
+            counts = d.polarity * rec.counts[: rec.cycles, i].astype(float)
             counts[rec.bridged[: rec.cycles, i]] = np.nan  # no measurement that cycle
             axes[d.axis] = AxisRun(t=t, ref=ref[:, col], cpr=d.counts_per_rev,
                                    data={"counts": counts})
@@ -341,17 +521,20 @@ def _summary(args, model, reference, drives, laws, rec, port: MasterPort) -> dic
         out["stop_reason"] = rec.stop_reason
         out["late_tpdo"] = rec.late_tpdo
         out["bridged_tpdo"] = int(rec.bridged[: rec.cycles].sum())
+        out["internal_limit_cycles"] = {d.axis: rec.limited[i] for i, d in enumerate(drives)}
     out["frames"] = {"sent": dict(port.sent), "received": dict(port.received),
                      "ignored": dict(port.ignored), "bad": dict(port.bad),
-                     "echo_filter": port.echo_filter}
+                     "echo_filter": port.echo_filter,
+                     "send_failures": dict(port.send_failures),
+                     "bus_errors": dict(port.bus_errors)}
     out["emcy"] = [[node, f"0x{code:04X}"] for _t, node, code in port.emcy]
     out["threadpools"] = threadlimit.report()
     out["settings"] = {"model": model.source, "reference": reference.name,
                        "duration_s": args.duration, "clock": args.clock, "delay_cycles": 1,
                        "quantize": args.quantize,
-                       "dob": {law.axis.name: law.settings.dob for law in laws},
+                       "dob": {name: s.dob for name, s in settings.items()},
                        "dob_gain": args.dob_gain,
                        "dob_discretisation": args.dob_discretisation, "bus": args.bus,
-                       "torque_limit_nm": {law.axis.name: law.axis.torque_limit
-                                           for law in laws}}
+                       "torque_limit_nm": {name: model.axis(name).torque_limit
+                                           for name in settings}}
     return out

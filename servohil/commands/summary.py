@@ -19,6 +19,10 @@ def summary_text(s: dict) -> str:
                      f"{tm[key]['p99']:.1f} max {tm[key]['max']:.1f}, compute p99 "
                      f"{tm['compute_us']['p99']:.1f} us, missed {tm['missed_cycles']}, "
                      f"{tm['speed_vs_realtime'] or 0:.1f}x real time")
+    if s.get("bus_load"):
+        b = s["bus_load"]
+        lines.append(f"  bus load {100 * b['load']:.1f} % of {b['bitrate'] / 1000:g} kbit/s "
+                     f"({b['bitrate_source']}, worst-case bit stuffing)")
     if s.get("stop_reason"):
         lines.append(f"  stopped: {s['stop_reason']}")
     return "\n".join(lines)

@@ -5,6 +5,11 @@ the COB-IDs the master sends (`echo_filter`, `MasterPort.own`); the master keeps
 what a CANopen master consumes (TPDO 0x180+id, SDO responses 0x580+id, EMCY 0x080+id,
 heartbeat/boot-up 0x700+id of its drives) and counts the rest by class, so a
 foreign or malformed frame is never fatal.
+
+No exception of python-can leaves this module: a send that fails (ENOBUFS when the
+interface's transmit queue is full, bus-off, any `CanError` or `OSError`) is retried for
+up to `SEND_RETRY_S`, then counted and reported by the return value and `send_failures`;
+a receive that fails is counted and waited out.  The stop sequence relies on it.
 """
 
 from __future__ import annotations
@@ -19,14 +24,36 @@ from servohil.errors import ServohilError
 from servohil.protocol import echo_filter, frames
 from servohil.protocol.bus import recv_polling
 from servohil.protocol.emcy import decode_emcy
+from servohil.protocol.objects import describe
 from servohil.protocol.od import DataType, Value
 from servohil.protocol.sdo import abort_payload
-from servohil.protocol.sdo_abort import AbortCode, SdoAbort
+from servohil.protocol.sdo_abort import AbortCode, SdoAbort, abort_text
 from servohil.protocol.sdo_client import RemoteSdoAbort, SdoDownload, SdoUpload
 
 MASTER_NODE_ID = 0x7F  # the master's heartbeat is 0x77F
 SDO_TIMEOUT_S = 0.5
 SDO_RETRIES = 3
+SEND_RETRY_S = 0.005
+"""How long a failed send is retried: a full transmit queue drains a frame per ~0.1 ms at
+1 Mbit/s; a bus that stays refused longer is reported, not waited for."""
+SEND_RETRIES = 5  # at least this many retries, however long a loaded machine sleeps
+RECV_ERROR_PAUSE_S = 0.001
+ABSENT = frozenset({AbortCode.OBJECT_DOES_NOT_EXIST, AbortCode.SUBINDEX_DOES_NOT_EXIST})
+"""The aborts that say an optional entry is not there."""
+
+
+class SdoError(ServohilError):
+    """An SDO transfer that failed: aborted by the drive (`code`), or no response (None)."""
+
+    def __init__(self, message: str, node: int, index: int, subindex: int,
+                 code: int | None) -> None:
+        super().__init__(message)
+        self.node, self.index, self.subindex, self.code = node, index, subindex, code
+
+    @property
+    def absent(self) -> bool:
+        """The drive says the entry does not exist."""
+        return self.code in ABSENT
 
 
 def cob_class(cob_id: int) -> str:
@@ -52,13 +79,20 @@ class MasterPort:
         self.received: Counter[str] = Counter()
         self.ignored: Counter[str] = Counter()
         self.bad: Counter[str] = Counter()
+        self.send_failures: Counter[str] = Counter()  # class -> sends given up
+        self.bus_errors: Counter[str] = Counter()  # python-can's complaints, by text
         self.sdo_responses: dict[int, deque[bytes]] = {n: deque() for n in self.nodes}
         self.emcy: list[tuple[float, int, int]] = []  # (time, node, code)
         self.heartbeats: dict[int, tuple[float, int]] = {}  # node -> (time, NMT state)
+        self.heard: dict[int, float] = {}  # node -> monotonic time of its last frame
         self.bootups: set[int] = set()
         self.heartbeat_period: float | None = None  # set to produce the master's heartbeat
         self._next_beat = 0.0
         self.syncs = 0  # SYNCs sent: the lockstep time base of the recording
+        self.sdo_timeout = SDO_TIMEOUT_S
+        self.sdo_retries = SDO_RETRIES
+        self.sdo_log: list[tuple[str, int, int, int]] | None = None
+        """When a list: every SDO transfer done, ("read"|"write", node, index, subindex)."""
         self.on_frame: Callable[[tuple], None] | None = None
         """Raw-frame hook, given ("tx"|"rx", perf_counter, syncs, message) per frame."""
         self.own: frozenset[int] = frozenset()
@@ -83,14 +117,53 @@ class MasterPort:
             self.send(frames.encode_heartbeat(MASTER_NODE_ID, frames.NmtState.OPERATIONAL))
             self._next_beat = now + self.heartbeat_period
 
-    def send(self, msg: can.Message) -> None:
-        self.bus.send(msg)
+    def send(self, msg: can.Message) -> bool:
+        """Send one frame; False (counted in `send_failures`) if the bus refused it for
+        `SEND_RETRY_S`.  Never raises."""
         cob = msg.arbitration_id
+        try:
+            self.bus.send(msg)
+        except (can.CanError, OSError) as exc:
+            if not self._retry_send(msg, exc):
+                self.send_failures[cob_class(cob)] += 1
+                return False
         if cob == frames.SYNC_COB_ID:
             self.syncs += 1
         self.sent[cob_class(cob)] += 1
         if self.on_frame is not None:
             self.on_frame(("tx", time.perf_counter(), self.syncs, msg))
+        return True
+
+    def _retry_send(self, msg: can.Message, exc: Exception) -> bool:
+        self._bus_error("send", exc)
+        end = time.monotonic() + SEND_RETRY_S
+        for attempt in range(1_000_000):
+            if attempt >= SEND_RETRIES and time.monotonic() >= end:
+                break
+            time.sleep(1e-4)
+            try:
+                self.bus.send(msg)
+                return True
+            except (can.CanError, OSError) as again:
+                exc = again
+        self._bus_error("send", exc)
+        return False
+
+    def _bus_error(self, what: str, exc: Exception) -> None:
+        text = " ".join(str(exc).split()) or type(exc).__name__
+        self.bus_errors[f"{what}: {text}"[:120]] += 1
+
+    def nmt(self, command: frames.NmtCommand, node: int) -> bool:
+        """An NMT command to one node (0: every node on the bus)."""
+        return self.send(frames.encode_nmt(command, node))
+
+    def _recv(self, timeout: float, spin: float) -> can.Message | None:
+        try:
+            return recv_polling(self.bus, timeout, spin)
+        except (can.CanError, OSError) as exc:
+            self._bus_error("receive", exc)
+            time.sleep(min(RECV_ERROR_PAUSE_S, max(timeout, 0.0)))
+            return None
 
     def recv(self, timeout: float, want: tuple[str, ...] = ("tpdo1",),
              spin: float = 0.0) -> can.Message | None:
@@ -105,10 +178,10 @@ class MasterPort:
             now = time.monotonic()
             left = deadline - now
             wait = left if self.heartbeat_period is None else min(left, self._next_beat - now)
-            msg = recv_polling(self.bus, max(wait, 0.0), spin)
+            msg = self._recv(max(wait, 0.0), spin)
             if msg is not None and self._consume(msg) in want:
                 return msg
-            if msg is None and wait >= left:
+            if msg is None and wait >= left and time.monotonic() >= deadline:
                 return None
             if left <= 0:
                 return None
@@ -127,6 +200,7 @@ class MasterPort:
             self.ignored[kind] += 1  # our own echoes, other nodes, other services
             return None
         self.received[kind] += 1
+        self.heard[node] = time.monotonic()
         try:
             if kind == "tpdo1":
                 return kind
@@ -151,7 +225,7 @@ class MasterPort:
         """
         tpdos = 0
         while True:
-            msg = self.bus.recv(timeout=0.0)
+            msg = self._recv(0.0, 0.0)
             if msg is None:
                 return tpdos
             if self._consume(msg) == "tpdo1":
@@ -159,48 +233,61 @@ class MasterPort:
 
     # --- SDO (expedited and segmented, CiA 301 7.2.4) ----------------------------------
 
-    def _exchange(self, node: int, request: bytes) -> bytes:
+    def _exchange(self, node: int, request: bytes, index: int, subindex: int,
+                  timeout: float, tries: int) -> bytes:
+        """The server's response to ``request``; after each try that timed out the
+        transfer is aborted (0x05040000, CiA 301) before the next."""
         queue = self.sdo_responses[node]
-        for _attempt in range(SDO_RETRIES):
+        for _attempt in range(tries):
             queue.clear()
-            self.send(frames.encode_sdo_request(node, request))
-            deadline = time.monotonic() + SDO_TIMEOUT_S
+            if not self.send(frames.encode_sdo_request(node, request)):
+                raise SdoError(f"node {node}: SDO request for {describe(index, subindex)} not "
+                               "sent: the bus refused it", node, index, subindex, None)
+            deadline = time.monotonic() + timeout
             while not queue and time.monotonic() < deadline:
                 self.recv(deadline - time.monotonic(), want=("sdo_tx",))
             if queue:
                 return queue.popleft()
-        raise ServohilError(f"node {node}: no SDO response after {SDO_RETRIES} tries of "
-                            f"{SDO_TIMEOUT_S:g} s (is the drive on this bus?)")
+            self.send(frames.encode_sdo_request(
+                node, abort_payload(index, subindex, AbortCode.SDO_PROTOCOL_TIMED_OUT)))
+        raise SdoError(f"node {node}: no SDO response to {describe(index, subindex)} after "
+                       f"{tries} tr{'y' if tries == 1 else 'ies'} of {timeout:g} s "
+                       "(is the drive on this bus?)", node, index, subindex, None)
 
-    def _transfer(self, node: int, transfer: SdoUpload | SdoDownload) -> None:
+    def _transfer(self, node: int, transfer: SdoUpload | SdoDownload, what: str,
+                  timeout: float | None, tries: int | None) -> None:
+        index, sub = transfer.index, transfer.subindex
+        if self.sdo_log is not None:
+            self.sdo_log.append((what, node, index, sub))
         request = transfer.request()
         while request is not None:
-            response = self._exchange(node, request)
+            response = self._exchange(node, request, index, sub,
+                                      self.sdo_timeout if timeout is None else timeout,
+                                      self.sdo_retries if tries is None else tries)
             try:
                 request = transfer.feed(response)
             except RemoteSdoAbort as exc:
-                raise ServohilError(f"node {node}: SDO 0x{transfer.index:04X}:"
-                                    f"{transfer.subindex} aborted by the drive: "
-                                    f"0x{exc.code:08X} {_abort_name(exc.code)}") from None
+                raise SdoError(f"node {node}: SDO {what} {describe(index, sub)} aborted by "
+                               f"the drive: 0x{exc.code:08X} {abort_text(exc.code)}",
+                               node, index, sub, exc.code) from None
             except SdoAbort as exc:
-                self.send(frames.encode_sdo_request(
-                    node, abort_payload(transfer.index, transfer.subindex, exc.code)))
-                raise ServohilError(f"node {node}: SDO 0x{transfer.index:04X}:"
-                                    f"{transfer.subindex}: bad response, aborted "
-                                    f"(0x{exc.code:08X})") from None
+                self.send(frames.encode_sdo_request(node, abort_payload(index, sub, exc.code)))
+                raise SdoError(f"node {node}: SDO {what} {describe(index, sub)}: bad "
+                               f"response, aborted (0x{exc.code:08X} {abort_text(exc.code)})",
+                               node, index, sub, exc.code) from None
 
-    def read(self, node: int, index: int, subindex: int, data_type: DataType) -> Value:
+    def read(self, node: int, index: int, subindex: int, data_type: DataType, *,
+             timeout: float | None = None, tries: int | None = None) -> Value:
         t = SdoUpload(index, subindex)
-        self._transfer(node, t)
-        return t.value(data_type)
+        self._transfer(node, t, "read", timeout, tries)
+        try:
+            return t.value(data_type)
+        except ValueError as exc:
+            raise SdoError(f"node {node}: SDO read {describe(index, subindex)}: {exc} "
+                           f"(expected {data_type.name})", node, index, subindex,
+                           AbortCode.DATA_TYPE_LENGTH_MISMATCH) from None
 
     def write(self, node: int, index: int, subindex: int, data_type: DataType,
-              value: Value) -> None:
-        self._transfer(node, SdoDownload.of_value(index, subindex, data_type, value))
-
-
-def _abort_name(code: int) -> str:
-    try:
-        return AbortCode(code).name.lower().replace("_", " ")
-    except ValueError:
-        return "unknown abort code"
+              value: Value, *, timeout: float | None = None, tries: int | None = None) -> None:
+        self._transfer(node, SdoDownload.of_value(index, subindex, data_type, value), "write",
+                       timeout, tries)

@@ -25,16 +25,23 @@ receive timestamp, where it is on the wall clock); an earlier one answered a pre
 late and is counted as late, never taken for a fresh position.
 
 An isolated missing TPDO is bridged with the observer's own prediction (counted);
-``max_missing`` in a row, a drive leaving Operation Enabled, an unexpected boot-up, an
-EMCY other than the informational ones (error reset, PDO length), or a position outside
-the model's safety limits (following error, position window) ends the loop with a
-reason; the caller then stops the drives safely.
+``max_missing`` in a row, a drive leaving Operation Enabled, a drive that ignores or
+limits our torque for ``max_ignored`` cycles (statusword bit 9 remote or bit 12 "target
+torque used" clear, or bit 11 internal limit set), an unexpected boot-up, an EMCY other
+than the informational ones (error reset, PDO length), a frame the bus refused, or a
+position outside the model's safety limits (following error, position window) ends the
+loop with a reason.
+
+However the loop ends, `quick_stop` follows at once on the same SYNC schedule: zero
+torque and quick stop to every drive in one cycle, repeated each cycle until each
+drive's statusword shows the quick-stop reaction of its 0x605A ended (Switch On Disabled,
+or Quick Stop Active with bit 10 for codes 5-8), then disable voltage; a drive that has
+stopped answering is not waited for.  The SDO half (watchdogs, NMT) is `master.stop`.
 """
 
 from __future__ import annotations
 
 import gc
-import math
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -43,15 +50,24 @@ import numpy as np
 
 from servohil import realtime as realtime_sched
 from servohil.controller.busio import MasterPort
+from servohil.controller.inspection import Drive
 from servohil.controller.law import AxisLaw
-from servohil.controller.master import Drive
 from servohil.protocol import cia402, frames
 from servohil.protocol import objects as obj
 from servohil.protocol.bus import LOCKSTEP_SPIN_S
 
 SPIN_S = 3e-4  # wait on the bus until this long before a SYNC, then spin
 LOCKSTEP_TPDO_TIMEOUT_S = 0.5
-MAX_MISSING = 10  # cycles without a drive's TPDO before a safe stop (issue: within 10)
+MAX_MISSING = 10  # cycles without a drive's TPDO before a safe stop
+MAX_IGNORED = 10
+"""Cycles in a row a drive in Operation Enabled may ignore or limit our torque (statusword
+bit 12 clear, bit 9 clear, bit 11 set) before that is a safe stop."""
+QUICK_STOP_TIMEOUT_S = 1.0
+"""How long the stop waits for the drives' quick-stop reaction (0x605A) to end."""
+SILENT_CYCLES = 3
+"""A drive that has not answered this many SYNCs in a row is not waited for by the stop."""
+STOP_TPDO_WAIT_S = 0.05
+"""How long a stop cycle waits for the TPDOs (lockstep; realtime waits its 0.9 ms)."""
 # EMCYs after which the drive goes on: error reset, and "PDO not processed" (the drive
 # dropped one malformed PDO, CiA 301 7.2.7.1); any other EMCY ends the run
 NOT_FATAL_EMCY = frozenset({0x0000, 0x8210, 0x8220})
@@ -76,9 +92,11 @@ class Record:
     interrupted: str | None = None  # what asked the loop to stop (a signal's name)
     late_tpdo: int = 0
     enabled: list[bool] = field(init=False)  # per drive: its last TPDO said Operation Enabled
+    limited: list[int] = field(init=False)  # per drive: cycles with statusword bit 11 set
 
     def __post_init__(self) -> None:
         self.enabled = [False] * len(self.axes)
+        self.limited = [0] * len(self.axes)
         shape = (self.n, len(self.axes))
         self.counts = np.zeros(shape, dtype=np.int64)
         self.command_permille = np.zeros(shape, dtype=np.int64)
@@ -131,9 +149,12 @@ _TOWARD_ENABLED = {
 }
 
 
-def next_controlword(state: cia402.State, previous: int) -> int:
-    """The controlword that moves a drive one step toward Operation Enabled."""
+def next_controlword(state: cia402.State, previous: int, reset_faults: bool = True) -> int | None:
+    """The controlword that moves a drive one step toward Operation Enabled; None for a
+    drive in Fault when faults are not to be reset."""
     if state == cia402.State.FAULT:  # fault reset acts on the rising edge of bit 7
+        if not reset_faults:
+            return None
         return cia402.DISABLE_VOLTAGE if previous & cia402.FAULT_RESET else cia402.FAULT_RESET
     return _TOWARD_ENABLED[state]
 
@@ -176,13 +197,15 @@ class _Cycle:
         self.port.send(self.sync)
         return scheduled, self._t_sync
 
-    def answers(self) -> Iterator[tuple[int, dict]]:
+    def answers(self, expect: set[int] | None = None) -> Iterator[tuple[int, dict]]:
         """(drive index, TPDO fields) of each drive that answers this SYNC, as they come in,
-        until every drive has or the wait is over (`silent` names the others)."""
+        until every drive (of ``expect``, if given) has or the wait is over (`silent`
+        names the others)."""
         got, wall = self._got, self._wall
         end = self._t_sync + self.wait
         self.missed_last = True
-        while len(got) < len(self.drives):
+        expected = set(range(len(self.drives))) if expect is None else expect
+        while not expected <= got:
             left = end - time.perf_counter()
             if left <= 0:
                 return
@@ -229,15 +252,18 @@ class _Cycle:
         while time.perf_counter() < t:
             pass
 
-    def rpdo(self, i: int, controlword: int, permille: int) -> None:
-        self.port.send(self.drives[i].rpdo.encode({obj.CONTROLWORD: controlword,
-                                                   obj.TARGET_TORQUE: permille}))
+    def rpdo(self, i: int, controlword: int, permille: int) -> bool:
+        """RPDO1 to drive i; False if the bus refused it (`MasterPort.send`)."""
+        return self.port.send(self.drives[i].rpdo.encode({obj.CONTROLWORD: controlword,
+                                                          obj.TARGET_TORQUE: permille}))
 
 
 def _enable(cyc: _Cycle, timeout: float, enabled: list[bool],
-            stop_requested: Callable[[], str | None] = lambda: None) -> str | None:
+            stop_requested: Callable[[], str | None] = lambda: None,
+            reset_faults: bool = False) -> str | None:
     """Walk every drive to Operation Enabled through RPDO controlwords (zero torque); a
-    reason on failure.  ``enabled`` follows what the TPDOs say.
+    reason on failure.  ``enabled`` follows what the TPDOs say.  A drive found in Fault
+    is reset (controlword bit 7) only with ``reset_faults``; else that is the reason.
 
     A stop requested meanwhile ends the walk at once (None: the caller sees the request).
     """
@@ -253,43 +279,59 @@ def _enable(cyc: _Cycle, timeout: float, enabled: list[bool],
         if all(s == cia402.State.OPERATION_ENABLED for s in states):
             return None
         for i, s in enumerate(states):
-            previous[i] = next_controlword(s, previous[i])
-            cyc.rpdo(i, previous[i], 0)
+            cw = next_controlword(s, previous[i], reset_faults)
+            if cw is None:
+                return (f"node {cyc.drives[i].node_id}: went to Fault during the enable "
+                        "sequence; not reset without --reset-faults")
+            previous[i] = cw
+            cyc.rpdo(i, cw, 0)
     stuck = {d.node_id: s.value for d, s in zip(cyc.drives, states, strict=True)
              if s != cia402.State.OPERATION_ENABLED}
     return f"drive(s) did not reach Operation Enabled within {timeout:g} s: {stuck}"
 
 
-def run(port: MasterPort, drives: list[Drive], laws: list[AxisLaw], n: int, ts: float,
-        realtime: bool, max_missing: int = MAX_MISSING, enable_timeout: float = 2.0,
-        reference: np.ndarray | None = None,
-        log=None, stop_requested: Callable[[], str | None] = lambda: None) -> Record:
-    """The enable phase and ``n`` control cycles.  ``log`` (a recorder with ``put`` and
-    ``kick``) gets one small tuple per cycle and a kick once the cycle's RPDOs are out.
-    ``stop_requested`` (e.g. a signal came) is asked before every cycle, the enable
-    phase's included; when it names a reason the loop ends there (`Record.interrupted`)
-    and sends nothing more: the caller stops the drives."""
-    rec = Record(n=n, axes=tuple(d.axis for d in drives))
-    quanta = [d.torque_quantum for d in drives]
-    two_pi = 2.0 * math.pi
-    missing_run = [0] * len(drives)
-    if realtime:
-        realtime_sched.fifo()
-    gc.disable()  # the caller has collected and frozen the heap before arming any watchdog
-    cyc = _Cycle(port, drives, ts, realtime, log)
+class Loop:
+    """The enable phase, ``n`` control cycles and the RPDO half of the stop.
 
-    def axis(k: int, i: int, fields: dict | None, logged: list) -> str | None:
+    ``log`` (a recorder with ``put`` and ``kick``) gets one small tuple per cycle and a
+    kick once the cycle's RPDOs are out.  ``stop_requested`` (e.g. a signal came) is
+    asked before every cycle, the enable phase's included; when it names a reason the
+    loop ends there (`Record.interrupted`).  However the loop ends (a reason, a request,
+    an exception), `quick_stop` runs before `run` returns: `disabled` then names the
+    drives whose statusword confirmed it, `silent` those that had stopped answering.
+    """
+
+    def __init__(self, port: MasterPort, drives: list[Drive], laws: list[AxisLaw], n: int,
+                 ts: float, realtime: bool, max_missing: int = MAX_MISSING,
+                 enable_timeout: float = 2.0, reference: np.ndarray | None = None, log=None,
+                 stop_requested: Callable[[], str | None] = lambda: None,
+                 max_ignored: int = MAX_IGNORED, reset_faults: bool = False) -> None:
+        self.port, self.drives, self.laws, self.n, self.ts = port, drives, laws, n, ts
+        self.realtime, self.max_missing, self.enable_timeout = realtime, max_missing, enable_timeout
+        self.reference, self.log, self.stop_requested = reference, log, stop_requested
+        self.max_ignored, self.reset_faults = max_ignored, reset_faults
+        self.rec = Record(n=n, axes=tuple(d.axis for d in drives))
+        self.scales = [d.scale for d in drives]
+        self.missing_run = [0] * len(drives)
+        self.ignored_run = [0] * len(drives)
+        self.limited_run = [0] * len(drives)
+        self.stop_outcome: dict[int, str] = {}  # node -> what its statusword confirmed
+        self.disabled: set[int] = set()  # nodes whose TPDO confirmed the stop and disable
+        self.silent: set[int] = set()
+        self.cyc: _Cycle | None = None
+
+    def _axis(self, k: int, i: int, fields: dict | None, logged: list) -> str | None:
         """Cycle k of drive i from its TPDO (None: bridged): RPDO out; a stop reason."""
-        d, law = drives[i], laws[i]
+        d, law, rec = self.drives[i], self.laws[i], self.rec
         if fields is None:
-            missing_run[i] += 1
+            self.missing_run[i] += 1
             rec.bridged[k, i] = True
-            if missing_run[i] >= max_missing:
-                return (f"node {d.node_id}: no TPDO for {max_missing} cycles in a row "
+            if self.missing_run[i] >= self.max_missing:
+                return (f"node {d.node_id}: no TPDO for {self.max_missing} cycles in a row "
                         "(drive or emulator gone?)")
             theta = float(law.xhat[0])  # bridge: the observer's own prediction
         else:
-            missing_run[i] = 0
+            self.missing_run[i] = 0
             sw = fields[obj.STATUSWORD]
             rec.statusword[k, i] = sw
             state = cia402.state_from_statusword(sw)
@@ -297,38 +339,85 @@ def run(port: MasterPort, drives: list[Drive], laws: list[AxisLaw], n: int, ts: 
             if not rec.enabled[i]:
                 return (f"node {d.node_id}: drive left Operation Enabled "
                         f"({state.value}, statusword 0x{sw:04X})")
+            why = self._ignored(i, sw)
+            if why:
+                return f"node {d.node_id}: {why}"
             counts = fields[obj.POSITION_ACTUAL]
             rec.counts[k, i] = counts
-            theta = counts * two_pi / d.counts_per_rev
+            theta = self.scales[i].rad(counts)
             limit = _safety_breach(law.axis.safety, theta,
-                                   None if reference is None else reference[k, i])
+                                   None if self.reference is None else self.reference[k, i])
             if limit:
                 return f"node {d.node_id}: {limit}"
         torque = law.step(theta, k)
-        permille = round(torque / quanta[i])
+        permille = self.scales[i].permille(torque)
         rec.command_permille[k, i] = permille
         rec.fhat[k, i] = law.out[1]
-        cyc.rpdo(i, cia402.ENABLE_OPERATION, permille)
-        if log is not None:
+        self.cyc.rpdo(i, cia402.ENABLE_OPERATION, permille)  # type: ignore[union-attr]
+        if self.log is not None:
             logged[i] = ((0, False, permille, *law.out.tolist(), 0) if fields is None
                          else (counts, True, permille, *law.out.tolist(), sw))
         return None
 
-    try:
-        rec.stop_reason = _enable(cyc, enable_timeout, rec.enabled, stop_requested)
+    def _ignored(self, i: int, sw: int) -> str | None:
+        """Statusword bits 9, 11, 12 in Operation Enabled: why the drive does not apply our
+        torque, once it has not for ``max_ignored`` cycles in a row."""
+        n = self.max_ignored
+        if not sw & cia402.SW_REMOTE or not sw & cia402.SW_FOLLOWING_COMMAND:
+            self.ignored_run[i] += 1
+            if self.ignored_run[i] >= n:
+                bit = ("bit 9 (remote) clear: under local control" if not sw & cia402.SW_REMOTE
+                       else "bit 12 clear: target torque ignored")
+                return (f"the drive ignores our torque for {n} cycles (statusword "
+                        f"0x{sw:04X}, {bit})")
+        else:
+            self.ignored_run[i] = 0
+        if sw & cia402.SW_INTERNAL_LIMIT:
+            self.rec.limited[i] += 1
+            self.limited_run[i] += 1
+            if self.limited_run[i] >= n:
+                return (f"the drive limits our torque for {n} cycles (statusword 0x{sw:04X}, "
+                        "bit 11: internal limit active)")
+        else:
+            self.limited_run[i] = 0
+        return None
+
+    def run(self) -> Record:
+        rec, port = self.rec, self.port
+        if self.realtime:
+            realtime_sched.fifo()
+        gc.disable()  # the caller has collected and frozen the heap before arming any watchdog
+        self.cyc = cyc = _Cycle(port, self.drives, self.ts, self.realtime, self.log)
+        try:
+            rec.stop_reason = _enable(cyc, self.enable_timeout, rec.enabled,
+                                      self.stop_requested, self.reset_faults)
+            if rec.stop_reason is None and not rec.interrupted:
+                self._cycles(cyc)
+        finally:
+            try:
+                self.stop_outcome, self.disabled, self.silent = quick_stop(cyc,
+                                                                           self.missing_run)
+            finally:
+                gc.enable()
+                rec.late_tpdo = cyc.late_tpdo
+        return rec
+
+    def _cycles(self, cyc: _Cycle) -> None:
+        rec, port, log = self.rec, self.port, self.log
         emcy_seen = len(port.emcy)
         port.bootups.clear()  # from here on a boot-up means a drive reset itself
-        for k in range(n if rec.stop_reason is None else 0):
-            if (why := stop_requested()) is not None:
+        for k in range(self.n):
+            if (why := self.stop_requested()) is not None:
                 rec.interrupted = why
                 break
+            failed = sum(port.send_failures.values())
             scheduled, t_sync = cyc.send_sync()
             rec.sync_time[k], rec.scheduled[k] = t_sync, scheduled
-            logged: list = [None] * len(drives)
+            logged: list = [None] * len(self.drives)
             compute = 0.0
             for i, fields in cyc.each_drive():  # each axis as its TPDO is in, then bridged
                 t_rx = time.perf_counter()
-                rec.stop_reason = axis(k, i, fields, logged)
+                rec.stop_reason = self._axis(k, i, fields, logged)
                 compute += time.perf_counter() - t_rx
                 if rec.stop_reason:
                     break
@@ -338,6 +427,9 @@ def run(port: MasterPort, drives: list[Drive], laws: list[AxisLaw], n: int, ts: 
                 log.put(("cycle", k, port.syncs, t_sync, scheduled, rec.compute_s[k],
                          tuple(logged)))
                 log.kick()
+            if rec.stop_reason is None and sum(port.send_failures.values()) > failed:
+                errors = "; ".join(port.bus_errors) or "no reason given"
+                rec.stop_reason = f"the bus refused frames ({errors})"
             if rec.stop_reason is None and port.bootups:
                 rec.stop_reason = (f"node(s) {sorted(port.bootups)}: unexpected boot-up "
                                    "(the drive reset itself)")
@@ -348,10 +440,12 @@ def run(port: MasterPort, drives: list[Drive], laws: list[AxisLaw], n: int, ts: 
                     rec.stop_reason = f"node {node}: EMCY 0x{code:04X}"
             if rec.stop_reason:
                 break
-    finally:
-        gc.enable()
-        rec.late_tpdo = cyc.late_tpdo
-    return rec
+
+
+def run(port: MasterPort, drives: list[Drive], laws: list[AxisLaw], n: int, ts: float,
+        realtime: bool, **options) -> Record:
+    """`Loop(...).run()`: the enable phase, ``n`` control cycles, the RPDO quick stop."""
+    return Loop(port, drives, laws, n, ts, realtime, **options).run()
 
 
 def _safety_breach(safety, theta: float, ref: float | None) -> str | None:
@@ -364,13 +458,78 @@ def _safety_breach(safety, theta: float, ref: float | None) -> str | None:
     return None
 
 
-def zero_torque(port: MasterPort, drives: list[Drive]) -> None:
-    """One more cycle with zero torque, so the drives stop pushing before they disable.
+def _quick_stop_done(sw: int) -> bool | None:
+    """From a statusword after our quick stop: True once the axis is at rest and disabled
+    or stopped in Quick Stop Active (bit 10, target reached: 0x605A codes 5-8), False while
+    it still reacts, None if it is still in Operation Enabled (not yet applied)."""
+    state = cia402.state_from_statusword(sw)
+    if state is cia402.State.OPERATION_ENABLED:
+        return None
+    if state is cia402.State.QUICK_STOP_ACTIVE:
+        return bool(sw & cia402.SW_TARGET_REACHED)
+    return state is not cia402.State.FAULT_REACTION_ACTIVE
 
-    Its controlword is Enable Operation: give it only to drives in Operation Enabled
-    (`Record.enabled`); to one still in the enable sequence it would be a step forward.
+
+def quick_stop(cyc: _Cycle, missing_run: list[int] | None = None,
+               timeout: float = QUICK_STOP_TIMEOUT_S
+               ) -> tuple[dict[int, str], set[int], set[int]]:
+    """The stop through the RPDOs: zero torque and quick stop to every drive in the same
+    cycle, each cycle, until its statusword confirms that the axis has stopped (0x605A's
+    reaction run to its end) or ``timeout``; then disable voltage until it shows a
+    disabled state.  A drive that has not answered for `SILENT_CYCLES` is left out of the
+    wait, so a silent drive never delays the others.  Never raises.
+
+    Returns (node -> what its statusword showed, the nodes confirmed disabled, the silent
+    nodes).
     """
-    for d in drives:
-        port.send(d.rpdo.encode({obj.CONTROLWORD: cia402.ENABLE_OPERATION,
-                                 obj.TARGET_TORQUE: 0}))
-    port.send(frames.encode_sync())
+    drives = cyc.drives
+    quiet = list(missing_run or [0] * len(drives))
+    phase = ["quick stop"] * len(drives)
+    outcome: dict[int, str] = {}
+    silent: set[int] = set()
+    end = time.monotonic() + timeout
+    cyc.wait = min(cyc.wait, STOP_TPDO_WAIT_S)  # a lockstep drive answers in well under this
+    first = True
+    try:
+        while True:
+            waiting = {i for i, p in enumerate(phase) if p != "done"}
+            for i in waiting:
+                if quiet[i] >= SILENT_CYCLES and not first:  # the first cycle goes to all
+                    phase[i] = "done"
+                    silent.add(drives[i].node_id)
+            waiting = {i for i, p in enumerate(phase) if p != "done"}
+            if not waiting or time.monotonic() >= end:
+                break
+            for i in waiting:
+                cw = cia402.QUICK_STOP if phase[i] == "quick stop" else cia402.DISABLE_VOLTAGE
+                cyc.rpdo(i, cw, 0)
+            cyc.send_sync()
+            answered = set()
+            expect = {i for i in waiting if quiet[i] < SILENT_CYCLES}
+            for i, fields in cyc.answers(expect=expect):
+                answered.add(i)
+                sw = fields[obj.STATUSWORD]
+                state = cia402.state_from_statusword(sw)
+                if phase[i] == "quick stop" and _quick_stop_done(sw):
+                    phase[i] = "disable"
+                    outcome[drives[i].node_id] = f"quick stop: {state.value}"
+                elif phase[i] == "disable" and state not in (cia402.State.OPERATION_ENABLED,
+                                                           cia402.State.QUICK_STOP_ACTIVE):
+                    phase[i] = "done"
+                    outcome[drives[i].node_id] += f", then {state.value}"
+            for i in waiting:
+                quiet[i] = 0 if i in answered else quiet[i] + 1
+            first = False
+        for i, p in enumerate(phase):
+            node = drives[i].node_id
+            if p != "done":
+                outcome[node] = (outcome.get(node, "quick stop") +
+                                 f": not confirmed within {timeout:g} s")
+    except Exception as exc:  # the SDO half of the stop must still run
+        for d in drives:
+            outcome.setdefault(d.node_id, f"quick stop by RPDO failed: {exc}")
+    disabled = {drives[i].node_id for i, p in enumerate(phase)
+                if p == "done" and drives[i].node_id not in silent}
+    for node in silent:
+        outcome[node] = "silent: " + outcome.get(node, "no answer")
+    return outcome, disabled, silent

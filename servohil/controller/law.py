@@ -34,6 +34,7 @@ from servohil.controller import dob as dobmod
 from servohil.controller.ptc import N_FRAME, Feedforward
 from servohil.errors import ServohilError
 from servohil.plant.machine import Axis
+from servohil.protocol import scaling
 
 TS = 1e-3  # Ts = Tu = Ty, seed section 5
 DOB_MODES = ("none", "sym", "asym")
@@ -201,7 +202,7 @@ class AxisLaw:
         d = design(axis, settings)
         self.amd, self.bmd, self.flq, self.dob = d.amd, d.bmd, d.flq, d.dob
         self.feedforward = Feedforward(self.amd, self.bmd)
-        self.quantum = axis.rated_torque / 1000.0 if settings.quantize != "none" else 0.0
+        self.quantum = scaling.quantum_nm(axis.rated_torque) if settings.quantize != "none" else 0.0
         self.u0 = np.zeros(0)
         self.x0 = np.zeros((0, 2))
         self.reset(0.0)

@@ -83,6 +83,9 @@ class Axis:
     friction: Friction
     effects: tuple[Effect, ...] = ()
     safety: Safety = Safety()
+    polarity: int = 1
+    """+1, or −1 where the drive's positive direction (0x6064 counting up, positive
+    0x6071) is the axis' negative one; the controller inverts position and torque."""
 
     @property
     def torque_limit(self) -> float:
@@ -274,7 +277,7 @@ def _safety(source: str, prefix: str, table: dict[str, Any], max_torque: float) 
 
 def _axis(source: str, name: str, table: dict[str, Any]) -> Axis:
     prefix = f"axes.{name}"
-    _unknown(source, prefix, table, (*_AXIS_KEYS, "friction", "effects", "safety"))
+    _unknown(source, prefix, table, (*_AXIS_KEYS, "friction", "effects", "safety", "polarity"))
     vals: dict[str, Any] = {}
     for k, (kind, constraint) in _AXIS_KEYS.items():
         if k not in table:
@@ -293,7 +296,11 @@ def _axis(source: str, name: str, table: dict[str, Any]) -> Axis:
     safety = _safety(source, f"{prefix}.safety",
                      _table(source, f"{prefix}.safety", table.get("safety", {})),
                      vals["max_torque"])
-    axis = Axis(name=name, friction=friction, effects=effects, safety=safety, **vals)
+    polarity = table.get("polarity", 1)
+    if isinstance(polarity, bool) or polarity not in (1, -1):
+        raise DescriptionError(source, f"{prefix}.polarity", f"must be 1 or -1, got {polarity!r}")
+    axis = Axis(name=name, friction=friction, effects=effects, safety=safety,
+                polarity=polarity, **vals)
     try:
         terms = axis.terms()
     except ValueError as exc:
@@ -364,6 +371,8 @@ def dumps(machine: Machine) -> str:
         lines.append(f"[axes.{name}]")
         for k in _AXIS_KEYS:
             lines.append(f"{k} = {_toml_value(getattr(a, k))}")
+        if a.polarity != 1:
+            lines.append(f"polarity = {a.polarity}")
         lines.append(f"\n[axes.{name}.friction]")
         for k in _FRICTION_REQUIRED + _FRICTION_OPTIONAL:
             v = getattr(a.friction, k)

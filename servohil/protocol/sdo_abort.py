@@ -1,4 +1,4 @@
-"""SDO abort codes (CiA 301 table 22) and the exception that carries one."""
+"""SDO abort codes (CiA 301 table 22), their standard texts, and the exception carrying one."""
 
 from __future__ import annotations
 
@@ -6,11 +6,14 @@ from enum import IntEnum
 
 
 class AbortCode(IntEnum):
-    """The SDO abort codes the drive's server uses or a master may meet."""
+    """The SDO abort codes of CiA 301."""
 
     TOGGLE_BIT_NOT_ALTERNATED = 0x05030000
     SDO_PROTOCOL_TIMED_OUT = 0x05040000
     COMMAND_SPECIFIER_INVALID = 0x05040001
+    INVALID_BLOCK_SIZE = 0x05040002
+    INVALID_SEQUENCE_NUMBER = 0x05040003
+    CRC_ERROR = 0x05040004
     OUT_OF_MEMORY = 0x05040005
     UNSUPPORTED_ACCESS = 0x06010000
     READ_OF_WRITE_ONLY = 0x06010001
@@ -34,6 +37,58 @@ class AbortCode(IntEnum):
     CANNOT_STORE = 0x08000020
     CANNOT_STORE_LOCAL_CONTROL = 0x08000021
     CANNOT_STORE_DEVICE_STATE = 0x08000022
+    NO_OBJECT_DICTIONARY = 0x08000023
+    NO_DATA_AVAILABLE = 0x08000024
+
+
+ABORT_TEXT: dict[int, str] = {
+    AbortCode.TOGGLE_BIT_NOT_ALTERNATED: "toggle bit not alternated",
+    AbortCode.SDO_PROTOCOL_TIMED_OUT: "SDO protocol timed out",
+    AbortCode.COMMAND_SPECIFIER_INVALID: "client/server command specifier not valid or unknown",
+    AbortCode.INVALID_BLOCK_SIZE: "invalid block size",
+    AbortCode.INVALID_SEQUENCE_NUMBER: "invalid sequence number",
+    AbortCode.CRC_ERROR: "CRC error",
+    AbortCode.OUT_OF_MEMORY: "out of memory",
+    AbortCode.UNSUPPORTED_ACCESS: "unsupported access to an object",
+    AbortCode.READ_OF_WRITE_ONLY: "attempt to read a write only object",
+    AbortCode.WRITE_TO_READ_ONLY: "attempt to write a read only object",
+    AbortCode.OBJECT_DOES_NOT_EXIST: "object does not exist in the object dictionary",
+    AbortCode.OBJECT_CANNOT_BE_MAPPED: "object cannot be mapped to the PDO",
+    AbortCode.MAPPING_LENGTH_EXCEEDED: "the number and length of the objects to be mapped "
+                                       "would exceed the PDO length",
+    AbortCode.GENERAL_PARAMETER_INCOMPATIBILITY: "general parameter incompatibility",
+    AbortCode.GENERAL_INTERNAL_INCOMPATIBILITY: "general internal incompatibility in the device",
+    AbortCode.HARDWARE_ERROR: "access failed due to a hardware error",
+    AbortCode.DATA_TYPE_LENGTH_MISMATCH: "data type does not match, length of service "
+                                         "parameter does not match",
+    AbortCode.DATA_TYPE_LENGTH_TOO_HIGH: "data type does not match, length of service "
+                                         "parameter too high",
+    AbortCode.DATA_TYPE_LENGTH_TOO_LOW: "data type does not match, length of service "
+                                        "parameter too low",
+    AbortCode.SUBINDEX_DOES_NOT_EXIST: "sub-index does not exist",
+    AbortCode.VALUE_RANGE_EXCEEDED: "invalid value for parameter",
+    AbortCode.VALUE_TOO_HIGH: "value of parameter written too high",
+    AbortCode.VALUE_TOO_LOW: "value of parameter written too low",
+    AbortCode.MAX_LESS_THAN_MIN: "maximum value is less than minimum value",
+    AbortCode.RESOURCE_NOT_AVAILABLE: "resource not available: SDO connection",
+    AbortCode.GENERAL_ERROR: "general error",
+    AbortCode.CANNOT_STORE: "data cannot be transferred or stored to the application",
+    AbortCode.CANNOT_STORE_LOCAL_CONTROL: "data cannot be transferred or stored to the "
+                                          "application because of local control",
+    AbortCode.CANNOT_STORE_DEVICE_STATE: "data cannot be transferred or stored to the "
+                                         "application because of the present device state",
+    AbortCode.NO_OBJECT_DICTIONARY: "object dictionary dynamic generation failed or no "
+                                    "object dictionary is present",
+    AbortCode.NO_DATA_AVAILABLE: "no data available",
+}
+
+
+def abort_text(code: int) -> str:
+    """CiA 301's text for an abort code; manufacturer codes are named as such."""
+    text = ABORT_TEXT.get(code)
+    if text is not None:
+        return text
+    return "manufacturer-specific or unknown abort code"
 
 
 class SdoAbort(Exception):
@@ -43,8 +98,5 @@ class SdoAbort(Exception):
         self.code = int(code)
         self.index = index
         self.subindex = subindex
-        try:
-            reason = AbortCode(self.code).name.lower().replace("_", " ")
-        except ValueError:
-            reason = "unknown abort code"
-        super().__init__(f"SDO abort 0x{self.code:08X} at 0x{index:04X}:{subindex}: {reason}")
+        super().__init__(f"SDO abort 0x{self.code:08X} at 0x{index:04X}:{subindex}: "
+                         f"{abort_text(self.code)}")

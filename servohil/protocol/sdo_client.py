@@ -74,6 +74,9 @@ class SdoUpload(_Transfer):
     def __init__(self, index: int, subindex: int) -> None:
         super().__init__(index, subindex)
         self.data = b""
+        self.size_indicated = True
+        """False after an expedited response without size (CiA 301 allows it): `data`
+        then holds all 4 bytes, of which the entry's type says how many count."""
         self._buffer = bytearray()
         self._size: int | None = None
 
@@ -87,7 +90,8 @@ class SdoUpload(_Transfer):
             self._check(response, SCS_INITIATE_UPLOAD)
             command = response[0]
             if command & EXPEDITED:
-                size = 4 - ((command >> 2) & 0x3) if command & SIZE_INDICATED else 4
+                self.size_indicated = bool(command & SIZE_INDICATED)
+                size = 4 - ((command >> 2) & 0x3) if self.size_indicated else 4
                 return self._finish(response[4 : 4 + size])
             self._initiated = True
             if command & SIZE_INDICATED:
@@ -106,8 +110,14 @@ class SdoUpload(_Transfer):
         return self._segment_request()
 
     def value(self, data_type: DataType) -> Value:
-        """The uploaded data decoded as `data_type` (ValueError on a length mismatch)."""
-        return decode_value(data_type, self.data)
+        """The uploaded data decoded as `data_type` (ValueError on a length mismatch).
+
+        Without a size indication the type's own size counts (a string: up to its NUL)."""
+        data = self.data
+        if not self.size_indicated:
+            size = data_type.size
+            data = data[:size] if size is not None else data.rstrip(b"\x00")
+        return decode_value(data_type, data)
 
     def _segment_request(self) -> bytes:
         return bytes((CCS_UPLOAD_SEGMENT << 5 | self._toggle,)) + bytes(7)

@@ -83,9 +83,10 @@ class ControllerLog:
 
     def drives(self, drives, node_ids) -> None:
         """After inspection: scaling and PDO layouts (for derived events and torque)."""
-        self.rec.update(
-            quantum=[d.torque_quantum for d in drives],
-            cpr=[d.counts_per_rev or c for d, c in zip(drives, self.cpr, strict=True)],
+        self.rec.update(  # signed by the axis' polarity: counts and per mille are the drive's
+            quantum=[d.polarity * d.torque_quantum for d in drives],
+            cpr=[d.polarity * (d.counts_per_rev or c) for d, c in zip(drives, self.cpr,
+                                                                    strict=True)],
             tpdo={d.tpdo.cob_id: (d.node_id, d.tpdo) for d in drives if d.tpdo is not None})
         for d in drives:
             self.event(d.node_id, "drive", d.as_dict())

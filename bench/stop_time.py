@@ -1,0 +1,99 @@
+"""Time from SIGKILL of the emulator to the controller's exit (target: at most 0.5 s).
+
+Run: ``.venv/bin/python bench/stop_time.py [--repeat 5] [--clock realtime] [--no-record]``.
+
+Each repetition starts `servohil emulate` and `servohil control` on a multicast bus of
+its own, waits until both drives have answered 500 SYNCs in Operation Enabled, kills the
+emulator (SIGKILL: both drives fall silent at once) and measures, on this process's
+monotonic clock, how long the controller takes to detect the loss (`--max-missing`
+cycles without a TPDO), run its stop sequence against drives that no longer answer
+(bounded SDO tries, NMT pre-operational), finish its recording and exit.  It prints
+each repetition, then the median and the maximum.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+from servohil.protocol.bus import multicast_spec, open_bus
+
+ENABLED_SYNCS = 500
+START_TIMEOUT_S = 120.0
+
+
+def _start(*args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "servohil", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def once(clock: str, record: bool, index: int) -> dict:
+    spec = multicast_spec(f"bench-stop-{os.getpid()}-{index}")
+    listener = open_bus(spec)
+    log = ["--no-record"] if not record else ["--log-dir", tempfile.mkdtemp(prefix="stop-")]
+    emulator = _start("emulate", "--bus", spec, "--clock", clock, "--no-record")
+    controller = None
+    try:
+        time.sleep(0.3)
+        controller = _start("control", "--bus", spec, "--clock", clock, "--duration", "600",
+                            "--json", *log)
+        answered = {0x181: 0, 0x182: 0}
+        end = time.monotonic() + START_TIMEOUT_S
+        while min(answered.values()) < ENABLED_SYNCS:
+            if controller.poll() is not None or time.monotonic() > end:
+                raise RuntimeError(f"the run did not get going: {controller.communicate()[1]}")
+            msg = listener.recv(timeout=0.5)
+            if msg is not None and msg.arbitration_id in answered and \
+                    msg.data[0] & 0x6F == 0x27:
+                answered[msg.arbitration_id] += 1
+        killed = time.monotonic()
+        emulator.send_signal(signal.SIGKILL)
+        out, err = controller.communicate(timeout=60)
+        exited = time.monotonic()
+        emulator.wait()
+    finally:
+        for p in (controller, emulator):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait()
+        listener.shutdown()
+    summary = json.loads(out) if out.strip() else {}
+    return {"seconds": exited - killed, "exit": controller.returncode,
+            "stop_reason": summary.get("stop_reason"), "stderr": err.strip()}
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--repeat", type=int, default=5)
+    p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
+    p.add_argument("--no-record", action="store_true", help="the controller records nothing")
+    p.add_argument("--json", action="store_true")
+    args = p.parse_args()
+    runs = []
+    for i in range(args.repeat):
+        r = once(args.clock, not args.no_record, i)
+        runs.append(r)
+        if not args.json:
+            print(f"run {i + 1}: {r['seconds']:.3f} s from SIGKILL to exit (exit {r['exit']}: "
+                  f"{r['stop_reason']})", flush=True)
+    times = [r["seconds"] for r in runs]
+    result = {"clock": args.clock, "record": not args.no_record, "runs": runs,
+              "median_s": statistics.median(times), "max_s": max(times), "target_s": 0.5}
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(f"median {result['median_s']:.3f} s, max {result['max_s']:.3f} s over "
+              f"{len(times)} runs ({args.clock}, recording {'on' if not args.no_record else 'off'}"
+              f"; target <= 0.5 s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
