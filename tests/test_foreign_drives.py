@@ -20,6 +20,7 @@ from servohil.commands import cli, control
 from servohil.errors import ServohilError
 from servohil.protocol import scaling
 
+pytestmark = pytest.mark.slow  # each test a `control` run
 LIMIT_NM = 1.9  # the shipped model's torque limit (max_torque)
 
 
@@ -120,9 +121,13 @@ def test_configure_only_prints_a_table_for_a_person(glue_bus, capsys):
 
 def test_a_run_on_foreign_drives(glue_bus, capsys):
     network, channel = glue_bus
+    capture = Capture(channel)
     drives = [CanopenDrive(network, 1, PDO1_INVALID), CanopenDrive(network, 2, GEAR_POLARITY)]
     rc = control.main(control_args(channel))
+    frames = capture.stop()
     out = capsys.readouterr()
+    nmt = [bytes(m.data) for m in frames if m.arbitration_id == 0x000]
+    assert nmt and all(cmd[1] in (1, 2) for cmd in nmt)  # addressed, never broadcast
     assert rc == 0, out.err
     summary = json.loads(out.out)
     assert summary["timing"]["cycles"] == 200 and summary["bridged_tpdo"] == 0
@@ -150,7 +155,7 @@ def test_a_drive_without_cst_is_refused_at_the_dry_run_reading_only(glue_bus, ca
         cob = msg.arbitration_id
         assert cob & 0x780 in (0x600, 0x580), Capture.line(msg)
         if cob & 0x780 == 0x600:
-            assert msg.data[0] >> 5 in (2, 3), Capture.line(msg)  # upload initiate/segment
+            assert msg.data[0] >> 5 in (2, 3, 4), Capture.line(msg)  # upload, or its abort
     assert all(d.writes == [] and d.nmt == [] for d in drives)
 
 
@@ -187,3 +192,45 @@ def test_the_dry_run_prints_the_faults_and_refuses(glue_bus, capsys):
     text = capsys.readouterr().out
     assert "error code 0x603F 0x8130" in text and "error history 0x1003 ['0x00008130']" in text
     assert "dry run: nothing was written or enabled" in text
+
+
+def _torques(glue_bus, model) -> tuple[int, list[list[int]], list[int]]:
+    network, channel = glue_bus
+    drives = [CanopenDrive(network, n, GEAR_POLARITY) for n in (1, 2)]
+    rc = control.main(control_args(channel, "--model", str(model), "--no-record"))
+    for d in drives:
+        wait_for(lambda d=d: d.nmt and d.nmt[-1] == 0x80)
+    return rc, [d.torques for d in drives], [d.position for d in drives]
+
+
+def test_polarity_minus_one_inverts_position_and_torque_together(tmp_path, capsys):
+    """The same lockstep run with the model's polarity = -1 on both axes: every torque the
+    drives receive is negated, and so is every position they report (the loop's sign is
+    unchanged, the crude plant integrates torque)."""
+    import itertools
+
+    import canopen
+
+    from servohil.plant import machine
+
+    text = machine.dumps(machine.load("model"))
+    inverted = tmp_path / "inverted.toml"
+    inverted.write_text(text.replace("node_id = 1\n", "node_id = 1\npolarity = -1\n")
+                        .replace("node_id = 2\n", "node_id = 2\npolarity = -1\n"))
+    assert {a.polarity for a in machine.load(str(inverted)).axes.values()} == {-1}
+    plain = tmp_path / "plain.toml"
+    plain.write_text(text)
+    results = []
+    for i, model in zip(itertools.count(), (plain, inverted)):
+        network = canopen.Network()
+        channel = f"servohil-test-polarity-{i}-{id(results)}"
+        network.connect(interface="virtual", channel=channel)
+        try:
+            results.append(_torques((network, channel), model))
+        finally:
+            network.disconnect()
+        capsys.readouterr()
+    (rc1, t1, p1), (rc2, t2, p2) = results
+    assert rc1 == rc2 == 0
+    assert any(t1[0]) and t2 == [[-t for t in axis] for axis in t1]
+    assert p2 == [-p for p in p1]

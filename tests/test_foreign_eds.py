@@ -54,3 +54,11 @@ def test_no_cst_traits():
     assert 0x6071 not in n.object_dictionary
     assert not n.sdo[0x6502].raw >> 9 & 1
     assert n.object_dictionary[0x6060].max == 9
+
+
+def test_our_eds_reader_takes_them_too():
+    from servohil.protocol.od import load_od
+
+    for path in (PDO1_INVALID, GEAR_POLARITY, NO_CST):
+        od = load_od(path)
+        assert (0x6041, 0) in od and ((0x6071, 0) in od) == (path != NO_CST)

@@ -20,6 +20,7 @@ from servohil.controller.cyclic import MAX_MISSING
 from servohil.errors import ServohilError
 from servohil.protocol.bus import open_bus
 
+pytestmark = pytest.mark.slow  # each test a `control` run
 ENOBUFS = "Failed to transmit: [Errno 105] No buffer space available"
 
 
@@ -148,9 +149,44 @@ def test_a_drive_that_ignores_our_torque_is_a_safe_stop(glue_bus, capsys):
         _stopped_whole(d)
 
 
-def test_a_drive_under_local_control_is_refused(glue_bus):
+def test_a_drive_under_local_control_stops_the_enable_with_the_reason(glue_bus, capsys):
     network, channel = glue_bus
     drives = [CanopenDrive(network, 1, local=True), CanopenDrive(network, 2)]
-    with pytest.raises(ServohilError, match=r"node 1 \(x\): statusword 0x0[0-9A-F]{3} has bit 9"):
+    rc = control.main(control_args(channel))
+    summary = json.loads(capsys.readouterr().out)
+    assert rc == 1
+    assert summary["stop_reason"].startswith("did not reach Operation Enabled within 2 s: "
+                                             "node 1 (Switch On Disabled, statusword 0x")
+    assert "bit 9 (remote) clear, the drive is under local control" in summary["stop_reason"]
+    for d in drives:
+        _stopped_whole(d)
+
+
+def test_a_drive_that_limits_our_torque_is_a_safe_stop(glue_bus, capsys):
+    """Bit 11 (internal limit active) for 10 cycles: another limit than our 0x6072 cuts
+    the torque the observer believes applied."""
+    network, channel = glue_bus
+    drives = [CanopenDrive(network, 1, own_limit=1), CanopenDrive(network, 2)]
+    rc = control.main(control_args(channel, "--duration", "2"))
+    summary = json.loads(capsys.readouterr().out)
+    assert rc == 1
+    assert summary["stop_reason"].startswith("node 1: the drive limits our torque for 10 cycles")
+    assert summary["internal_limit_cycles"]["x"] >= 10
+    for d in drives:
+        _stopped_whole(d)
+
+
+def test_an_rpdo_mapping_that_cannot_change_is_one_line_and_nothing_armed(glue_bus):
+    """RPDO1 keeps one more object (0x6060) and its mapping is read-only: refused with the
+    abort's text, the stop in `finally` does not crash, no watchdog was armed."""
+    network, channel = glue_bus
+    from support.eds import GEAR_POLARITY
+
+    drives = [CanopenDrive(network, 1, GEAR_POLARITY, static_rpdo=True), CanopenDrive(network, 2)]
+    with pytest.raises(ServohilError) as err:
         control.main(control_args(channel))
+    assert str(err.value) == ("node 1: SDO write 0x1600:0 (RPDO1 mapping) aborted by the drive: "
+                              "0x06010002 attempt to write a read only object; nothing was "
+                              "enabled")
     assert all(d.controlwords == [] and d.written(0x1016, 1) == [] for d in drives)
+    assert 0x01 not in drives[0].nmt

@@ -518,10 +518,11 @@ def _summary(args, model, reference, drives, settings: dict, rec, port: MasterPo
                                    data={"counts": counts})
         out.update(Run.of(axes, {a: model.axis(a).screw_constant for a in axes}).summary())
         out["timing"] = rec.timing(TS, args.clock == "realtime")
-        out["stop_reason"] = rec.stop_reason
         out["late_tpdo"] = rec.late_tpdo
         out["bridged_tpdo"] = int(rec.bridged[: rec.cycles].sum())
         out["internal_limit_cycles"] = {d.axis: rec.limited[i] for i, d in enumerate(drives)}
+    if rec is not None:
+        out["stop_reason"] = rec.stop_reason
     out["frames"] = {"sent": dict(port.sent), "received": dict(port.received),
                      "ignored": dict(port.ignored), "bad": dict(port.bad),
                      "echo_filter": port.echo_filter,

@@ -53,6 +53,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-missing", type=positive_int, default=None, metavar="N",
                    help="the controller's bound on TPDOs missing in a row (see servohil "
                         "control)")
+    p.add_argument("--bitrate", type=positive_int, default=None, metavar="BIT_S",
+                   help="the bus's bitrate for the controller's bus-load figure and check "
+                        "(see servohil control)")
+    p.add_argument("--force", action="store_true",
+                   help="let the controller run above 80 %% bus load (see servohil control)")
     p.add_argument("--log-dir", default=None,
                    help="where the run's recordings go (default: logs/<run-id>/)")
     p.add_argument("--no-record", action="store_true", help="write no recordings")
@@ -152,6 +157,10 @@ def main(args: argparse.Namespace) -> int:
         controller_cmd += ["--max-missing", str(args.max_missing)]
     if args.no_cache:
         controller_cmd.append("--no-cache")
+    if args.bitrate:
+        controller_cmd += ["--bitrate", str(args.bitrate)]
+    if args.force:
+        controller_cmd += ["--force"]
     controller_cmd += log_args
     live = None
     if args.rerun or args.rerun_connect or args.rerun_save:

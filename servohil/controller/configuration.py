@@ -176,7 +176,8 @@ def plan(d: Drive, cycle_us: int, heartbeat_ms: int, torque_limit_nm: float | No
             continue
         if found != value:
             steps.append(Step(*key, value, found, why))  # type: ignore[arg-type]
-    if cycle_us or d.found.get(obj.COMMUNICATION_CYCLE_PERIOD):
+    if d.found.get(obj.COMMUNICATION_CYCLE_PERIOD) is not None and (
+            cycle_us or d.found[obj.COMMUNICATION_CYCLE_PERIOD]):
         steps.append(Step(*obj.COMMUNICATION_CYCLE_PERIOD, cycle_us,
                           d.found.get(obj.COMMUNICATION_CYCLE_PERIOD),
                           "SYNC watchdog: the cycle [µs]", at_start=True))

@@ -66,7 +66,7 @@ QUICK_STOP_TIMEOUT_S = 1.0
 """How long the stop waits for the drives' quick-stop reaction (0x605A) to end."""
 SILENT_CYCLES = 3
 """A drive that has not answered this many SYNCs in a row is not waited for by the stop."""
-STOP_TPDO_WAIT_S = 0.05
+STOP_TPDO_WAIT_S = 0.2
 """How long a stop cycle waits for the TPDOs (lockstep; realtime waits its 0.9 ms)."""
 # EMCYs after which the drive goes on: error reset, and "PDO not processed" (the drive
 # dropped one malformed PDO, CiA 301 7.2.7.1); any other EMCY ends the run
@@ -269,11 +269,13 @@ def _enable(cyc: _Cycle, timeout: float, enabled: list[bool],
     """
     previous = [cia402.DISABLE_VOLTAGE] * len(cyc.drives)
     states = [cia402.State.NOT_READY_TO_SWITCH_ON] * len(cyc.drives)
+    words: list[int | None] = [None] * len(cyc.drives)
     for _ in range(max(1, round(timeout / cyc.ts))):
         if stop_requested():
             return None
         _sched, _sent, got = cyc.sync_and_collect()
         for i, fields in got.items():
+            words[i] = fields[obj.STATUSWORD]
             states[i] = cia402.state_from_statusword(fields[obj.STATUSWORD])
             enabled[i] = states[i] == cia402.State.OPERATION_ENABLED
         if all(s == cia402.State.OPERATION_ENABLED for s in states):
@@ -285,9 +287,14 @@ def _enable(cyc: _Cycle, timeout: float, enabled: list[bool],
                         "sequence; not reset without --reset-faults")
             previous[i] = cw
             cyc.rpdo(i, cw, 0)
-    stuck = {d.node_id: s.value for d, s in zip(cyc.drives, states, strict=True)
-             if s != cia402.State.OPERATION_ENABLED}
-    return f"drive(s) did not reach Operation Enabled within {timeout:g} s: {stuck}"
+    stuck = []
+    for d, s, sw in zip(cyc.drives, states, words, strict=True):
+        if s != cia402.State.OPERATION_ENABLED:
+            why = "no TPDO" if sw is None else f"{s.value}, statusword 0x{sw:04X}"
+            if sw is not None and not sw & cia402.SW_REMOTE:
+                why += ": bit 9 (remote) clear, the drive is under local control"
+            stuck.append(f"node {d.node_id} ({why})")
+    return f"did not reach Operation Enabled within {timeout:g} s: {'; '.join(stuck)}"
 
 
 class Loop:

@@ -307,9 +307,6 @@ def check(d: Drive, reset_faults: bool) -> None:
     if state in (cia402.State.OPERATION_ENABLED, cia402.State.QUICK_STOP_ACTIVE):
         raise refusal(d, f"already in {d.state} (statusword 0x{d.statusword:04X}): another "
                          "master may be driving it; disable it first")
-    if not d.statusword & cia402.SW_REMOTE and state is not cia402.State.NOT_READY_TO_SWITCH_ON:
-        raise refusal(d, f"statusword 0x{d.statusword:04X} has bit 9 (remote) clear: the drive "
-                         "is under local control and would ignore our controlword")
     if d.heartbeat_sub is None:
         what = ("no consumer heartbeat time 0x1016" if d.found.get((0x1016, 0)) is None
                 else "no free entry in consumer heartbeat time 0x1016")

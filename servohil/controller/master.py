@@ -21,6 +21,7 @@ from servohil.protocol import cia402, frames
 from servohil.protocol import objects as obj
 from servohil.protocol.od import DataType
 
+RESET_RETRY_S = 3.0
 SILENT_SDO_TIMEOUT_S = 0.1
 """The stop's one SDO try to a node that has gone silent: bounded so that `control`
 exits within half a second of detecting a dead drive."""
@@ -28,7 +29,8 @@ exits within half a second of detecting a dead drive."""
 
 def boot(port: MasterPort, timeout: float = 10.0, broadcast: bool = False) -> None:
     """Reset communication on each configured node (``broadcast``: on every node) and wait
-    for the boot-ups; a node that has not answered is reset again each second."""
+    for the boot-ups; a node that has not answered is reset again every `RESET_RETRY_S`
+    (a node powered later boots by itself; a reset resent too soon restarts a slow one)."""
     port.bootups.clear()
     deadline = time.monotonic() + timeout
     next_reset = 0.0
@@ -41,7 +43,7 @@ def boot(port: MasterPort, timeout: float = 10.0, broadcast: bool = False) -> No
         if now >= next_reset:
             for node in [0] if broadcast else sorted(port.nodes - port.bootups):
                 port.nmt(frames.NmtCommand.RESET_COMMUNICATION, node)
-            next_reset = now + 1.0
+            next_reset = now + RESET_RETRY_S
         port.recv(min(0.05, deadline - now), want=("heartbeat",))
 
 
@@ -52,7 +54,7 @@ def find(port: MasterPort, timeout: float = 10.0) -> None:
     while missing:
         for node in list(missing):
             try:
-                port.read(node, *obj.DEVICE_TYPE, DataType.UNSIGNED32, timeout=0.2, tries=1)
+                port.read(node, *obj.DEVICE_TYPE, DataType.UNSIGNED32, tries=1)
                 missing.remove(node)
             except SdoError as exc:
                 if exc.code is not None:
@@ -95,7 +97,8 @@ def stop(port: MasterPort, drives: list[Drive], cycled: set[int] | None = None,
         if node not in cycled:
             writes += [(obj.CONTROLWORD, cia402.QUICK_STOP),
                        (obj.CONTROLWORD, cia402.DISABLE_VOLTAGE)]
-        writes.append((obj.COMMUNICATION_CYCLE_PERIOD, 0))
+        if d.found.get(obj.COMMUNICATION_CYCLE_PERIOD) is not None:
+            writes.append((obj.COMMUNICATION_CYCLE_PERIOD, 0))
         if d.heartbeat_sub is not None:
             writes.append(((0x1016, d.heartbeat_sub), 0))
         for key, value in writes:

@@ -70,7 +70,8 @@ class CanopenDrive:
     def __init__(self, network: canopen.Network, node_id: int, eds: str | Path = EDS_PATH, *,
                  fault: int | None = None, silent_after: int | None = None,
                  reboot_after: int | None = None, local: bool = False,
-                 ignore_torque_after: int | None = None) -> None:
+                 ignore_torque_after: int | None = None, own_limit: int | None = None,
+                 static_rpdo: bool = False) -> None:
         self.node = canopen.LocalNode(node_id, str(eds))
         network.add_node(self.node)
         self.network, self.id, self.od = network, node_id, self.node.object_dictionary
@@ -89,6 +90,8 @@ class CanopenDrive:
         self.local = local
         self.silent_after, self.reboot_after = silent_after, reboot_after
         self.ignore_torque_after = ignore_torque_after
+        self.own_limit = own_limit  # a limit of its own [per mille] beside 0x6072 (bit 11)
+        self.static_rpdo = static_rpdo  # RPDO mappings read-only, as on some drives
         self.silent = False
         self._pending: bytes | None = None  # a synchronous RPDO's data, for the next SYNC
         self._tpdo_last: dict[int, bytes] = {}
@@ -173,6 +176,8 @@ class CanopenDrive:
         comm = index - 0x200 if 0x1600 <= index < 0x1800 or 0x1A00 <= index < 0x1C00 else index
         if not (0x1400 <= comm < 0x1600 or 0x1800 <= comm < 0x1A00):
             return
+        if self.static_rpdo and 0x1600 <= index < 0x1800:
+            raise SdoAbortedError(0x06010002)
         cob = self.get(comm, 1)
         valid = not cob & NOT_VALID
         if comm == index:  # communication parameter
@@ -356,7 +361,9 @@ class CanopenDrive:
         if self.state == "enabled" and self.has(0x6061) and self.get(0x6061) == 10 \
                 and not ignoring:
             sw |= FOLLOWING
-        if self.has(0x6072) and abs(self.torque) > self.get(0x6072) and self.state == "enabled":
+        limit = min(self.get(0x6072) if self.has(0x6072) else 0xFFFF,
+                    0xFFFF if self.own_limit is None else self.own_limit)
+        if abs(self.torque) > limit and self.state == "enabled":
             sw |= INTERNAL_LIMIT
         return sw
 
