@@ -151,24 +151,6 @@ def test_a_signal_before_the_bus_is_opened(capsys, monkeypatch):
     assert err.strip() == "servohil control: interrupted by SIGTERM; nothing was enabled"
 
 
-def test_a_signal_while_the_laws_are_designed(glue_bus, capsys, monkeypatch):
-    """The drives are configured (not armed) when the laws are designed: nothing enabled."""
-    from servohil.controller import law
-
-    def interrupted(self, pos, vel):
-        os.kill(os.getpid(), signal.SIGTERM)
-        time.sleep(0)
-
-    network, channel = glue_bus
-    drives = [CanopenDrive(network, 1), CanopenDrive(network, 2)]
-    monkeypatch.setattr(law.AxisLaw, "plan", interrupted)
-    rc = control.main(control_args(channel, "--no-record"))
-    err = capsys.readouterr().err
-    assert rc == 143
-    assert err.strip() == "servohil control: interrupted by SIGTERM; nothing was enabled"
-    _check_safe(drives, configured=False)
-
-
 # --- as processes: servohil control against servohil emulate ---------------------------
 
 

@@ -211,7 +211,10 @@ def _main(args: argparse.Namespace, signals: _Signals) -> int:
                              quantize=args.quantize, discretisation=args.dob_discretisation)
                 for name in names]
     n = round(args.duration / TS)
-    laws: list[AxisLaw] = []
+    # a run designs its laws before it opens the bus (drives booted and configured wait
+    # for nothing); the dry run and --configure-only need none
+    laws = [] if args.dry_run or args.configure_only else _laws(model, names, settings,
+                                                                reference, n)
     log = bus = port = None
     drives: list[inspection.Drive] = []
     loop: cyclic.Loop | None = None
@@ -256,7 +259,6 @@ def _main(args: argparse.Namespace, signals: _Signals) -> int:
         if args.configure_only:
             finished = "configure only"
             raise _Finished
-        laws = _laws(model, names, settings, reference, n)
         for d, law in zip(drives, laws, strict=True):
             law.quantum = d.torque_quantum if law.quantum else 0.0
             configuration.apply(port, d, at_start=True)
@@ -337,7 +339,7 @@ def _main(args: argparse.Namespace, signals: _Signals) -> int:
 def _laws(model, names, settings, reference, n: int) -> list[AxisLaw]:
     """Each axis' control law, designed, planned and compiled; then the heap collected and
     frozen, since a full collection can take longer than the drives' heartbeat timeout:
-    this runs before any watchdog is armed."""
+    this runs before the bus is opened."""
     laws = [AxisLaw(model.axis(name), s) for name, s in zip(names, settings, strict=True)]
     pos, vel = reference.at(AxisLaw.frame_times(n, 1))
     for name, law in zip(names, laws, strict=True):
