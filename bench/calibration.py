@@ -1,7 +1,7 @@
 """The calibration of `diagnose`'s 95 % intervals over seeded hidden-effect runs.
 
-Run: ``.venv/bin/python bench/calibration.py [--runs N] [--out calibration.png]
-[--markdown]``.  Each run plants one catalogue effect of random size on a random axis
+Run: ``.venv/bin/python bench/calibration.py [--runs N] [--out FILE.png] [--markdown]``.
+Each run plants one catalogue effect of random size on a random axis
 (`tests/support/battery.py`, `draw`), diagnoses the offline loop's counts and commands,
 and compares the claimed main parameter with the truth.  Prints the coverage (truth
 inside the 95 % interval) per effect and overall, and writes a figure: the standardised
@@ -15,6 +15,7 @@ import argparse
 import os
 import sys
 import time
+from pathlib import Path
 
 import benchdoc
 import numpy as np
@@ -28,7 +29,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=40)
     ap.add_argument("--first-seed", type=int, default=0)
-    ap.add_argument("--out", default="calibration.png", help="the figure (PNG)")
+    ap.add_argument("--out", default=str(Path(__file__).resolve().parent.parent / "logs"
+                                         / "diagnose_calibration.png"),
+                    help="the figure (PNG; default logs/diagnose_calibration.png)")
     benchdoc.add_arguments(ap)
     args = ap.parse_args()
     t0 = time.perf_counter()
