@@ -15,6 +15,7 @@ import time
 import uuid
 
 import pytest
+from support.eds import EDS_DIR, PDO1_INVALID
 from support.emulator import rpdo, tpdo_fields
 
 from servohil import realtime
@@ -165,6 +166,9 @@ def test_exit_after_and_idle_exit(process, master):
     ["--period", "0"],
     ["--substeps", "-3"],
     ["--exit-after", "soon"],
+    ["--eds", "/nonexistent/drive.eds"],
+    ["--eds", str(EDS_DIR)],
+    ["--eds", str(EDS_DIR / "broken" / "no_statusword.eds")],
 ])
 def test_bad_input_is_one_line_exit_2(args):
     proc = emulate(*args)
@@ -173,6 +177,24 @@ def test_bad_input_is_one_line_exit_2(args):
     assert out == ""
     assert len(err.strip().splitlines()) == 1, err
     assert "Traceback" not in err
+
+
+def test_eds_drives_answer_as_their_eds(process, master):
+    """--eds: every axis is the foreign drive (its 0x608F), our 0x2100 is gone, and the
+    summary names the EDS."""
+    proc = process("--clock", "lockstep", "--no-record", "--eds", str(PDO1_INVALID))
+    boot(master)
+    for node in (1, 2):
+        master.send(encode_sdo_request(node, bytes([0x40, 0x8F, 0x60, 0x01, 0, 0, 0, 0])))
+        reply = wait_for(master, lambda m, n=node: m.arbitration_id == 0x580 + n)
+        assert int.from_bytes(reply.data[4:8], "little") == 1 << 17
+        master.send(encode_sdo_request(node, bytes([0x40, 0x00, 0x21, 0x00, 0, 0, 0, 0])))
+        reply = wait_for(master, lambda m, n=node: m.arbitration_id == 0x580 + n)
+        assert reply.data[0] == 0x80 and int.from_bytes(reply.data[4:8], "little") == (
+            0x06020000)
+    rc, out, err = finish(proc)
+    assert rc == 0, err
+    assert json.loads(out)["nodes"]["1"]["eds"] == str(PDO1_INVALID)
 
 
 def test_timeout_periods_sets_the_drives_0x2100(process, master):

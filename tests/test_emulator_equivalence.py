@@ -11,7 +11,7 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from support.emulator import Script, make_emulator, rpdo
 
-from servohil.emulator.drive import wrap_i32
+from servohil.emulator.units import wrap_i32
 from servohil.plant import dynamics
 from servohil.protocol import objects as obj
 

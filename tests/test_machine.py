@@ -108,3 +108,28 @@ def test_safety_limits_parse_round_trip_and_reject_nonsense(plant):
             machine.parse(base + f"\n[axes.x.safety]\n{extra}\n", "bad.toml")
         assert str(exc.value).startswith(f"bad.toml: axes.x.safety.{key}: ")
         assert reason in str(exc.value)
+
+
+def test_an_axis_eds_is_resolved_relative_to_the_toml_file(tmp_path):
+    (tmp_path / "drives").mkdir()
+    (tmp_path / "drives" / "x.eds").write_text("[1000]\n")
+    text = machine.dumps(machine.load("plant")).replace(
+        "[axes.x.friction]", 'eds = "drives/x.eds"\n\n[axes.x.friction]', 1)
+    path = tmp_path / "plant.toml"
+    path.write_text(text)
+    loaded = machine.load(path)
+    assert loaded.axes["x"].eds == (tmp_path / "drives" / "x.eds").resolve()
+    assert loaded.axes["y"].eds is None
+    again = machine.parse(machine.dumps(loaded))
+    assert again.axes["x"].eds == loaded.axes["x"].eds  # dumps writes the absolute path
+
+
+@pytest.mark.parametrize(("value", "reason"), [('"nope.eds"', "no such file"),
+                                               ("3", "expected the path")])
+def test_a_bad_axis_eds_is_one_line(tmp_path, value, reason):
+    text = machine.dumps(machine.load("plant")).replace(
+        "[axes.x.friction]", f"eds = {value}\n\n[axes.x.friction]", 1)
+    path = tmp_path / "plant.toml"
+    path.write_text(text)
+    with pytest.raises(ServohilError, match=rf"axes\.x\.eds: {reason}"):
+        machine.load(path)

@@ -1,6 +1,8 @@
 """`servohil emulate`: the drive emulator alone, two CiA 402 drives and their plants.
 
-SIGTERM and SIGINT stop it cleanly: torque 0, the summary printed, exit 0.
+Each drive is our own (drive.eds), or the drive of an EDS/DCF: ``--eds FILE`` for every
+axis, or ``eds = "path"`` per axis in the plant file.  SIGTERM and SIGINT stop it
+cleanly: torque 0, the summary printed, exit 0.
 """
 
 from __future__ import annotations
@@ -14,10 +16,10 @@ import sys
 from servohil import realtime, threadlimit
 from servohil.emulator import faults
 from servohil.emulator.clock import CLOCKS, make_clock
+from servohil.emulator.dictionary import Commissioning, dictionaries
 from servohil.emulator.process import Emulator
 from servohil.errors import ServohilError
 from servohil.plant import machine
-from servohil.protocol import objects as obj
 from servohil.protocol.bus import DEFAULT_BUS_SPEC, open_bus
 
 
@@ -42,6 +44,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "host-local)")
     parser.add_argument("--plant", default="plant",
                         help="true plant description (TOML, or a shipped name)")
+    parser.add_argument("--eds", default=None, metavar="FILE",
+                        help="impersonate the drive of this EDS or DCF on every axis (its "
+                             "object dictionary, defaults, PDOs and units; default: each "
+                             "axis' eds in the plant file, else our own drive.eds)")
     parser.add_argument("--clock", choices=tuple(CLOCKS), default="realtime",
                         help="lockstep: one period of plant time per SYNC; realtime: the "
                              "wall time between SYNCs (default)")
@@ -60,9 +66,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--idle-exit", type=_positive(float), default=None, metavar="S",
                         help="stop when no frame arrived for S seconds")
     parser.add_argument("--timeout-periods", type=_positive(int), default=None, metavar="N",
-                        help="the drives' 0x2100 (SYNC/RPDO loss tolerated for N periods "
-                             "of 0x1006 before the 0x6007 reaction; default from the EDS, "
-                             "20), as a drive's setup tool would set it")
+                        help="SYNC/RPDO loss the drives tolerate for N periods of 0x1006 "
+                             "before the 0x6007 reaction (our drive's 0x2100; default 20), "
+                             "as a drive's setup tool would set it")
     from servohil.telemetry.common import add_log_arguments
 
     add_log_arguments(parser)
@@ -89,15 +95,14 @@ def main(args: argparse.Namespace) -> int:
     if args.clock not in CLOCKS:
         raise ServohilError(f"--clock {args.clock!r}: expected one of {', '.join(CLOCKS)}")
     plant = machine.load(args.plant)
+    dictionaries(plant, args.eds)  # an EDS that cannot be used: one line before anything
     plan = faults.parse(args.fault)
     clock = make_clock(args.clock, args.period, args.substeps)
     log = _open_log(args, plant)
     bus = open_bus(args.bus)
     try:
-        emulator = Emulator(bus, plant, clock, faults=plan)
-        if args.timeout_periods is not None:
-            for node in emulator.nodes.values():
-                node.values.put(obj.COMMUNICATION_TIMEOUT_PERIODS, args.timeout_periods)
+        emulator = Emulator(bus, plant, clock, faults=plan, eds=args.eds,
+                            setup=Commissioning(timeout_periods=args.timeout_periods))
         if log is not None:
             log.attach(emulator)
         previous = {sig: signal.signal(sig, lambda *_: emulator.stop())

@@ -39,6 +39,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fault", action="append", default=None, metavar="KEY=VALUE",
                    help="inject a fault in the emulator (repeatable; see servohil emulate)")
     p.add_argument("--plant", default="plant", help="the emulator's true plant (TOML or name)")
+    p.add_argument("--eds", default=None, metavar="FILE",
+                   help="the emulated drives impersonate the drive of this EDS or DCF "
+                        "(every axis; see servohil emulate)")
     p.add_argument("--model", default="model", help="the controller's model (TOML or name)")
     p.add_argument("--reference", default="paper1",
                    help="paper1, paper2, circle, or a CSV file of t, x, y [rad]")
@@ -79,8 +82,9 @@ def _check_inputs(args: argparse.Namespace) -> None:
     if not args.duration > 0:
         raise ServohilError(f"--duration must be > 0, got {args.duration}")
     from servohil.emulator import faults
+    from servohil.emulator.dictionary import dictionaries
 
-    machine.load(args.plant)
+    dictionaries(machine.load(args.plant), args.eds)
     machine.load(args.model)
     references.get(args.reference)
     faults.parse(args.fault)
@@ -147,6 +151,8 @@ def main(args: argparse.Namespace) -> int:
         emulator_cmd += ["--fault", fault]
     if args.timeout_periods:
         emulator_cmd += ["--timeout-periods", str(args.timeout_periods)]
+    if args.eds:
+        emulator_cmd += ["--eds", os.path.abspath(args.eds)]
     controller_cmd = [*py, "control", "--bus", spec, "--model", args.model, "--reference",
                       args.reference, "--duration", repr(args.duration), "--clock", args.clock,
                       "--dob-gain", args.dob_gain, "--dob-discretisation",

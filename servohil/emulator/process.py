@@ -13,6 +13,9 @@ SYNC it samples every node and sends the TPDOs first (lockstep: each as soon as 
 has latched), then applies the RPDOs, so the SYNC -> TPDO turnaround stays short;
 lockstep then integrates the next period ahead (`DriveNode.integrate_ahead`).
 
+Each node is the drive its object dictionary describes: our drive.eds, or the EDS or DCF
+the plant file's axis names (``eds = "..."``) or the command line gives for every axis.
+
 Realtime: the SYNC's instant is the bus's receive timestamp of the frame (python-can's,
 from the kernel), not the moment this process got round to it, so a scheduling delay here
 moves neither the latched position nor the torque step in plant time.  A SYNC handled
@@ -45,12 +48,13 @@ import time
 from collections import Counter
 from collections.abc import Callable, Iterator
 from functools import partial
+from pathlib import Path
+from typing import Protocol
 
 import can
 import numpy as np
 
-from servohil.plant import dynamics
-from servohil.plant.machine import Machine
+from servohil.plant.machine import Axis, Machine
 from servohil.protocol import echo_filter
 from servohil.protocol.bus import LOCKSTEP_SPIN_S, recv_polling
 from servohil.protocol.emcy import EmcyCode
@@ -65,12 +69,13 @@ from servohil.protocol.frames import (
     decode_sdo_request,
     decode_sync,
 )
-from servohil.protocol.objects import COMMUNICATION_CYCLE_PERIOD
 
 from .clock import Clock
-from .drive import DriveNode, Ignored, Out
+from .dictionary import NOT_COMMISSIONED, Commissioning, dictionaries
+from .drive import DriveNode
 from .events import EventLog
 from .faults import FaultPlan
+from .node import Out, Reply
 
 MAX_WAIT_S = 0.005
 """Longest single wait in recv (the loop re-checks stop requests and timers this often)."""
@@ -81,32 +86,45 @@ waits 0.9 of it, and the answer still has to cross the bus."""
 
 FrameHook = Callable[[str, can.Message, float], None]
 """on_frame(direction "rx"/"tx", message, monotonic time)"""
+Handler = Callable[[can.Message, float], str | None]
+"""A route's handler: takes the frame, returns why it was not taken (None: taken)."""
+
+
+class Recorder(Protocol):
+    """What the loop asks of a recording attached to it."""
+
+    @property
+    def lags(self) -> bool:
+        """The recording's writer is behind: the loop then blocks instead of polling."""
+        ...
 
 
 class Emulator:
     """The drive nodes of `machine` (one per axis, its node id) on `bus`."""
 
     def __init__(self, bus: can.BusABC, machine: Machine, clock: Clock,
-                 t0: float | None = None, faults: FaultPlan | None = None) -> None:
+                 t0: float | None = None, faults: FaultPlan | None = None,
+                 eds: Path | str | None = None, setup: Commissioning = NOT_COMMISSIONED) -> None:
         self.bus = bus
         self.faults = faults or FaultPlan()
         self.clock = clock
         self.t0 = time.monotonic() if t0 is None else t0
-        axes = sorted(machine.axes.values(), key=lambda a: a.node_id)
+        ods = dictionaries(machine, eds)
+        axes: list[Axis] = sorted(machine.axes.values(), key=lambda a: a.node_id)
         self.nodes: dict[int, DriveNode] = {
-            a.node_id: DriveNode(a, clock, EventLog(a.node_id, self.t0)) for a in axes
+            a.node_id: DriveNode(a, clock, EventLog(a.node_id, self.t0), ods[a.name], setup)
+            for a in axes
         }
-        self._node_list = tuple(self.nodes.values())
-        for node in self._node_list:
+        self.node_list = tuple(self.nodes.values())
+        for node in self.node_list:
             node.on_cob_ids_changed = self._rebuild_routes
-            _warm_up(node)
         self.received: Counter[str] = Counter()
         self.sent: Counter[str] = Counter()
         self.bad: Counter[str] = Counter()
         self.syncs = 0
         self.on_frame: FrameHook | None = None
-        self.recorder = None
-        """The recording's `Recorder`, if any: while it `lags`, lockstep blocks, never polls."""
+        self.recorder: Recorder | None = None
+        """The recording, if any: while it `lags`, lockstep blocks, never polls."""
         self.on_sync: Callable[[float], None] | None = None
         """Called with the SYNC's receipt time once every node has sampled and applied."""
         self.started = threading.Event()
@@ -126,13 +144,14 @@ class Emulator:
     # --- routing ---------------------------------------------------------------------
 
     def _rebuild_routes(self) -> None:
-        routes: dict[int, tuple[str, Callable[[can.Message, float], None]]] = {
+        routes: dict[int, tuple[str, Handler]] = {
             NMT_COB_ID: ("nmt", self._on_nmt),
             SYNC_COB_ID: ("sync", self._on_sync),
         }
         consumers: dict[int, list[DriveNode]] = {}
         produced: set[int] = set()
-        for node in self._node_list:
+        producers: dict[int, DriveNode] = {}
+        for node in self.node_list:
             for cob_id, kind in node.consumed_cob_ids().items():
                 if kind == "heartbeat":
                     consumers.setdefault(cob_id, []).append(node)
@@ -140,12 +159,16 @@ class Emulator:
                     routes[cob_id] = (kind, partial(self._on_sdo, node))
                 else:
                     routes[cob_id] = (kind, partial(self._on_rpdo, node))
-            produced |= node.produced_cob_ids()
+            own = node.produced_cob_ids()
+            produced |= own
+            producers.update(dict.fromkeys(own, node))
         for cob_id, nodes in consumers.items():
             routes.setdefault(cob_id, ("heartbeat", partial(self._on_heartbeat, tuple(nodes))))
         self._routes = routes
-        self._produced = frozenset(produced - routes.keys())
-        self.echo_filter = echo_filter.drop_own(self.bus, self._produced)
+        self._producers = producers
+        self.produced = frozenset(produced - routes.keys())
+        """COB-IDs only the nodes send: looped back by a multicast bus, they are echoes."""
+        self.echo_filter = echo_filter.drop_own(self.bus, self.produced)
 
     def handle(self, msg: can.Message, now: float) -> None:
         """Take one received frame (never raises for a frame)."""
@@ -162,7 +185,7 @@ class Emulator:
             return
         route = self._routes.get(msg.arbitration_id)
         if route is None:
-            if msg.arbitration_id in self._produced:
+            if msg.arbitration_id in self.produced:
                 self.received["echo"] += 1
             else:
                 self.bad["unknown_cob_id"] += 1
@@ -172,24 +195,23 @@ class Emulator:
         self.received[kind] += 1
         self._last_rx = now
         try:
-            handler(msg, now)
-        except Ignored as ignored:
-            self.bad[ignored.reason] += 1
-            self._send(ignored.out, now)
+            ignored = handler(msg, now)
+            if ignored is not None:
+                self.bad[ignored] += 1
         except FrameError:
             self.bad[f"{kind}_malformed"] += 1
         except Exception as exc:  # a frame must never stop the emulator
             self.bad["internal_error"] += 1
-            for node in self._node_list:
+            for node in self.node_list:
                 node.events.record(now, "internal_error", f"{type(exc).__name__}: {exc}")
 
     def _on_nmt(self, msg: can.Message, now: float) -> None:
         request = decode_nmt(msg)
-        for node in self._node_list:
+        for node in self.node_list:
             self._send(node.handle_nmt(request, now), now)
 
     def _on_sync(self, msg: can.Message, now: float) -> None:
-        decode_sync(msg)
+        counter = decode_sync(msg)
         if self.faults.active and self._inject_at_sync(now):
             return
         self.syncs += 1
@@ -202,13 +224,13 @@ class Emulator:
         if not self.clock.realtime and not self.faults.active:
             # lockstep: each TPDO goes out as soon as its node has latched, so the master
             # takes the first in while the next node samples
-            for node in self._node_list:
-                self._send(node.sync_sample(t), now)
+            for node in self.node_list:
+                self._send(node.sync_sample(t, counter), now)
             self._after_tpdos(t, now)
             return
         out: Out = []
-        for node in self._node_list:
-            out += node.sync_sample(t)
+        for node in self.node_list:
+            out += node.sync_sample(t, counter)
         if stamped and self._late(msg):
             kept = []
             for kind, m in out:
@@ -231,29 +253,29 @@ class Emulator:
         took = time.monotonic() - now
         self._turnaround[min(int(took * 1e6), TURNAROUND_BINS_US)] += 1
         self._turnaround_max = max(self._turnaround_max, took)
-        for node in self._node_list:
+        for node in self.node_list:
             self._send(node.sync_apply(t), now)
         if self.on_sync is not None:
             self.on_sync(t)  # the truth is the plant at the SYNC's instant
         if not self.clock.realtime:
-            for node in self._node_list:
+            for node in self.node_list:
                 node.integrate_ahead()
 
     def _producer(self, tpdo: can.Message) -> DriveNode:
-        """The node that produced ``tpdo`` (by the node id in its COB-ID)."""
-        return self.nodes.get(tpdo.arbitration_id & 0x7F, self._node_list[0])
+        """The node that produced ``tpdo`` (by its COB-ID)."""
+        return self._producers.get(tpdo.arbitration_id, self.node_list[0])
 
     def _late(self, sync: can.Message) -> bool:
         """The SYNC arrived more than `LATE_ANSWER` of a period ago (asked just before the
         TPDOs would go out)."""
-        cycle = self._node_list[0].values.get_int(*COMMUNICATION_CYCLE_PERIOD)
+        cycle = self.node_list[0].cycle_us()
         return time.time() - sync.timestamp > LATE_ANSWER * self.clock.nominal(cycle)
 
     # --- fault injection (faults.py) -----------------------------------------------------
 
     def _inject_at_sync(self, now: float) -> bool:
         """Drive-side faults due at this SYNC; True when the SYNC itself is lost."""
-        f, sync, first = self.faults, self.syncs + 1, self._node_list[0]
+        f, sync, first = self.faults, self.syncs + 1, self.node_list[0]
         if f.sync_lost(sync):
             if sync == f.sync_loss:
                 first.events.record(now, "fault_injected", "SYNC lost from here on")
@@ -338,12 +360,16 @@ class Emulator:
                 stats[2] = max(stats[2], took)
             self._send([(kind, msg)], now)
 
-    def _on_rpdo(self, node: DriveNode, msg: can.Message, now: float) -> None:
-        self._send(node.handle_rpdo(msg, now), now)
+    def _on_rpdo(self, node: DriveNode, msg: can.Message, now: float) -> str | None:
+        return self._reply(node.handle_rpdo(msg, now), now)
 
-    def _on_sdo(self, node: DriveNode, msg: can.Message, now: float) -> None:
+    def _on_sdo(self, node: DriveNode, msg: can.Message, now: float) -> str | None:
         _, payload = decode_sdo_request(msg)
-        self._send(node.handle_sdo(payload, now), now)
+        return self._reply(node.handle_sdo(payload, now), now)
+
+    def _reply(self, reply: Reply, now: float) -> str | None:
+        self._send(reply.out, now)
+        return reply.ignored
 
     def _on_heartbeat(self, nodes: tuple[DriveNode, ...], msg: can.Message, now: float) -> None:
         heartbeat = decode_heartbeat(msg)
@@ -369,7 +395,7 @@ class Emulator:
 
     def boot(self, now: float) -> None:
         """Every node sends its boot-up message and enters NMT pre-operational."""
-        for node in self._node_list:
+        for node in self.node_list:
             self._send(node.boot(now), now)
         self._last_rx = now
 
@@ -410,7 +436,7 @@ class Emulator:
                 self.handle(msg, now)
         now = time.monotonic()
         self._send_held(now, everything=True)  # the TPDOs the drives produced all go out
-        for node in self._node_list:
+        for node in self.node_list:
             self._send(node.shutdown(now), now)
 
     def _drain(self, limit: int = 1000) -> None:
@@ -427,14 +453,14 @@ class Emulator:
 
     def deadline(self) -> float:
         """The next time `poll` has something to do (monotonic seconds; inf: nothing)."""
-        t = min([node.deadline() for node in self._node_list])
+        t = min([node.deadline() for node in self.node_list])
         return min(t, self._held[0][0]) if self._held else t
 
     def poll(self, now: float) -> None:
         """Send the held TPDOs now due; run the nodes' timers (heartbeats, watchdogs)."""
         if self._held:
             self._send_held(now)
-        for node in self._node_list:
+        for node in self.node_list:
             self._send(node.poll(now), now)
 
     # --- reporting -------------------------------------------------------------------
@@ -477,18 +503,11 @@ class Emulator:
             },
             "syncs": self.syncs,
             "clock": self.clock.name,
-            "plant_time_s": max((n.plant_time for n in self._node_list), default=0.0),
+            "plant_time_s": max((n.plant_time for n in self.node_list), default=0.0),
             "sync_turnaround_us": self.turnaround_us(),
             "nodes": {str(i): node.summary() for i, node in self.nodes.items()},
             **extra,
         }
-
-
-def _warm_up(node: DriveNode) -> None:
-    """Compile (or load from cache) the plant kernels before the first SYNC."""
-    scratch = dynamics.initial_state()
-    dynamics.advance(scratch, 0.0, 1e-3, 1, node.p, node.cog)
-    dynamics.read_encoder(scratch, node.p, node.cog)
 
 
 @contextlib.contextmanager

@@ -6,6 +6,9 @@ absent, asymmetric eq. (5) when both are present) and a list ``[[axes.<name>.eff
 of extra physical effects.  Every problem is reported as one line naming file, key
 and reason.  A name without a path (``plant``, ``model``, ``model_sym``) selects a
 description shipped with the package.
+
+An axis' ``eds = "path"`` names the EDS (or DCF) of the drive the emulator impersonates
+for it, relative to the TOML file; without one, the emulator's own drive.
 """
 
 from __future__ import annotations
@@ -86,6 +89,8 @@ class Axis:
     polarity: int = 1
     """+1, or −1 where the drive's positive direction (0x6064 counting up, positive
     0x6071) is the axis' negative one; the controller inverts position and torque."""
+    eds: Path | None = None
+    """The EDS/DCF of the drive behind this axis (absolute), None: the emulator's own."""
 
     @property
     def torque_limit(self) -> float:
@@ -275,9 +280,20 @@ def _safety(source: str, prefix: str, table: dict[str, Any], max_torque: float) 
     return safety
 
 
-def _axis(source: str, name: str, table: dict[str, Any]) -> Axis:
+def _eds(source: str, key: str, value: Any, base: Path) -> Path:
+    if not isinstance(value, str) or not value:
+        raise DescriptionError(source, key, f"expected the path of an EDS or DCF file, got "
+                               f"{value!r}")
+    path = (base / value).resolve()
+    if not path.is_file():
+        raise DescriptionError(source, key, f"no such file {path}")
+    return path
+
+
+def _axis(source: str, name: str, table: dict[str, Any], base: Path) -> Axis:
     prefix = f"axes.{name}"
-    _unknown(source, prefix, table, (*_AXIS_KEYS, "friction", "effects", "safety", "polarity"))
+    _unknown(source, prefix, table,
+             (*_AXIS_KEYS, "friction", "effects", "safety", "polarity", "eds"))
     vals: dict[str, Any] = {}
     for k, (kind, constraint) in _AXIS_KEYS.items():
         if k not in table:
@@ -299,8 +315,9 @@ def _axis(source: str, name: str, table: dict[str, Any]) -> Axis:
     polarity = table.get("polarity", 1)
     if isinstance(polarity, bool) or polarity not in (1, -1):
         raise DescriptionError(source, f"{prefix}.polarity", f"must be 1 or -1, got {polarity!r}")
+    eds = _eds(source, f"{prefix}.eds", table["eds"], base) if "eds" in table else None
     axis = Axis(name=name, friction=friction, effects=effects, safety=safety,
-                polarity=polarity, **vals)
+                polarity=polarity, eds=eds, **vals)
     try:
         terms = axis.terms()
     except ValueError as exc:
@@ -311,8 +328,9 @@ def _axis(source: str, name: str, table: dict[str, Any]) -> Axis:
     return axis
 
 
-def parse(text: str, source: str = "<string>") -> Machine:
-    """Parse and validate a machine description."""
+def parse(text: str, source: str = "<string>", base: Path | None = None) -> Machine:
+    """Parse and validate a machine description; relative paths in it (``eds``) are
+    relative to `base` (default: the working directory)."""
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -330,7 +348,7 @@ def parse(text: str, source: str = "<string>") -> Machine:
     for name, t in axes_t.items():
         if name not in AXIS_NAMES:
             raise DescriptionError(source, f"axes.{name}", "unknown axis (expected x or y)")
-        axes[name] = _axis(source, name, _table(source, f"axes.{name}", t))
+        axes[name] = _axis(source, name, _table(source, f"axes.{name}", t), base or Path.cwd())
     ids = [a.node_id for a in axes.values()]
     if len(set(ids)) != len(ids):
         raise DescriptionError(source, "axes.y.node_id", f"node ids must differ, got {ids}")
@@ -342,7 +360,8 @@ def load(spec: str | Path) -> Machine:
     path = Path(spec)
     if not path.exists() and str(spec) in SHIPPED:
         ref = resources.files("servohil") / "machines" / f"{spec}.toml"
-        return parse(ref.read_text(encoding="utf-8"), source=f"{spec} (shipped)")
+        return parse(ref.read_text(encoding="utf-8"), source=f"{spec} (shipped)",
+                     base=Path(str(ref)).parent)
     if not path.exists():
         raise ServohilError(f"{spec}: no such file (shipped descriptions: {', '.join(SHIPPED)})")
     if path.is_dir():
@@ -351,7 +370,7 @@ def load(spec: str | Path) -> Machine:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise ServohilError(f"{spec}: cannot read: {exc}") from None
-    return parse(text, source=str(spec))
+    return parse(text, source=str(spec), base=path.parent)
 
 
 def _toml_value(v: Any) -> str:
@@ -373,6 +392,8 @@ def dumps(machine: Machine) -> str:
             lines.append(f"{k} = {_toml_value(getattr(a, k))}")
         if a.polarity != 1:
             lines.append(f"polarity = {a.polarity}")
+        if a.eds is not None:
+            lines.append(f"eds = {_toml_value(str(a.eds))}")
         lines.append(f"\n[axes.{name}.friction]")
         for k in _FRICTION_REQUIRED + _FRICTION_OPTIONAL:
             v = getattr(a.friction, k)

@@ -28,7 +28,6 @@ import numpy as np
 from servohil.plant import dynamics
 from servohil.plant.effects.base import Terms
 from servohil.protocol import frames
-from servohil.protocol import objects as obj
 from servohil.telemetry import schemas
 from servohil.telemetry.common import (
     TimeBase,
@@ -98,24 +97,24 @@ class EmulatorLog:
     def attach(self, emulator) -> None:
         """Hook into the emulator's frames, SYNCs and node events."""
         self.emulator = emulator
-        self.rec.update(params={n.node_id: (n.p, n.cog) for n in emulator._node_list})
+        self.rec.update(params={n.node_id: (n.p, n.cog) for n in emulator.node_list})
 
         def on_frame(direction, msg, now, put=self.put):
-            if direction == "rx" and msg.arbitration_id in emulator._produced:
+            if direction == "rx" and msg.arbitration_id in emulator.produced:
                 self.echoes += 1  # our own frame, looped back by a multicast bus
                 return
             put((direction, now, frame_record(msg)))
 
-        def on_sync(now, put=self.put, nodes=emulator._node_list, kick=self.rec.kick):
+        def on_sync(now, put=self.put, nodes=emulator.node_list, kick=self.rec.kick):
             put(("sync", now, tuple((n.node_id, n.syncs, n.plant_time, n.plant.tolist(),
                                      n.torque_nm, n.torque_permille,
-                                     n.values.get_int(*obj.POSITION_ACTUAL)) for n in nodes)))
+                                     n.encoder_counts) for n in nodes)))
             kick()
 
         emulator.on_frame = on_frame
         emulator.on_sync = on_sync
         emulator.recorder = self.rec
-        for node in emulator._node_list:
+        for node in emulator.node_list:
             node.events.listeners.append(self._on_event)
 
     def _on_event(self, node_id: int, entry: list) -> None:

@@ -46,9 +46,11 @@ class RecordingBus:
 
 
 def make_emulator(clock: str = "lockstep", plant: str = "plant", period: float = PERIOD,
-                  substeps: int = 10) -> tuple[Emulator, RecordingBus]:
+                  substeps: int = 10, eds=None) -> tuple[Emulator, RecordingBus]:
+    """Two drives on a recording bus: ours, or the drive of `eds` (a path) on every axis."""
     bus = RecordingBus()
-    emu = Emulator(bus, machine.load(plant), make_clock(clock, period, substeps), t0=0.0)  # type: ignore[arg-type]
+    emu = Emulator(bus, machine.load(plant), make_clock(clock, period, substeps), t0=0.0,  # type: ignore[arg-type]
+                   eds=eds)
     return emu, bus
 
 
@@ -106,13 +108,17 @@ class Script:
             request = transfer.feed(decode_sdo_response(replies[0])[1])
         return transfer
 
+    def _type(self, node: int, index: int, sub: int) -> DataType:
+        """The entry's type in the node's own dictionary (ours where it has none)."""
+        od = self.emu.nodes[node].values.od
+        return (od if (index, sub) in od else OD)[(index, sub)].data_type
+
     def read(self, node: int, index: int, sub: int = 0) -> int | str:
-        data_type = OD[(index, sub)].data_type
-        return self._transfer(node, SdoUpload(index, sub)).value(data_type)
+        return self._transfer(node, SdoUpload(index, sub)).value(self._type(node, index, sub))
 
     def write(self, node: int, index: int, sub: int, value: int | str) -> None:
-        data_type: DataType = OD[(index, sub)].data_type
-        self._transfer(node, SdoDownload.of_value(index, sub, data_type, value))
+        self._transfer(node, SdoDownload.of_value(index, sub, self._type(node, index, sub),
+                                                  value))
 
     def enable(self, node: int, torque: int = 0) -> None:
         """Operational, mode 10, then shutdown/switch on/enable by RPDO at SYNCs."""
