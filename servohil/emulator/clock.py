@@ -1,4 +1,4 @@
-"""How much plant time one SYNC interval is (DESIGN.md section 5).
+"""How much plant time one SYNC interval is.
 
 `lockstep`: exactly one communication cycle per SYNC, 0x1006 (µs) if the master set it,
 else the command line's period; deterministic, and as fast as the master goes.
