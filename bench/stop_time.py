@@ -1,6 +1,7 @@
 """Time from SIGKILL of the emulator to the controller's exit (target: at most 0.5 s).
 
-Run: ``.venv/bin/python bench/stop_time.py [--repeat 5] [--clock realtime] [--no-record]``.
+Run: ``.venv/bin/python bench/stop_time.py [--repeat 5] [--clock realtime] [--no-record]
+[--markdown]``.
 
 Each repetition starts `servohil emulate` and `servohil control` on a multicast bus of
 its own, waits until both drives have answered 500 SYNCs in Operation Enabled, kills the
@@ -8,7 +9,8 @@ emulator (SIGKILL: both drives fall silent at once) and measures, on this proces
 monotonic clock, how long the controller takes to detect the loss (`--max-missing`
 cycles without a TPDO), run its stop sequence against drives that no longer answer
 (bounded SDO tries, NMT pre-operational), finish its recording and exit.  It prints
-each repetition, then the median and the maximum.
+each repetition, then the median and the maximum.  In lockstep the detection itself
+takes ``--max-missing`` × 0.5 s (each cycle waits that long for the emulator's answer).
 """
 
 from __future__ import annotations
@@ -22,6 +24,8 @@ import subprocess
 import sys
 import tempfile
 import time
+
+import benchdoc
 
 from servohil.protocol.bus import multicast_spec, open_bus
 
@@ -74,24 +78,29 @@ def main() -> int:
     p.add_argument("--repeat", type=int, default=5)
     p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
     p.add_argument("--no-record", action="store_true", help="the controller records nothing")
-    p.add_argument("--json", action="store_true")
+    benchdoc.add_arguments(p)
     args = p.parse_args()
     runs = []
     for i in range(args.repeat):
         r = once(args.clock, not args.no_record, i)
         runs.append(r)
-        if not args.json:
-            print(f"run {i + 1}: {r['seconds']:.3f} s from SIGKILL to exit (exit {r['exit']}: "
-                  f"{r['stop_reason']})", flush=True)
+        if not args.markdown:
+            print(f"run {i + 1}: {r['seconds']:.3f} s", file=sys.stderr, flush=True)
     times = [r["seconds"] for r in runs]
     result = {"clock": args.clock, "record": not args.no_record, "runs": runs,
               "median_s": statistics.median(times), "max_s": max(times), "target_s": 0.5}
-    if args.json:
-        print(json.dumps(result))
-    else:
-        print(f"median {result['median_s']:.3f} s, max {result['max_s']:.3f} s over "
-              f"{len(times)} runs ({args.clock}, recording {'on' if not args.no_record else 'off'}"
-              f"; target <= 0.5 s)")
+    section = benchdoc.Section(
+        "Stop time: SIGKILL of the emulator to the controller's exit",
+        f"`bench/stop_time.py --repeat {args.repeat}`: {args.clock} runs of two drives, the "
+        f"controller {'recording' if not args.no_record else 'not recording'}; the emulator "
+        "killed once both drives answered 500 SYNCs in Operation Enabled; the time to the "
+        "controller's exit on the bench's monotonic clock (target ≤ 0.5 s).")
+    section.table(["run", "seconds", "exit", "stop reason"],
+                  [[i + 1, f"{r['seconds']:.3f}", r["exit"], r["stop_reason"]]
+                   for i, r in enumerate(runs)])
+    section.line(f"median {result['median_s']:.3f} s, max {result['max_s']:.3f} s over "
+                 f"{len(times)} runs")
+    section.emit(args, result)
     return 0
 
 
