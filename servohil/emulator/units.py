@@ -9,7 +9,8 @@ The plant stays in SI (rad, rad/s, N m).  The motor's physical encoder (the plan
   factor 0x6093 (DSP 402 v2), increments x divisor / numerator; else with a feed
   constant 0x6092 (feed per shaft revolution), revolutions x feed / gear ratio 0x6091
   (motor revolutions per shaft revolution, 1 without one); else increments, at the
-  encoder resolution 0x608F (increments per motor revolution).  The conversion is exact
+  encoder resolution 0x608F (increments per motor revolution): the units per revolution
+  the master derives too (`protocol.scaling.counts_per_revolution`).  The conversion is exact
   (integer arithmetic, rounded down), so a drive whose 0x608F is the encoder's own
   resolution reports the encoder's counts unchanged;
 - 0x6063 (position actual internal value, where present) in increments of 0x608F;
@@ -22,13 +23,12 @@ The plant stays in SI (rad, rad/s, N m).  The motor's physical encoder (the plan
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from fractions import Fraction
 
+from servohil.protocol import scaling
 from servohil.protocol.od import OdValues
 
-TWO_PI = 2.0 * math.pi
 ENCODER_RESOLUTION = 0x608F
 GEAR_RATIO = 0x6091
 FEED_CONSTANT = 0x6092
@@ -41,14 +41,15 @@ FACTOR_INDICES = (ENCODER_RESOLUTION, GEAR_RATIO, FEED_CONSTANT, POSITION_FACTOR
 """Objects whose values change the units (a write to one of them reloads `DriveUnits`)."""
 
 
-def _ratio(values: OdValues, index: int) -> Fraction | None:
-    """sub 1 / sub 2 of a factor object, None when absent or a zero in it."""
+def _pair(values: OdValues, index: int) -> tuple[int, int] | None:
+    """(sub 1, sub 2) of a factor object, None when absent or a zero in it (a drive takes
+    no factor it cannot use)."""
     if (index, 1) not in values or (index, 2) not in values:
         return None
     num, den = values.get(index, 1), values.get(index, 2)
     if not isinstance(num, int) or not isinstance(den, int) or num <= 0 or den <= 0:
         return None
-    return Fraction(num, den)
+    return num, den
 
 
 @dataclass(frozen=True)
@@ -66,15 +67,11 @@ class DriveUnits:
 
     @classmethod
     def from_values(cls, values: OdValues, encoder_counts: int) -> DriveUnits:
-        increments = _ratio(values, ENCODER_RESOLUTION) or Fraction(encoder_counts)
-        gear, feed = _ratio(values, GEAR_RATIO), _ratio(values, FEED_CONSTANT)
-        factor = _ratio(values, POSITION_FACTOR)
-        if factor is not None:
-            units = increments / factor
-        elif feed is not None:
-            units = feed / (gear or Fraction(1))
-        else:
-            units = increments
+        encoder = _pair(values, ENCODER_RESOLUTION) or (encoder_counts, 1)
+        units = scaling.counts_per_revolution(encoder, _pair(values, GEAR_RATIO),
+                                              _pair(values, FEED_CONSTANT),
+                                              _pair(values, POSITION_FACTOR))
+        increments = Fraction(*encoder)
         polarity = values.get(*POLARITY) if POLARITY in values else 0
         polarity = polarity if isinstance(polarity, int) else 0
         return cls(encoder_counts, units, increments,
@@ -102,7 +99,7 @@ class DriveUnits:
 
     def velocity(self, omega: float) -> int:
         """Velocity units (position units per second) of a shaft speed [rad/s]."""
-        return round(omega * self._velocity / TWO_PI)  # type: ignore[attr-defined]
+        return round(omega * self._velocity / scaling.TWO_PI)  # type: ignore[attr-defined]
 
     @property
     def torque_sign(self) -> int:
@@ -110,9 +107,9 @@ class DriveUnits:
 
 
 def torque_nm(permille: int, rated_mnm: int) -> float:
-    """N m of a torque in per mille of the rated torque 0x6076 (mN m).  Exactly this
-    expression: the offline loop computes the same, bit for bit."""
-    return permille * ((rated_mnm / 1000.0) / 1000.0)
+    """N m of a torque in per mille of the rated torque 0x6076 (mN m), with the quantum
+    the controller and the offline loop use, so that they agree bit for bit."""
+    return permille * scaling.quantum_nm(scaling.rated_torque_nm(rated_mnm))
 
 
 def wrap_i32(value: int) -> int:
