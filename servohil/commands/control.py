@@ -252,6 +252,7 @@ def _main(args: argparse.Namespace, signals: _Signals) -> int:
         _check_all(args, drives, load)
         for d in drives:
             configuration.apply(port, d)
+        load = _bus_load(args, drives, configured=True)
         port.sends_also(d.rpdo.cob_id for d in drives if d.rpdo is not None)
         if log is not None:
             log.echoes_of(port.own)
@@ -394,11 +395,18 @@ def _socketcan_bitrate(channel: str) -> int | None:
         return None
 
 
-def _bus_load(args, drives: list[inspection.Drive]) -> busload.BusLoad:
-    """The frames of one cycle as configured: SYNC, each drive's RPDO1 and TPDO1 (their
-    mapped lengths), the master's heartbeat and the drives' own where they produce one."""
+def _bus_load(args, drives: list[inspection.Drive],
+              configured: bool = False) -> busload.BusLoad:
+    """The frames of one cycle: SYNC, each drive's RPDO1 and TPDO1 (as planned, every
+    entry counted, or once ``configured`` as the drive holds them), the master's
+    heartbeat and the drives' own where they produce one."""
     frames_: list[tuple[str, int, float]] = [("SYNC", 0, 1.0)]
     for d in drives:
+        if configured and d.rpdo is not None and d.tpdo is not None:
+            frames_ += [(f"RPDO1 node {d.node_id}", d.rpdo.length, 1.0),
+                        (f"TPDO1 node {d.node_id}", d.tpdo.length, 1.0)]
+            _heartbeat_frames(frames_, d)
+            continue
         rpdo = sum(_mapped_bytes(s) for s in d.steps if s.index == 0x1600 and s.subindex
                    and not s.count) if any(s.index == 0x1600 for s in d.steps) else None
         tpdo = sum(_mapped_bytes(s) for s in d.steps if s.index == 0x1A00 and s.subindex
@@ -407,12 +415,16 @@ def _bus_load(args, drives: list[inspection.Drive]) -> busload.BusLoad:
                         (d.rpdo.length if d.rpdo else 8), 1.0))
         frames_.append((f"TPDO1 node {d.node_id}", tpdo if tpdo is not None else
                         (d.tpdo.length if d.tpdo else 8), 1.0))
-        hb = d.found.get(obj.PRODUCER_HEARTBEAT_TIME)
-        if hb:
-            frames_.append((f"heartbeat node {d.node_id}", 1, TS / (hb / 1000.0)))
+        _heartbeat_frames(frames_, d)
     frames_.append(("master heartbeat", 1, TS / HEARTBEAT_PERIOD_S))
     rate, source = _bitrate(args)
     return busload.BusLoad(tuple(frames_), TS, rate, source)
+
+
+def _heartbeat_frames(frames_: list, d: inspection.Drive) -> None:
+    hb = d.found.get(obj.PRODUCER_HEARTBEAT_TIME)
+    if hb:
+        frames_.append((f"heartbeat node {d.node_id}", 1, TS / (hb / 1000.0)))
 
 
 def _mapped_bytes(step: configuration.Step) -> int:
