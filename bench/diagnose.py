@@ -6,7 +6,8 @@ X and cogging on Y against the shipped model, on slow sines (x 3 sin(2πt/10),
 y 1.5 sin(2πt/7) rad), written as a controller log by `servohil import` from its counts and
 commands.  Timed: the whole process `servohil diagnose LOG --model model --json`, after
 one short run that leaves the numba kernels compiled in their cache; peak memory is the
-child's maximum resident set.
+child's maximum resident set; its CPU time (user + system, both cores) says what the
+wall time would be on a machine with nothing else to do.
 """
 
 from __future__ import annotations
@@ -55,15 +56,19 @@ def write_log(duration: float, directory: Path) -> Path:
     return out
 
 
-def diagnose_process(log: Path) -> tuple[float, dict]:
-    """(wall seconds, JSON) of `servohil diagnose LOG --model model --json` in a child."""
+def diagnose_process(log: Path) -> tuple[float, float, dict]:
+    """(wall seconds, CPU seconds, JSON) of `servohil diagnose LOG --model model --json`
+    in a child process."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     r = subprocess.run([sys.executable, "-m", "servohil", "diagnose", str(log), "--model",
                         "model", "--json", "--no-progress"], capture_output=True, text=True)
     wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if r.returncode != 0:
         raise SystemExit(f"bench/diagnose.py: diagnose failed: {r.stderr.strip()[-300:]}")
-    return wall, json.loads(r.stdout)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return wall, cpu, json.loads(r.stdout)
 
 
 def main() -> None:
@@ -75,10 +80,10 @@ def main() -> None:
         tmp = Path(tmp)
         diagnose_process(write_log(5.0, tmp))  # the kernels compiled into their cache
         log = write_log(args.duration, tmp)
-        wall, out = diagnose_process(log)
+        wall, cpu, out = diagnose_process(log)
     rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     s = out["settings"]
-    data = {"log_s": args.duration, "process_s": round(wall, 2),
+    data = {"log_s": args.duration, "process_s": round(wall, 2), "process_cpu_s": round(cpu, 2),
             "analysis_s": round(out["seconds"], 2), "peak_rss_mb": round(rss),
             "analysed_s": s["analysed_s"], "segments": len(s["segments_s"]),
             "claims": out["claims"],
@@ -88,10 +93,11 @@ def main() -> None:
         "diagnose: a 10-minute two-axis log, whole process",
         f"`servohil diagnose LOG --model model --json` on a {args.duration:g} s log (load "
         "torque on x, cogging on y, slow sines), the numba kernels already in their cache.")
-    sec.table(["log", "analysed", "whole process", "of which analysis", "peak RSS", "claims"],
+    sec.table(["log", "analysed", "whole process", "its CPU time", "of which analysis",
+               "peak RSS", "claims"],
               [[f"{args.duration:g} s", f"{s['analysed_s']:g} s in {len(s['segments_s'])} "
-                "segments", f"{wall:.1f} s", f"{out['seconds']:.1f} s", f"{rss:.0f} MB",
-                ", ".join(out["claims"]) or "none"]])
+                "segments", f"{wall:.1f} s", f"{cpu:.1f} s", f"{out['seconds']:.1f} s",
+                f"{rss:.0f} MB", ", ".join(out["claims"]) or "none"]])
     sec.line("torque residual after each round [mN·m]: "
              + " → ".join(f"{w:.4f}" for w in data["waterfall_mnm"]))
     sec.emit(args, data)

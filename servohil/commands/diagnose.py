@@ -36,7 +36,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--iterate", type=_count, default=None,
                    help="at most N rounds of claims (forward selection: each round claims "
                         "the best effect per axis that passes every test; default 6)")
-    p.add_argument("--write-model", metavar="OUT", help="write the model with the findings added")
+    p.add_argument("--write-model", metavar="OUT", help="write the model with the claims added "
+                   "(not those of an axis whose prediction they would make worse)")
     p.add_argument("--report", metavar="DIR", help="write PNG plots and index.html")
     p.add_argument("--rerun", action="store_true", help="stream the plots to a rerun viewer")
     p.add_argument("--rerun-save", metavar="FILE.rrd", help="save the rerun stream to a file")
