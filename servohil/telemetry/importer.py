@@ -10,7 +10,9 @@ master, or a CSV of sampled signals.
   target torque 0x6071 (per mille of the rated torque 0x6076) the drive applies from
   SYNC k + 1 on: the command c_k of cycle k, as `servohil control` records it.  The
   control cycles are the SYNCs that every drive answered in Operation Enabled (when the
-  statusword is mapped) and that an RPDO followed; a cycle without a drive's TPDO is
+  statusword is mapped) and that an RPDO followed commanding Enable Operation (when the
+  controlword is mapped: the master's stop, a quick stop or disable sent through the
+  RPDOs after its last control cycle, is not a control cycle); a cycle without a drive's TPDO is
   recorded as not measured, one without its RPDO holds the previous torque, as a drive
   does.  The PDO mapping comes from the drives' EDS or DCF (PDO communication and
   mapping parameters 0x1400-0x15FF, 0x1800-0x19FF; a DCF's ParameterValue over the
@@ -260,9 +262,15 @@ def from_frames(msgs: list, pdos: list[Pdo], nodes: dict[str, int], model,
                            "PDO run")
 
     def control(c) -> bool:
-        """Every drive's RPDO followed this SYNC, and its TPDO said Operation Enabled."""
+        """Every drive's RPDO followed this SYNC commanding Enable Operation, and its TPDO
+        said Operation Enabled."""
         for name in nodes:
-            if torque_pdo[name] not in c["pdo"]:
+            rpdo = c["pdo"].get(torque_pdo[name])
+            if rpdo is None:
+                return False
+            cw = rpdo.get(obj.CONTROLWORD)
+            if cw is not None and cia402.decode_command(cw, cw) \
+                    is not cia402.Command.ENABLE_OPERATION:
                 return False
             if name in sw_pdo:
                 sw = c["pdo"].get(sw_pdo[name], {}).get(obj.STATUSWORD)
