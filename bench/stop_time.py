@@ -10,7 +10,8 @@ monotonic clock, how long the controller takes to detect the loss (`--max-missin
 cycles without a TPDO), run its stop sequence against drives that no longer answer
 (bounded SDO tries, NMT pre-operational), finish its recording and exit.  It prints
 each repetition, then the median and the maximum.  In lockstep the detection itself
-takes ``--max-missing`` × 0.5 s (each cycle waits that long for the emulator's answer).
+takes about a second (the first unanswered SYNC is waited for 0.5 s, the next ones
+0.1 s each: `cyclic.SUSPECT_WAIT_S`).
 """
 
 from __future__ import annotations

@@ -242,10 +242,9 @@ def _main(args: argparse.Namespace, signals: _Signals) -> int:
             configuration.plan(d, cycle_us, HEARTBEAT_TIMEOUT_MS, a.torque_limit, a.safety)
             drives.append(d)
         load = _bus_load(args, drives)
-        if log is not None:
-            log.echoes_of(port.own)
-            log.drives(drives, port.nodes)
         if args.dry_run:
+            if log is not None:
+                log.drives(drives, port.nodes)
             finished = "dry run"
             _check_all(args, drives, load, report=True)
             raise _Finished

@@ -49,7 +49,7 @@ SYNCHRONOUS = 1
 """Transmission type of both PDOs: TPDO1 on every SYNC, RPDO1 applied at the next SYNC."""
 TPDO_OPTIONAL = frozenset({obj.TORQUE_ACTUAL})
 """Mapped where the drive can map it; the loop does not need it."""
-MODE_SETTLE_S = 0.2  # how long 0x6061 may take to show the mode written to 0x6060
+MODE_SETTLE_S = 1.0  # how long 0x6061 may take to show the mode written to 0x6060
 MAPPING_REFUSED = frozenset({AbortCode.OBJECT_CANNOT_BE_MAPPED,
                              AbortCode.MAPPING_LENGTH_EXCEEDED,
                              AbortCode.GENERAL_PARAMETER_INCOMPATIBILITY})

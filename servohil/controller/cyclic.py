@@ -58,6 +58,10 @@ from servohil.protocol.bus import LOCKSTEP_SPIN_S
 
 SPIN_S = 3e-4  # wait on the bus until this long before a SYNC, then spin
 LOCKSTEP_TPDO_TIMEOUT_S = 0.5
+SUSPECT_WAIT_S = 0.1
+"""Lockstep: how long a SYNC waits for a drive that left the previous one unanswered
+(after waiting `LOCKSTEP_TPDO_TIMEOUT_S` for it), once the others have answered: a
+drive that is gone is found in about a second, not ``max_missing`` half-seconds."""
 MAX_MISSING = 10  # cycles without a drive's TPDO before a safe stop
 MAX_IGNORED = 10
 """Cycles in a row a drive in Operation Enabled may ignore or limit our torque (statusword
@@ -177,6 +181,7 @@ class _Cycle:
         self.missed_last = False
         self._wall = self._t_sync = 0.0  # of the last SYNC sent
         self._got: set[int] = set()  # the drives that answered it
+        self.suspects: set[int] = set()  # the drives that did not answer the SYNC before
 
     def sync_and_collect(self) -> tuple[float, float, dict[int, dict]]:
         """(scheduled, sent) times of this cycle's SYNC and the TPDOs that answered it."""
@@ -192,6 +197,8 @@ class _Cycle:
         elif self.missed_last:
             self.late_tpdo += self.port.drain()
         self._wall = time.time()
+        if self._t_sync:
+            self.suspects = set(range(len(self.drives))) - self._got
         self._t_sync = time.perf_counter()
         self._got = set()
         self.port.send(self.sync)
@@ -206,7 +213,11 @@ class _Cycle:
         self.missed_last = True
         expected = set(range(len(self.drives))) if expect is None else expect
         while not expected <= got:
-            left = end - time.perf_counter()
+            deadline = end
+            if self.suspects and expected - self.suspects <= got:
+                # only drives that left the last SYNC unanswered are still awaited
+                deadline = min(end, self._t_sync + SUSPECT_WAIT_S)
+            left = deadline - time.perf_counter()
             if left <= 0:
                 return
             lags = self.recorder is not None and self.recorder.lags
