@@ -1,4 +1,4 @@
-"""replay (rerun, bus, through the model) and export (csv, candump, asc) of a recorded run,
+"""replay (rerun, bus, through a model) and export (csv, candump, asc) of a recorded run,
 and what they say about files that are not recordings."""
 
 from __future__ import annotations
@@ -89,18 +89,30 @@ def test_replay_bus_round_trip(run):
     assert np.percentile(err_ms, 50) <= 1.0 and np.percentile(err_ms, 99) <= 10.0
 
 
-def test_replay_through_the_true_plant_is_exact(run):
-    r = servohil("replay", str(run), "--through-model", "plant", "--json")
-    assert r.returncode == 0, r.stderr
-    axes = json.loads(r.stdout)["through_model"]["axes"]
-    for a in ("x", "y"):  # the emulator's own plant and torque path, reproduced
-        assert axes[a]["rms_counts"] == 0 and axes[a]["fit_percent"] == 100
-        assert axes[a]["k_step_rms_counts"] == 0
-    r = servohil("replay", str(run), "--through-model", "model_sym", "--horizon", "20",
-                 "--json")
-    sym = json.loads(r.stdout)["through_model"]["axes"]
-    assert 0 < sym["x"]["fit_percent"] < 100 and sym["x"]["rms_counts"] > 1
-    assert sym["x"]["k_step_rms_counts"] < sym["x"]["rms_counts"]
+def test_replay_through_a_model_prints_the_fit_figures_of_diagnose(run):
+    """One model-vs-measurement path: `replay --through-model` prints the compare lines of
+    `diagnose` for the same log and model, to the digit; the true plant predicts the
+    motion better than the symmetric model."""
+    def compare_block(text: str) -> list[str]:
+        lines = text.splitlines()
+        i = lines.index("compare (model driven by the recorded torque):")
+        j = next((k for k in range(i + 1, len(lines)) if not lines[k].startswith(" ")),
+                 len(lines))
+        return lines[i:j]
+    blocks, axes = {}, {}
+    for model in ("plant", "model_sym"):
+        r = servohil("replay", str(run), "--through-model", model)
+        assert r.returncode == 0, r.stderr
+        d = servohil("diagnose", str(run), "--model", model, "--no-progress")
+        assert d.returncode == 0, d.stderr
+        blocks[model] = compare_block(r.stdout)
+        assert blocks[model] == compare_block(d.stdout)
+        r = servohil("replay", str(run), "--through-model", model, "--json")
+        axes[model] = json.loads(r.stdout)["through_model"]["axes"]
+    assert blocks["plant"] != blocks["model_sym"]
+    for a in ("x", "y"):
+        assert axes["plant"][a]["prediction_rms_counts"] < axes["model_sym"][a][
+            "prediction_rms_counts"]
 
 
 def test_export_candump_is_read_back_by_can_logreader(run, tmp_path):

@@ -486,6 +486,26 @@ def unexplained(rnd: Round, baseline: dict, floors: dict[str, float]) -> dict:
             "structured": bool(structured), "axes": per_axis, "note": note}
 
 
+def compare_figures(meas: Measurement, opts: Options | None = None
+                    ) -> tuple[dict[str, dict], dict[str, float]]:
+    """The compare figures of every axis under the measurement's own model, and the noise
+    floors [mN·m]: what `diagnose` reports as its ``axes`` and ``floor_mnm`` before any
+    candidate is tried (`servohil replay --through-model`)."""
+    opts = opts or Options()
+    with threadlimit.limited():
+        if meas.n * meas.ts > opts.analysed_s:
+            meas = meas.segmented(opts.analysed_s, opts.segment_s)
+        figures, floors = {}, {}
+        for name in meas.axes:
+            axis, sig = meas.model.axis(name), meas.signals(name, opts.bandwidth)
+            ctx = context(name, axis, sig, _motion(axis, sig, opts))
+            figures[name] = _public(cmp.compare(axis, sig, ctx.base,
+                                                axis.encoder_counts / (2 * math.pi),
+                                                opts.horizon))
+            floors[name] = floor.noise_floor(axis, sig) * 1e3
+    return figures, floors
+
+
 def diagnose(meas: Measurement, opts: Options | None = None) -> Diagnosis:
     """The diagnosis of a measurement (module docstring); the BLAS pools held to one
     thread (`threadlimit`): the axes run on threads of their own."""

@@ -81,10 +81,11 @@ def _replay_arguments(rp: argparse.ArgumentParser) -> None:
     rp.add_argument("--source", choices=("controller", "emulator"), default="controller",
                     help="whose log, in a run directory (default controller)")
     rp.add_argument("--speed", type=positive_float, default=1.0, help="time scale (2 = 2x)")
-    rp.add_argument("--through-model", default=None, metavar="FILE",
-                    help="drive this model's plants with the recorded torque commands")
-    rp.add_argument("--horizon", type=positive_int, default=50,
-                    help="k-step-ahead horizon in cycles (default 50)")
+    rp.add_argument("--through-model", default=None, metavar="MODEL",
+                    help="drive this model (TOML or shipped name) with the recorded torque: "
+                         "the compare figures `diagnose` prints")
+    rp.add_argument("--horizon", type=positive_int, default=10,
+                    help="k-step prediction horizon [cycles] (default 10, as diagnose)")
     rp.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -230,7 +231,9 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 
     out: dict = {}
     if args.through_model:
-        out["through_model"] = replay.through_model(args.log, args.through_model, args.horizon)
+        from servohil.commands.diagnose import through_model
+
+        out["through_model"] = through_model(args.log, args.through_model, args.horizon)
     if args.rerun or args.rerun_save or args.rerun_connect:
         out["rerun"] = replay.to_rerun(args.log, save=args.rerun_save,
                                        connect=args.rerun_connect, spawn=args.rerun)
@@ -242,11 +245,12 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(out, sort_keys=True))
         return 0
-    for name, a in out.get("through_model", {}).get("axes", {}).items():
-        print(f"axis {name} through {out['through_model']['model']}: fit "
-              f"{a['fit_percent']:.2f} %, RMS {a['rms_counts']:.2f} counts, max "
-              f"{a['max_abs_counts']:.0f}, {args.horizon}-step-ahead RMS "
-              f"{a['k_step_rms_counts'] or float('nan'):.2f} counts")
+    if "through_model" in out:
+        from servohil.commands.diagnose import compare_lines
+
+        tm = out["through_model"]
+        print(f"{tm['file']} through {tm['model']}:")
+        print("\n".join(compare_lines(tm["axes"], tm["floor_mnm"])))
     if "rerun" in out:
         print(f"rerun: {out['rerun']['cycles']} cycles of {out['rerun']['file']}"
               + (f" -> {args.rerun_save}" if args.rerun_save else ""))
@@ -254,7 +258,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         b = out["bus"]
         print(f"bus: {b['frames']} {b['direction']} frames of {b['file']} in "
               f"{b['wall_s']:.2f} s, send late p99 {b['send_late_us']['p99']:.0f} us")
-    for key in ("through_model", "rerun"):
+    for key in ("rerun",):
         if out.get(key, {}).get("truncated"):
             print("note: the log is unfinished; replayed what it holds", file=sys.stderr)
     return 0

@@ -137,17 +137,27 @@ def finite(x):
 MAX_NOT_CLAIMED = 6  # candidates listed beside the claims in the text output
 
 
-def text(out: dict) -> str:
-    s = out["settings"]
-    cut = (f" (analysed on {len(s['segments_s'])} segments, {s['analysed_s']:.0f} s)"
-           if s.get("segments_s") else "")
-    lines = [f"diagnose {s['log']} against {s['model']}: {s['duration_s']:.1f} s{cut}, "
-             f"{len(out['axes'])} axes, {out['seconds']:.1f} s of analysis"]
-    lines.append("compare (model driven by the recorded torque):")
-    for n, a in out["axes"].items():
+def through_model(log: str, model: str, horizon: int) -> dict:
+    """`replay --through-model`: the compare figures of `diagnose` for this log and model."""
+    from servohil.analysis.diagnose import Options, compare_figures
+    from servohil.analysis.logs import measurement_from_log
+    from servohil.plant import machine
+
+    meas = measurement_from_log(log, machine.load(model))
+    figures, floors = compare_figures(meas, Options(horizon=horizon))
+    return {"file": meas.source, "model": meas.model.source, "axes": finite(figures),
+            "floor_mnm": floors}
+
+
+def compare_lines(axes: dict[str, dict], floors: dict[str, float]) -> list[str]:
+    """The model driven by the recorded torque, per axis (`diagnose`, `replay
+    --through-model`: one text for the same figures)."""
+    lines = ["compare (model driven by the recorded torque):"]
+    for n, a in axes.items():
         lines.append(f"  {n}: torque residual {a['torque_rms_mnm']:.4f} mN·m RMS (floor "
-                     f"{out['floor_mnm'][n]:.4f}); {a['prediction_horizon_cycles']}-step "
-                     f"prediction {a['prediction_rms_counts']:.2f} counts RMS; "
+                     f"{floors[n]:.4f}); {a['prediction_horizon_cycles']}-step "
+                     f"prediction {a['prediction_rms_counts']:.2f} counts RMS, fit "
+                     f"{a['prediction_increment_fit_percent']:.1f} % of its increments; "
                      f"{a['window_s']:.2g} s simulations {a['window_simulation_rms_counts']:.1f}"
                      " counts RMS")
         r = a["resid"]
@@ -155,7 +165,17 @@ def text(out: dict) -> str:
                      f"outside ±{r['bound']:.3f}; residual-input: "
                      f"{r['outside_bound_cross_nonneg_lags']} lags >= 0 and "
                      f"{r['outside_bound_cross_neg_lags']} lags < 0 outside")
-    lines.append(f"  warning: {next(iter(out['axes'].values()))['resid']['warning']}")
+    lines.append(f"  warning: {next(iter(axes.values()))['resid']['warning']}")
+    return lines
+
+
+def text(out: dict) -> str:
+    s = out["settings"]
+    cut = (f" (analysed on {len(s['segments_s'])} segments, {s['analysed_s']:.0f} s)"
+           if s.get("segments_s") else "")
+    lines = [f"diagnose {s['log']} against {s['model']}: {s['duration_s']:.1f} s{cut}, "
+             f"{len(out['axes'])} axes, {out['seconds']:.1f} s of analysis"]
+    lines += compare_lines(out["axes"], out["floor_mnm"])
     lines.append("locate (fraction of the residual each conditioning explains):")
     for n, loc in out["located"].items():
         parts = ", ".join(f"{k} {v:.0%}" for k, v in loc["explained"].items())
