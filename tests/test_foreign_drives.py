@@ -14,7 +14,7 @@ import json
 import pytest
 from support.canopen_drive import CanopenDrive, Capture, wait_for
 from support.control_runs import control_args
-from support.eds import GEAR_POLARITY, NO_CST, PDO1_INVALID
+from support.eds import GEAR_POLARITY, MODE_IN_RPDO, NO_CST, PDO1_INVALID
 
 from servohil.commands import cli, control
 from servohil.errors import ServohilError
@@ -105,6 +105,62 @@ def test_configure_only_maps_what_a_geared_inverted_drive_can(glue_bus, capsys):
                               ((0x1A00, 1), 0x6041_0010), ((0x1A00, 2), 0x6064_0020),
                               ((0x1A00, 0), 2)]
         assert writes[5:] == [((0x1800, 2), 1), ((0x1800, 1), 0x180 + d.id)]
+
+
+def test_configure_only_remaps_a_drive_that_takes_its_mode_by_rpdo(glue_bus, capsys):
+    """RPDO1 and TPDO1 valid at type 255 (RPDO1 carrying 0x6060), TPDO2 valid at 254, a
+    2.39 N m motor, no 0x60C2, one 0x1016 entry: both PDO1 disabled first, then CiA 301's
+    order; the mode by SDO; TPDO2 disabled; 0x6072 in per mille of this motor."""
+    network, channel = glue_bus
+    drives = [CanopenDrive(network, n, MODE_IN_RPDO) for n in (1, 2)]
+    rc = control.main(control_args(channel, "--configure-only"))
+    out = capsys.readouterr()
+    assert rc == 0, out.err
+    report = json.loads(out.out)
+    for d, found in zip(drives, report["drives"], strict=True):
+        n = d.id
+        assert [d.get(0x1600, s) for s in range(3)] == [2, 0x6040_0010, 0x6071_0010]
+        assert [d.get(0x1A00, s) for s in range(4)] == [3, 0x6041_0010, 0x6064_0020,
+                                                        0x6077_0010]
+        assert d.get(0x1400, 2) == 1 and d.get(0x1800, 2) == 1  # were 255
+        assert d.get(0x1801, 1) == 0x8000_0280 + n  # TPDO2 disabled
+        assert d.get(0x6060) == d.get(0x6061) == 10
+        assert d.get(0x6072) == scaling.permille_within(LIMIT_NM, 2.39) == 794
+        assert all(index != 0x60C2 for index, _s, _v in d.writes)
+        _cia301_order(_pdo_writes(d, 0x1400), 0x1400, 0x200 + n, [0x6040_0010, 0x6071_0010],
+                      valid=True)
+        _cia301_order(_pdo_writes(d, 0x1800), 0x1800, 0x180 + n,
+                      [0x6041_0010, 0x6064_0020, 0x6077_0010], valid=True)
+        assert d.controlwords == [] and d.written(0x1016, 1) == [] and 0x01 not in d.nmt
+        assert found["counts_per_rev"] == 10_000 and found["rated_torque_mNm"] == 2390
+        assert found["identity"][3] == "0x00012345"
+
+
+def test_a_run_on_drives_that_take_their_mode_by_rpdo(glue_bus, capsys):
+    network, channel = glue_bus
+    drives = [CanopenDrive(network, n, MODE_IN_RPDO) for n in (1, 2)]
+    rc = control.main(control_args(channel))
+    out = capsys.readouterr()
+    assert rc == 0, out.err
+    assert json.loads(out.out)["timing"]["cycles"] == 200
+    for d in drives:
+        wait_for(lambda d=d: d.nmt and d.nmt[-1] == 0x80)
+        assert d.controlwords[-2:] == [0x02, 0x00] and d.torques[-1] == 0
+        assert d.state == "switch on disabled" and d.get(0x6061) == 10
+        assert d.written(0x1016, 1) == [(0x7F << 16) | 200, 0]
+
+
+def test_a_drive_without_a_heartbeat_consumer_is_refused_at_the_dry_run(glue_bus, capsys):
+    """No 0x1016: the drive could not notice a lost master, so it is never enabled."""
+    network, channel = glue_bus
+    drives = [CanopenDrive(network, 1, MODE_IN_RPDO), CanopenDrive(network, 2, MODE_IN_RPDO)]
+    del drives[1].od[0x1016]
+    rc = cli.main(["control", "--bus", f"virtual:{channel}", "--dry-run", "--no-record",
+                   "--boot-timeout", "3"])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1 and "Traceback" not in err
+    assert "node 2 (y)" in err and "no consumer heartbeat time 0x1016" in err
+    assert all(d.writes == [] and d.nmt == [] for d in drives)
 
 
 def test_configure_only_prints_a_table_for_a_person(glue_bus, capsys):

@@ -5,7 +5,7 @@ import subprocess
 import sys
 
 import pytest
-from support.eds import GEAR_POLARITY, PDO1_INVALID
+from support.eds import GEAR_POLARITY, MODE_IN_RPDO, PDO1_INVALID
 
 from servohil.protocol.od import EDS_PATH
 
@@ -53,7 +53,8 @@ def plant_file(tmp_path, **edits) -> str:
 @pytest.mark.parametrize(("eds", "edits"), [
     (GEAR_POLARITY, {"rated_torque": 0.95}),  # its 0x6076 = 950 mN m
     (PDO1_INVALID, {"encoder_counts": 131072}),  # its 0x608F = 2^17
-], ids=["gear_polarity", "pdo1_invalid"])
+    (MODE_IN_RPDO, {"rated_torque": 2.39, "encoder_counts": 10000}),
+], ids=["gear_polarity", "pdo1_invalid", "mode_in_rpdo"])
 def test_a_foreign_drive_tracks_as_our_own_on_the_same_machine(tmp_path, eds, edits):
     """On a machine whose motor the foreign drive fits (its rated torque, its encoder),
     the run with the drive of the EDS (other mappings, transmission types, units,

@@ -12,5 +12,9 @@ with gear 4:1 and feed 10^6 (250 000 units per motor revolution), 0x607E = 0xC0,
 0x60E0/0x60E1, 0x1003, 0x1018 subs 0-1, quick stop option 6."""
 NO_CST = EDS_DIR / "no_cst.eds"
 """No 0x6071, 0x6502 bit 9 clear: cannot run cyclic synchronous torque."""
-FOREIGN = (PDO1_INVALID, GEAR_POLARITY)
+MODE_IN_RPDO = EDS_DIR / "mode_in_rpdo.eds"
+"""RPDO1 valid at type 255 mapping 0x6040+0x6060, TPDO1 valid at 255 with an inhibit time,
+TPDO2 valid at 254 (20 ms event timer), 0x6076 = 2390 mN m, 10 000 increments, one 0x1016
+entry, no 0x60C2, 0x1018 complete, quick stop option 1."""
+FOREIGN = (PDO1_INVALID, GEAR_POLARITY, MODE_IN_RPDO)
 """The foreign drives a CST master can configure."""
