@@ -36,6 +36,7 @@ from pathlib import Path
 import can
 
 from servohil.errors import ServohilError
+from servohil.protocol.udp_wire import LeanUdpMulticastBus
 
 DEFAULT_BUS_SPEC = "udp_multicast"
 DEFAULT_MULTICAST_GROUP = "ff11:7368:696c:6275:733a:6361:6e00:1"
@@ -181,11 +182,23 @@ def open_bus(spec: str | None = DEFAULT_BUS_SPEC, **overrides: object) -> can.Bu
 
 def _open(kwargs: dict[str, object], spec: str) -> can.BusABC:
     try:
+        if kwargs["interface"] == "udp_multicast":
+            return _lean_multicast(kwargs)
         return can.Bus(**kwargs)  # type: ignore[arg-type]
     except (can.CanError, OSError, ValueError, TypeError, ImportError) as exc:
         reason = " ".join(str(exc).split()) or type(exc).__name__
         raise ServohilError(f"cannot open bus {spec!r}: {reason}"
                             + _hint(kwargs, exc, reason)) from exc
+
+
+def _lean_multicast(kwargs: dict[str, object]) -> can.BusABC:
+    """python-can's udp_multicast bus with the lean frame path (`udp_wire`), configured
+    as ``can.Bus`` configures it (python-can's config sources fill in what is missing)."""
+    config = dict(can.util.load_config(config=dict(kwargs)))
+    del config["interface"]
+    channel = config.pop("channel", None)
+    return (LeanUdpMulticastBus(**config) if channel is None  # type: ignore[arg-type]
+            else LeanUdpMulticastBus(channel, **config))  # type: ignore[arg-type]
 
 
 def _did_you_mean(word: str, choices) -> str:

@@ -9,8 +9,8 @@ on every datagram before queueing it.  `drop_own` attaches one that drops the st
 (11-bit) data frames whose COB-ID is in a given set, the way `can.BusABC.set_filters`
 reaches into the kernel on socketcan.
 
-The program reads python-can's wire format (`can.interfaces.udp_multicast.utils.
-pack_message`: a msgpack map whose first keys are ``timestamp`` (float64),
+The program reads python-can's wire format (`udp_wire`; python-can's
+`pack_message`: a msgpack map whose first keys are ``timestamp`` (float64),
 ``arbitration_id``, ``is_extended_id``, ``is_remote_frame``, ``is_error_frame``).  It
 drops a datagram only when that whole layout is where it expects it and the id is one
 of ours; anything else (another python-can version's layout, a foreign sender's odd
@@ -29,6 +29,8 @@ from collections.abc import Iterable
 
 import can
 
+from servohil.protocol import udp_wire
+
 SO_ATTACH_FILTER = getattr(socket, "SO_ATTACH_FILTER", 26)
 UDP_HEADER = 8
 ACCEPT, DROP = 0xFFFF_FFFF, 0
@@ -42,12 +44,16 @@ _ST, _LD_MEM = 0x02, 0x60  # M[k] <- A, A <- M[k]
 _JA, _JEQ, _JGE = 0x05, 0x15, 0x35
 _RET = 0x06
 
-# offsets in the msgpack payload of python-can's pack_message
-_MAP11, _FLOAT64, _STR14, _STR15, _FALSE = 0x8B, 0xCB, 0xAE, 0xAF, 0xC2
-_ARB_KEY = 0xAE61_7262  # 0xAE then "arb": the fixstr "arbitration_id"
-_ID = 35  # the id's msgpack integer: fixint, 0xCC u8 or 0xCD u16
+# where python-can's layout (udp_wire) puts what the program reads
+_MAP11, _FLOAT64 = udp_wire.HEAD[0], udp_wire.HEAD[-1]  # map of 11; timestamp's float64
+_ARB_AT = len(udp_wire.HEAD) + 8
+_ARB_KEY = int.from_bytes(udp_wire.ARBITRATION_ID[:4], "big")  # 0xAE then "arb"
+_ID = udp_wire.ID_AT  # the id's msgpack integer: fixint, 0xCC u8 or 0xCD u16
+_FLAG_KEYS = [udp_wire.key(k) for k in ("is_extended_id", "is_remote_frame", "is_error_frame")]
+_FALSE = 0xC2
 _BLOCK = 200  # id comparisons between two drop returns
-MIN_LENGTH = UDP_HEADER + _ID + 3 + 49  # the last byte read: is_error_frame's value
+MIN_LENGTH = UDP_HEADER + _ID + 3 + sum(len(k) + 1 for k in _FLAG_KEYS)
+"""Up to the last byte read: is_error_frame's value after a three-byte id."""
 
 
 def program(cob_ids: Iterable[int]) -> list[tuple[int, int, int, int]]:
@@ -60,8 +66,8 @@ def program(cob_ids: Iterable[int]) -> list[tuple[int, int, int, int]]:
 
     op(_LD_LEN), op(_JGE, MIN_LENGTH, None, "accept")  # a read past the end would drop it
     op(_LDB, p), op(_JEQ, _MAP11, None, "accept")
-    op(_LDB, p + 11), op(_JEQ, _FLOAT64, None, "accept")
-    op(_LDW, p + 20), op(_JEQ, _ARB_KEY, None, "accept")
+    op(_LDB, p + len(udp_wire.HEAD) - 1), op(_JEQ, _FLOAT64, None, "accept")
+    op(_LDW, p + _ARB_AT), op(_JEQ, _ARB_KEY, None, "accept")
     op(_LDB, p + _ID), op(_JGE, 0x80, "wider", None)
     op(_ST, 0), op(_LDX_IMM, 1), op(_JA, "flags")  # fixint: the id is the byte
     ins.append("wider")
@@ -72,9 +78,9 @@ def program(cob_ids: Iterable[int]) -> list[tuple[int, int, int, int]]:
     op(_LDH, p + _ID + 1), op(_ST, 0), op(_LDX_IMM, 3)
     ins.append("flags")  # X: the id's length; then three keys, each followed by False
     at = p + _ID
-    for tag, length in ((_STR14, 14), (_STR15, 15), (_STR14, 14)):
-        op(_LDB_X, at), op(_JEQ, tag, None, "accept")
-        at += 1 + length
+    for k in _FLAG_KEYS:
+        op(_LDB_X, at), op(_JEQ, k[0], None, "accept")
+        at += len(k)
         op(_LDB_X, at), op(_JEQ, _FALSE, None, "accept")
         at += 1
     op(_LD_MEM, 0), op(_JA, "ids")
