@@ -104,7 +104,7 @@ class DriveNode:
         self.values = OdValues(od, self.node_id, commissioned_defaults(od, axis, setup))
         self.outbox = Outbox()
         self.nmt = NmtSlave(self.events)
-        self.plant_axis = PlantAxis(axis, clock, self.events)
+        self.plant_axis = PlantAxis(axis, clock, self.events, self.reading)
         self.units = DriveUnits.from_values(self.values, axis.encoder_counts)
         self._counts = 0
         self.emcy = EmcyProducer(self.values, self.node_id, self.events, self.nmt, self.outbox)
@@ -250,7 +250,7 @@ class DriveNode:
         self._read_scales()
         self.comm_error = None
         self.pdos.pending = None
-        self.units = DriveUnits.from_values(self.values, self.plant_axis.axis.encoder_counts)
+        self._reload_units()
         self.emcy.configure()
         self.device.apply(now)
         self._restart_communication(now)
@@ -293,7 +293,7 @@ class DriveNode:
         if response is not None:
             self.outbox.add("sdo", encode_sdo_response(self.node_id, response))
         self._events_changed(now)
-        return Reply(self._take())
+        return self.outbox.reply()
 
     def _refuse(self, index: int, subindex: int, value: Value) -> AbortCode | None:
         """SdoServer hook: what the drive cannot take."""
@@ -320,7 +320,7 @@ class DriveNode:
             self.watchdogs.set_rpdo_deadlines(self.pdos.rpdo_deadlines())
             self._cob_ids_changed()
         elif index in FACTOR_INDICES:
-            self.units = DriveUnits.from_values(self.values, self.plant_axis.axis.encoder_counts)
+            self._reload_units()
         else:
             self.device.written(index, subindex, value, now)
 
@@ -328,7 +328,7 @@ class DriveNode:
 
     def handle_rpdo(self, msg: can.Message, now: float) -> Reply:
         """An RPDO: kept for the next SYNC (types 0-240), acted on at once (254, 255)."""
-        if not self.nmt.operational:
+        if self.nmt.state is not NmtState.OPERATIONAL:
             return Reply(self._take(), "rpdo_not_operational")
         rpdo = self.pdos.rpdos.get(msg.arbitration_id)
         if rpdo is None:
@@ -345,7 +345,7 @@ class DriveNode:
             self.device.apply_fields(fields, now)
             self.device.apply(now)
             self._events_changed(now)
-        return Reply(self._take())
+        return self.outbox.reply()
 
     def sync_sample(self, now: float, counter: int | None = None) -> Out:
         """SYNC step 1: advance the plant, latch position and velocity, send the TPDOs due."""
@@ -356,28 +356,36 @@ class DriveNode:
         if self.comm_error == "sync":
             self._clear_comm_error(now)
         axis = self.plant_axis
-        counts = axis.advance_to(now, self._cycle)
-        if counts is None:
-            counts = axis.encoder()
+        counts, position, velocity = axis.advance_to(now, self._cycle) or self.reading(axis.state)
         self._counts = counts
         device = self.device
         device.time = axis.time
         device.last_sync_wall = now
-        position = wrap_i32(self.units.position(counts))
         values, has = self.values, self._has
         if has[obj.POSITION_ACTUAL]:
             values.put(obj.POSITION_ACTUAL, position)
         if has[obj.VELOCITY_ACTUAL]:
-            values.put(obj.VELOCITY_ACTUAL, clamp_i32(self.units.velocity(axis.state[1])))
+            values.put(obj.VELOCITY_ACTUAL, velocity)
         if has[(0x6063, 0)]:
             values.put((0x6063, 0), wrap_i32(self.units.increments(counts)))
         if device.state is State.OPERATION_ENABLED:
             device.check_position_limits(position, now)  # before the TPDO: it shows Fault
-        if self.nmt.operational:
+        if self.nmt.state is NmtState.OPERATIONAL:
             self.pdos.on_sync(counter)
             if self.pdos.event_tpdos:
                 self.pdos.on_change(now)
-        return self._take()
+        return self.outbox.take()
+
+    def _reload_units(self) -> None:
+        """The factor objects changed (a write, a reset): convert anew from the next SYNC."""
+        self.units = DriveUnits.from_values(self.values, self.plant_axis.axis.encoder_counts)
+        self.plant_axis.discard_ahead()
+
+    def reading(self, state) -> tuple[int, int, int]:
+        """(encoder counts, 0x6064, 0x606C) the drive reads off a plant state."""
+        axis, units = self.plant_axis, self.units
+        counts = axis.encoder(state)
+        return counts, wrap_i32(units.position(counts)), clamp_i32(units.velocity(state[1]))
 
     def sync_apply(self, now: float) -> Out:
         """SYNC step 2: act on the RPDO data received since the previous SYNC, set the torque."""

@@ -34,6 +34,10 @@ class Reply(NamedTuple):
     ignored: str | None = None
 
 
+TAKEN = Reply([])
+"""A frame taken, nothing to send (shared: never mutated)."""
+
+
 class Outbox:
     """The frames a node's services produced since the process last took them."""
 
@@ -48,6 +52,10 @@ class Outbox:
     def take(self) -> Out:
         frames, self.frames = self.frames, []
         return frames
+
+    def reply(self) -> Reply:
+        """A frame taken: what the services produced for it."""
+        return Reply(self.take()) if self.frames else TAKEN
 
 
 class NmtSlave:

@@ -9,6 +9,8 @@ existing when its drive resets.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from servohil.plant import dynamics
@@ -17,12 +19,18 @@ from servohil.plant.machine import Axis
 from .clock import MAX_REALTIME_STEP_S, Clock
 from .events import EventLog
 
+Reading = tuple[int, int, int]
+"""What the drive reads off a plant state: (encoder counts, 0x6064, 0x606C)."""
+
 
 class PlantAxis:
-    def __init__(self, axis: Axis, clock: Clock, events: EventLog) -> None:
+    def __init__(self, axis: Axis, clock: Clock, events: EventLog,
+                 read: Callable[[np.ndarray], Reading]) -> None:
         self.axis = axis
         self.clock = clock
         self.events = events
+        self.read = read
+        """The drive's reading of a state (its units: `DriveNode.reading`)."""
         self.p, self.cog = axis.kernel_params()
         self.state = dynamics.initial_state()
         """[θ, ω, z, table side, time, commands] (dynamics' layout)."""
@@ -32,7 +40,7 @@ class PlantAxis:
         """The torque on the shaft from now on [N m]."""
         self.wall: float | None = None
         """Wall time the plant is integrated up to (None before the first SYNC)."""
-        self._ahead: tuple[tuple[float, float, int], np.ndarray, int] | None = None
+        self._ahead: tuple[tuple[float, float, int], np.ndarray, Reading] | None = None
         """`integrate_ahead`'s ((torque, dt, substeps), state one period on, its reading)."""
         self.warm_up()
 
@@ -47,9 +55,9 @@ class PlantAxis:
         return int(dynamics.read_encoder(self.state if state is None else state, self.p,
                                          self.cog))
 
-    def advance_to(self, now: float, cycle_us: int) -> int | None:
+    def advance_to(self, now: float, cycle_us: int) -> Reading | None:
         """Integrate from the last SYNC (realtime: or torque change) up to `now`; the
-        encoder reading of the new state when `integrate_ahead` had it ready."""
+        drive's reading of the new state when `integrate_ahead` had it ready."""
         if self.wall is None:
             self.wall = now  # the first SYNC: the interval starts here
             return None
@@ -72,9 +80,9 @@ class PlantAxis:
         return reading
 
     def integrate_ahead(self, cycle_us: int) -> None:
-        """Lockstep: integrate the next period and read the encoder now, while the master
-        computes, off the SYNC -> TPDO path.  The plant's only input over the period is the
-        torque (the interval is the nominal period whatever the wall time), so
+        """Lockstep: integrate the next period and read it as the drive will, now, while
+        the master computes, off the SYNC -> TPDO path.  The plant's only input over the
+        period is the torque (the interval is the nominal period whatever the wall time), so
         `advance_to` takes the result when torque and interval are still the ones used,
         and integrates itself otherwise: the same arithmetic either way, bit for bit."""
         if self.clock.realtime or self.wall is None:
@@ -83,7 +91,11 @@ class PlantAxis:
         if dt > 0.0:
             state = self.state.copy()
             dynamics.advance(state, self.torque, dt, nsub, self.p, self.cog)
-            self._ahead = ((self.torque, dt, nsub), state, self.encoder(state))
+            self._ahead = ((self.torque, dt, nsub), state, self.read(state))
+
+    def discard_ahead(self) -> None:
+        """The drive's reading changed (its units): `integrate_ahead`'s is stale."""
+        self._ahead = None
 
     def set_torque(self, torque: float, now: float, cycle_us: int, *, integrate: bool) -> None:
         """The torque from `now` on (realtime, with `integrate`: the old one acted until

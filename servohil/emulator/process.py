@@ -368,7 +368,8 @@ class Emulator:
         return self._reply(node.handle_sdo(payload, now), now)
 
     def _reply(self, reply: Reply, now: float) -> str | None:
-        self._send(reply.out, now)
+        if reply.out:
+            self._send(reply.out, now)
         return reply.ignored
 
     def _on_heartbeat(self, nodes: tuple[DriveNode, ...], msg: can.Message, now: float) -> None:

@@ -74,7 +74,7 @@ class CommunicationWatchdogs:
     def rpdo_arrived(self, cob_id: int, now: float) -> None:
         self.syncs_without_rpdo = 0
         self.rpdo_seen = True
-        if cob_id in self.deadlines:
+        if self.deadlines and cob_id in self.deadlines:
             self.rpdo_last[cob_id] = now
 
     def rpdos_overdue(self, now: float) -> list[int]:
