@@ -81,7 +81,8 @@ def test_simulate_json_is_deterministic():
 def test_simulate_human_summary():
     r = servohil("simulate", "--duration", "1", "--dob", "sym", "--delay", "0")
     assert r.returncode == 0, r.stderr
-    assert "RMS error" in r.stdout and "contour error" in r.stdout
+    assert "tracking error RMS" in r.stdout and "contour error" in r.stdout
+    assert "counts = " in r.stdout and " µm" in r.stdout and "um" not in r.stdout.split()
 
 
 @pytest.mark.subprocess

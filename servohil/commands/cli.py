@@ -1,4 +1,4 @@
-"""The `servohil` command line.
+"""The `servohil` command line: a simulator, a drive emulator and a CiA 402 controller.
 
 Every problem with the user's input ends in one line on stderr and exit code 2;
 commands that measure accept ``--json`` and then print one JSON object on stdout.
@@ -14,7 +14,7 @@ from collections.abc import Sequence
 
 from servohil import threadlimit
 from servohil.argtypes import positive_float, positive_int
-from servohil.commands.options import add_cache_option, apply_cache_option
+from servohil.commands import options
 from servohil.errors import ServohilError
 
 
@@ -25,34 +25,16 @@ class _Parser(argparse.ArgumentParser):
         raise ServohilError(f"{self.prog}: {message}")
 
 
-def _add_loop_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--dob", choices=("none", "sym", "asym"), default=None,
-                   help="disturbance observer design (default: asym if the model has "
-                        "fc_neg/fs_neg, else sym)")
-    p.add_argument("--dob-gain", choices=("poly", "exact"), default="poly",
-                   help="observer gain: the seed's 4th-degree polynomial, or the exact table")
-    p.add_argument("--dob-discretisation", choices=("seed", "exact"), default="exact",
-                   help="observer model: the seed's eq. (13), or exact ZOH of the frozen-α "
-                        "model (default; resolves pre-sliding within a cycle)")
-    p.add_argument("--delay", type=int, choices=(0, 1), default=1,
-                   help="cycles from measurement to torque: 1 as on a CAN bus with "
-                        "synchronous PDOs (default), 0 as in the seed")
-    p.add_argument("--quantize", choices=("none", "round", "shaped"), default="shaped",
-                   help="torque command quantised to the bus's per-mille steps: with error "
-                        "feedback (default), plain rounding, or not at all (the seed)")
-
-
 def _simulate_arguments(sim: argparse.ArgumentParser) -> None:
     sim.add_argument("--plant", default="plant", help="true plant description (TOML, or a "
                      "shipped name: plant, model, model_sym)")
-    sim.add_argument("--model", default="model", help="the controller's model (TOML or name)")
-    sim.add_argument("--reference", default="paper1",
-                     help="paper1, paper2, circle, or a CSV file of t, x, y [rad]")
-    sim.add_argument("--duration", type=positive_float, default=30.0, help="seconds")
+    options.add_model(sim)
+    options.add_reference(sim)
+    options.add_duration(sim)
     sim.add_argument("--substeps", type=positive_int, default=10,
-                     help="plant integration sub-steps per 1 ms cycle")
-    _add_loop_options(sim)
-    add_cache_option(sim)
+                     help="plant integration sub-steps per 1 ms cycle (default 10)")
+    options.add_loop_options(sim)
+    options.add_cache_option(sim)
     sim.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -101,7 +83,7 @@ def _export_arguments(ex: argparse.ArgumentParser) -> None:
 def _paper_arguments(paper: argparse.ArgumentParser) -> None:
     paper.add_argument("--out", default="paper", help="output directory")
     paper.add_argument("--duration", type=positive_float, default=30.0, help="seconds per run")
-    add_cache_option(paper)
+    options.add_cache_option(paper)
     paper.add_argument("--json", action="store_true", help="print the table as one JSON object")
 
 
@@ -146,6 +128,7 @@ def _build_parser(argv: Sequence[str]) -> argparse.ArgumentParser:
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from servohil import simulation
+    from servohil.commands import progress
     from servohil.controller import references
     from servohil.controller.law import settings_for
     from servohil.plant import machine
@@ -161,7 +144,10 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
                                    quantize=args.quantize,
                                    discretisation=args.dob_discretisation)
                 for name in common}
-    result = simulation.simulate(plant, model, reference, settings, args.duration, args.substeps)
+    with progress.phase(f"designing the observer and simulating {args.duration:g} s of "
+                        f"{reference.name}"):
+        result = simulation.simulate(plant, model, reference, settings, args.duration,
+                                     args.substeps)
     summary = result.summary()
     summary["settings"] = {
         "plant": plant.source, "model": model.source, "reference": reference.name,
@@ -175,12 +161,13 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     print(f"{reference.name}, {args.duration:g} s, delay {args.delay}, quantize {args.quantize}, "
           f"plant {plant.source}, model {model.source}")
     for name, a in summary["axes"].items():
-        print(f"  axis {name} (dob {settings[name].dob}): RMS error {a['rms_error_counts']:.2f} "
-              f"counts, max {a['max_error_counts']:.1f} counts")
+        print(f"  axis {name} (DOB {settings[name].dob}): tracking error RMS "
+              f"{a['rms_error_counts']:.2f} counts = {a['rms_error_um']:.3f} µm, max "
+              f"{a['max_error_counts']:.1f} counts = {a['max_error_um']:.3f} µm")
     if "contour" in summary:
         c = summary["contour"]
-        print(f"  contour error: RMS {c['rms_um']:.4f} um ({c['rms_counts']:.2f} counts), "
-              f"max {c['max_um']:.4f} um")
+        print(f"  contour error: RMS {c['rms_um']:.4f} µm ({c['rms_counts']:.2f} counts), "
+              f"max {c['max_um']:.4f} µm of table travel")
     return 0
 
 
@@ -320,7 +307,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     try:
         args = _build_parser(argv).parse_args(argv)
-        apply_cache_option(args)
+        options.apply_cache_option(args)
+        from servohil.commands import progress  # numpy: after the thread limits
+
+        progress.configure(quiet=bool(getattr(args, "json", False)))
         return COMMANDS[args.command](args)
     except ServohilError as exc:
         print(f"servohil: error: {exc}", file=sys.stderr)

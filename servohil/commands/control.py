@@ -35,7 +35,7 @@ import numpy as np
 
 from servohil import threadlimit
 from servohil.argtypes import positive_float, positive_int
-from servohil.commands.options import add_cache_option
+from servohil.commands import options, progress
 from servohil.commands.summary import summary_text
 from servohil.controller import configuration, cyclic, inspection, master, references
 from servohil.controller.busio import MasterPort
@@ -54,17 +54,11 @@ HEARTBEAT_TIMEOUT_MS = 200
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--bus", default="udp_multicast", help="bus spec INTERFACE[:CHANNEL][,k=v]")
-    p.add_argument("--model", default="model", help="the controller's model (TOML or name)")
-    p.add_argument("--reference", default="paper1",
-                   help="paper1, paper2, circle, or a CSV file of t, x, y [rad]")
-    p.add_argument("--duration", type=positive_float, default=30.0, help="seconds")
-    p.add_argument("--clock", choices=("lockstep", "realtime"), default="realtime")
-    p.add_argument("--dob", choices=("none", "sym", "asym"), default=None)
-    p.add_argument("--dob-gain", choices=("poly", "exact"), default="poly")
-    p.add_argument("--dob-discretisation", choices=("seed", "exact"), default="exact")
-    p.add_argument("--quantize", choices=("round", "shaped"), default="shaped",
-                   help="how the controller rounds torque to the bus's per-mille steps")
+    p.add_argument("--bus", default="udp_multicast",
+                   help="bus spec INTERFACE[:CHANNEL][,key=value…] (default udp_multicast, "
+                        "host-local)")
+    options.add_clock(p)
+    options.add_controller_options(p)
     p.add_argument("--torque-limit", type=positive_float, default=None, metavar="NM",
                    help="cap every axis' torque command at NM [N m]: lowers the model "
                         "file's [axes.<name>.safety] torque_limit (default there: "
@@ -99,7 +93,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true",
                    help=f"run even above {100 * busload.LOAD_LIMIT:g} %% bus load")
     add_log_arguments(p)
-    add_cache_option(p)
+    options.add_cache_option(p)
+    p.add_argument("--progress", default=None, metavar="FILE",
+                   help="publish the phase and the loop's figures in this shared file "
+                        "(what servohil run's supervisor draws; on a terminal, control "
+                        "draws them itself)")
     p.add_argument("--json", action="store_true", help="print one JSON summary object")
 
 
@@ -120,13 +118,16 @@ class _Signals:
 
     def __init__(self) -> None:
         self.first: str | None = None
+        self.during: str | None = None  # what the command was doing when it came
+        self.phase = lambda: None  # what the command is doing
         self.interrupting = True
         self.deferring = False
         self._old = {s: signal.signal(s, self._on_signal) for s in self.NAMES}
 
     def _on_signal(self, signum: int, _frame) -> None:
         name = signal.Signals(signum).name
-        self.first = self.first or name
+        if self.first is None:
+            self.first, self.during = name, self.phase()
         if self.interrupting and not self.deferring:
             self.interrupting = False  # once: the stop that follows is not cut short
             raise _Stop(name)
@@ -211,8 +212,20 @@ def _main(args: argparse.Namespace, signals: _Signals) -> int:
                              quantize=args.quantize, discretisation=args.dob_discretisation)
                 for name in names]
     n = round(args.duration / TS)
+    shown = progress.Publisher(args.progress, n, names, TS, args.clock == "realtime")
+    signals.phase = shown.current
+    try:
+        return _run(args, signals, model, reference, names, settings, n, shown)
+    finally:
+        shown.close()
+
+
+def _run(args, signals: _Signals, model, reference, names, settings, n: int,
+         shown: progress.Publisher) -> int:
     # a run designs its laws before it opens the bus (drives booted and configured wait
     # for nothing); the dry run and --configure-only need none
+    if not (args.dry_run or args.configure_only):
+        shown.phase("designing the observer")
     laws = [] if args.dry_run or args.configure_only else _laws(model, names, settings,
                                                                 reference, n)
     log = bus = port = None
@@ -225,12 +238,14 @@ def _main(args: argparse.Namespace, signals: _Signals) -> int:
     finished = ""  # "dry run" / "configure only": left before enabling, as asked
     try:
         log = _open_log(args, model, names, reference, n)
+        shown.phase("opening the bus")
         bus = open_bus(args.bus)
         port = _Port(bus, [model.axis(a).node_id for a in names], signals)
         if log is not None:
             log.echoes_of(port.own)
             port.on_frame = log.frame
             log.event(0, "start", " ".join(sys.argv[1:]))
+        shown.phase("booting drives")
         if args.dry_run and not args.boot:
             master.find(port, args.boot_timeout)
         else:
@@ -249,6 +264,7 @@ def _main(args: argparse.Namespace, signals: _Signals) -> int:
             _check_all(args, drives, load, report=True)
             raise _Finished
         _check_all(args, drives, load)
+        shown.phase("configuring drives")
         for d in drives:
             configuration.apply(port, d)
         load = _bus_load(args, drives, configured=True)
@@ -268,10 +284,16 @@ def _main(args: argparse.Namespace, signals: _Signals) -> int:
         for law in laws:
             law.reset(0.0)
         cols = [AXIS_NAMES.index(d.axis) for d in drives]
+        ref = reference.at(np.arange(n) * TS)[0][:, cols]
+        cpr = np.array([d.counts_per_rev for d in drives], dtype=float)
+        shown.reference(ref * cpr / (2 * np.pi),
+                        [model.axis(d.axis).screw_constant * 2 * np.pi / c * 1e6
+                         for d, c in zip(drives, cpr, strict=True)])
+        shown.phase("enabling drives")
         loop = cyclic.Loop(port, drives, laws, n, TS, args.clock == "realtime",
                            max_missing=args.max_missing, max_ignored=args.max_ignored,
-                           log=log, reference=reference.at(np.arange(n) * TS)[0][:, cols],
-                           stop_requested=signals.requested, reset_faults=args.reset_faults)
+                           log=log, reference=ref, stop_requested=signals.requested,
+                           reset_faults=args.reset_faults, alloc=shown.alloc)
         rec = loop.run()
     except _Finished:
         pass
@@ -285,6 +307,7 @@ def _main(args: argparse.Namespace, signals: _Signals) -> int:
         signals.hold()  # the stop sequence runs to its end
         touched = [d for d in drives if d.armed]
         if touched and port is not None:
+            shown.phase("stopping drives")
             problems = master.stop(port, touched,
                                    cycled=loop.disabled if loop is not None else set(),
                                    silent=loop.silent if loop is not None else set())
@@ -317,13 +340,16 @@ def _main(args: argparse.Namespace, signals: _Signals) -> int:
     if loop is not None:
         summary["stop"] = {"drives": {str(k): v for k, v in loop.stop_outcome.items()},
                            "silent": sorted(loop.silent)}
+    summary["stopped_nodes"] = [d.node_id for d in drives if d.armed]
     if problems:
         summary["stop_problems"] = problems
     if interrupted:
         summary["stop_reason"] = f"interrupted by {interrupted}"
+        summary["interrupted_during"] = signals.during
     if log is not None:
         log.event(0, "stop", summary.get("stop_reason") or "end", port.syncs)
         summary["recording"] = log.close(summary)
+    shown.close()
     print(json.dumps(summary, sort_keys=True) if args.json else summary_text(summary))
     also = f"; while stopping: {'; '.join(problems)}" if problems else ""
     if rec is not None and rec.stop_reason:

@@ -7,6 +7,7 @@ import json
 import math
 from pathlib import Path
 
+from servohil.commands import progress
 from servohil.errors import ServohilError
 
 
@@ -75,8 +76,13 @@ def main(args: argparse.Namespace) -> int:
     from servohil.plant import machine
 
     model = machine.load(args.model) if args.model else None
-    meas = measurement_from_log(args.log, model)
-    d = diagnose(meas, options(args, meas.n * meas.ts >= LONG_LOG_S))
+    with progress.phase(f"reading {args.log}"):
+        meas = measurement_from_log(args.log, model)
+    # the analysis' own bar only where the terminal shows no phase line of ours
+    long_log = meas.n * meas.ts >= LONG_LOG_S and not progress.shown()
+    with progress.phase("diagnosing: compare, locate, explain"
+                        + (f", {args.iterate} rounds" if args.iterate > 1 else "")):
+        d = diagnose(meas, options(args, long_log))
     out = d.to_json()
     if args.write_model:
         from servohil.analysis.model_writer import write_text
@@ -91,7 +97,8 @@ def main(args: argparse.Namespace) -> int:
     if args.report:
         from servohil.analysis import report
 
-        out["report"] = report.write(d, args.report)
+        with progress.phase(f"writing the report to {args.report}"):
+            out["report"] = report.write(d, args.report)
     if args.rerun or args.rerun_save:
         from servohil.analysis import rerun_view
 

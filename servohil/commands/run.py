@@ -5,6 +5,17 @@ hear each other), starts `servohil emulate`, then `servohil control`, waits for 
 controller, stops the emulator with SIGTERM, and joins both JSON summaries: the
 controller's figures (the same fields as `simulate`, plus timing) and the frame counts of
 both sides, with the frames one side sent that the other never received.
+
+Everything the children would refuse (references, machine files, faults, the bus spec and
+whether the bus opens) is checked here first, before either starts.
+
+Signals: the emulator runs in a session of its own, so the terminal's Ctrl-C reaches only
+this supervisor and the controller (which shares our process group); a SIGINT or SIGTERM
+sent to us is passed on to the controller.  The controller stops the drives (at any
+moment, start-up included: see `servohil control`), and only then is the emulator
+stopped; the partial summary is printed and one line says what happened, with exit code
+130 (SIGINT) or 143 (SIGTERM).  A run interrupted before anything reached the bus leaves
+no log directory behind.
 """
 
 from __future__ import annotations
@@ -17,15 +28,18 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import dataclass, field
 
 from servohil.argtypes import positive_int
-from servohil.commands.options import add_cache_option
+from servohil.commands import options, progress
+from servohil.commands.summary import run_text, shown_dir
 from servohil.errors import ServohilError
-from servohil.protocol.bus import multicast_spec
-from servohil.telemetry.common import CONTROLLER_FILE, EMULATOR_FILE, new_run_id, run_directory
+from servohil.protocol.bus import multicast_spec, open_bus, resolve
+from servohil.telemetry.common import CONTROLLER_FILE, EMULATOR_FILE, LOG_ROOT_ENV, new_run_id
 
 EMULATOR_STOP_TIMEOUT_S = 10.0
 LIVE_PERIOD_S = 0.5  # the writers flush every 0.5 s: what is new in the files
+POLL_S = 0.25  # the supervisor's wait: signals, the children's health, the display
 # frames the controller sends and the emulator consumes, and the other way round
 # the master's heartbeat is a broadcast the drives consume only while their 0x1016 is armed
 CONTROLLER_TO_EMULATOR = ("sync", "rpdo1", "nmt", "sdo_rx")
@@ -34,28 +48,25 @@ EMULATOR_TO_CONTROLLER = ("tpdo1", "sdo_tx", "emcy")
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bus", default=None,
-                   help="bus spec (default: udp_multicast on a fresh host-local group/port)")
-    p.add_argument("--clock", choices=("lockstep", "realtime"), default="realtime")
+                   help="bus spec INTERFACE[:CHANNEL][,key=value…] (default: udp_multicast "
+                        "on a fresh host-local group and port, nothing leaves the host)")
+    options.add_clock(p)
     p.add_argument("--fault", action="append", default=None, metavar="KEY=VALUE",
-                   help="inject a fault in the emulator (repeatable; see servohil emulate)")
-    p.add_argument("--plant", default="plant", help="the emulator's true plant (TOML or name)")
+                   help="inject a fault in the emulator (repeatable; the keys: servohil "
+                        "emulate --help)")
+    p.add_argument("--plant", default="plant",
+                   help="the emulator's true plant: a TOML file, or a shipped name (plant, "
+                        "model, model_sym; default plant)")
     p.add_argument("--eds", default=None, metavar="FILE",
                    help="the emulated drives impersonate the drive of this EDS or DCF "
                         "(every axis; see servohil emulate)")
-    p.add_argument("--model", default="model", help="the controller's model (TOML or name)")
-    p.add_argument("--reference", default="paper1",
-                   help="paper1, paper2, circle, or a CSV file of t, x, y [rad]")
-    p.add_argument("--duration", type=float, default=30.0, help="seconds")
-    p.add_argument("--dob", choices=("none", "sym", "asym"), default=None)
-    p.add_argument("--dob-gain", choices=("poly", "exact"), default="poly")
-    p.add_argument("--dob-discretisation", choices=("seed", "exact"), default="exact")
-    p.add_argument("--quantize", choices=("round", "shaped"), default="shaped")
+    options.add_controller_options(p)
     p.add_argument("--timeout-periods", type=positive_int, default=None, metavar="N",
-                   help="the emulated drives' SYNC/RPDO watchdog in periods (0x2100; see "
-                        "servohil emulate)")
+                   help="the emulated drives' SYNC/RPDO watchdog in periods (0x2100; default "
+                        "20: 20 ms at 1 kHz)")
     p.add_argument("--max-missing", type=positive_int, default=None, metavar="N",
-                   help="the controller's bound on TPDOs missing in a row (see servohil "
-                        "control)")
+                   help="cycles in a row without a drive's TPDO that the controller bridges "
+                        "before it stops safely (default 10)")
     p.add_argument("--bitrate", type=positive_int, default=None, metavar="BIT_S",
                    help="the bus's bitrate for the controller's bus-load figure and check "
                         "(see servohil control)")
@@ -70,24 +81,239 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="stream live to a running viewer (rerun+http://HOST:PORT/proxy)")
     p.add_argument("--rerun-save", default=None, metavar="FILE.rrd",
                    help="write the rerun recording to a file (headless)")
-    add_cache_option(p)
+    options.add_cache_option(p)
     p.add_argument("--json", action="store_true", help="print one JSON summary object")
 
 
 def _check_inputs(args: argparse.Namespace) -> None:
     """Fail fast, in this process, on what the children would reject."""
     from servohil.controller import references
+    from servohil.emulator import faults
+    from servohil.emulator.dictionary import dictionaries
     from servohil.plant import machine
 
     if not args.duration > 0:
         raise ServohilError(f"--duration must be > 0, got {args.duration}")
-    from servohil.emulator import faults
-    from servohil.emulator.dictionary import dictionaries
-
     dictionaries(machine.load(args.plant), args.eds)
     machine.load(args.model)
     references.get(args.reference)
     faults.parse(args.fault)
+    if (args.rerun or args.rerun_connect or args.rerun_save) and args.no_record:
+        raise ServohilError("--rerun needs the recording: drop --no-record")
+    if args.bus is not None:  # the spec's keys, then whether it opens at all
+        resolve(args.bus)
+        open_bus(args.bus).shutdown()
+
+
+# --- the children's command lines -------------------------------------------------------
+
+
+@dataclass
+class Plan:
+    """What `main` starts: the run's id, bus, log directory, the controller's progress
+    board (what the display draws, and the phase an interruption names) and both argvs."""
+
+    run_id: str
+    bus: str
+    log_dir: str | None
+    board: str
+    emulator: list[str] = field(default_factory=list)
+    controller: list[str] = field(default_factory=list)
+
+
+def plan(args: argparse.Namespace) -> Plan:
+    run_id = new_run_id()
+    log_dir = None if args.no_record else os.path.abspath(
+        args.log_dir or os.path.join(os.environ.get(LOG_ROOT_ENV, "logs"), run_id))
+    p = Plan(run_id, args.bus or multicast_spec(run_id), log_dir, progress.board_path(run_id))
+    log_args = ["--no-record"] if log_dir is None else [
+        "--log-dir", log_dir, "--run-id", run_id, "--run-start-ns", str(time.time_ns())]
+    py = [sys.executable, "-m", "servohil"]
+    p.emulator = [*py, "emulate", "--bus", p.bus, "--plant", args.plant, "--clock",
+                  args.clock, "--json", *log_args]
+    for fault in args.fault or []:
+        p.emulator += ["--fault", fault]
+    if args.timeout_periods:
+        p.emulator += ["--timeout-periods", str(args.timeout_periods)]
+    if args.eds:
+        p.emulator += ["--eds", os.path.abspath(args.eds)]
+    p.controller = [*py, "control", "--bus", p.bus, "--model", args.model, "--reference",
+                    args.reference, "--duration", repr(args.duration), "--clock", args.clock,
+                    "--dob-gain", args.dob_gain, "--dob-discretisation",
+                    args.dob_discretisation, "--quantize", args.quantize, "--json", *log_args]
+    if args.dob:
+        p.controller += ["--dob", args.dob]
+    if args.max_missing:
+        p.controller += ["--max-missing", str(args.max_missing)]
+    if args.no_cache:
+        p.controller.append("--no-cache")
+    if args.bitrate:
+        p.controller += ["--bitrate", str(args.bitrate)]
+    if args.force:
+        p.controller.append("--force")
+    p.controller += ["--progress", p.board]
+    return p
+
+
+# --- supervising them ---------------------------------------------------------------------
+
+
+class _Signals:
+    """SIGINT and SIGTERM while `run` supervises: remembered, and passed on to the
+    controller at once (the terminal's SIGINT reaches it too: a second one is harmless,
+    the controller's stop sequence is never cut short)."""
+
+    def __init__(self, phase=lambda: None) -> None:
+        self.first: str | None = None
+        self.phase: str | None = None  # the controller's, when the first signal came
+        self._phase_of = phase
+        self.controller: subprocess.Popen | None = None
+        self._old = {s: signal.signal(s, self._on) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def _on(self, signum: int, _frame) -> None:
+        if self.first is None:
+            self.first = signal.Signals(signum).name
+            self.phase = self._phase_of()
+        c = self.controller
+        if c is not None and c.poll() is None:
+            with contextlib.suppress(OSError):
+                c.send_signal(signum)
+
+    def restore(self) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
+
+
+@dataclass
+class Outcome:
+    """How the children ended: exit codes, output, and what this supervisor saw."""
+
+    controller: tuple[int | None, str, str] = (None, "", "")
+    emulator: tuple[int | None, str, str] = (None, "", "")
+    emulator_died: bool = False  # it exited before we stopped it
+
+
+def _live_feed(args, p: Plan):
+    if not (args.rerun or args.rerun_connect or args.rerun_save):
+        return None
+    from servohil.telemetry.rerun_view import View, stream
+
+    return View(stream("servohil", p.run_id, save=args.rerun_save,
+                       connect=args.rerun_connect, spawn=args.rerun))
+
+
+def _feed(live, log_dir: str) -> None:
+    """What is new in the growing recordings, to rerun (in this process: the control loop
+    pays nothing); a file not yet there, or without a whole chunk yet, waits."""
+    from servohil.telemetry import reader
+
+    path, emu = os.path.join(log_dir, CONTROLLER_FILE), os.path.join(log_dir, EMULATOR_FILE)
+    with contextlib.suppress(Exception):
+        live.send(reader.read(path), reader.read(emu) if os.path.exists(emu) else None)
+
+
+def supervise(args, p: Plan, signals: _Signals, watch: progress.Watch) -> Outcome:
+    """Start both children, wait for the controller, then stop the emulator."""
+    out = Outcome()
+    live = _live_feed(args, p)
+    emulator = subprocess.Popen(p.emulator, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                stdin=subprocess.DEVNULL, text=True, start_new_session=True)
+    controller = None
+    try:
+        if signals.first is None:
+            controller = subprocess.Popen(p.controller, stdout=subprocess.PIPE,
+                                          stderr=subprocess.PIPE, stdin=subprocess.DEVNULL,
+                                          text=True)
+            signals.controller = controller
+            out.controller = _wait(controller, emulator, live, p, watch, out)
+        watch.poll(None, "stopping the emulator…")
+        if emulator.poll() is None:
+            emulator.send_signal(signal.SIGTERM)
+        try:
+            e_out, e_err = emulator.communicate(timeout=EMULATOR_STOP_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            emulator.kill()
+            e_out, e_err = emulator.communicate()
+            e_err += (f"\nthe emulator did not stop within {EMULATOR_STOP_TIMEOUT_S:g} s "
+                      "of SIGTERM; killed")
+        out.emulator = (emulator.returncode, e_out, e_err)
+        if live is not None and p.log_dir:
+            _feed(live, p.log_dir)
+            live.rr.flush()
+    finally:
+        signals.controller = None
+        for child in (controller, emulator):  # only if this supervisor itself failed
+            if child is not None and child.poll() is None:
+                child.kill()
+                child.wait()
+    return out
+
+
+def _wait(controller, emulator, live, p: Plan, watch: progress.Watch,
+          out: Outcome) -> tuple[int | None, str, str]:
+    """The controller's (exit code, stdout, stderr) once it exits; meanwhile the display,
+    the live feed, and a look at the emulator: if it dies, the controller is stopped."""
+    next_feed = time.monotonic() + LIVE_PERIOD_S
+    while True:
+        try:
+            c_out, c_err = controller.communicate(timeout=POLL_S)
+            return controller.returncode, c_out, c_err
+        except subprocess.TimeoutExpired:
+            pass
+        watch.poll(p.board)
+        if not out.emulator_died and emulator.poll() is not None:
+            out.emulator_died = True  # the drives are gone: nothing left to control
+            with contextlib.suppress(OSError):
+                controller.send_signal(signal.SIGTERM)
+        if live is not None and p.log_dir and time.monotonic() >= next_feed:
+            t = time.monotonic()
+            _feed(live, p.log_dir)
+            next_feed = time.monotonic() + max(LIVE_PERIOD_S, 5 * (time.monotonic() - t))
+
+
+# --- what it says ----------------------------------------------------------------------
+
+
+def _last_line(text: str) -> str:
+    line = (text.strip().splitlines() or [""])[-1]
+    for prefix in ("servohil: error: ", "servohil control: ", "servohil emulate: "):
+        line = line.removeprefix(prefix)
+    return line
+
+
+def failure_line(out: Outcome) -> str:
+    """One line for children that failed: the controller's reason, and the emulator's if
+    it said something else (the same error from both is given once)."""
+    code, _o, c_err = out.controller
+    e_code, _eo, e_err = out.emulator
+    ctl, emu = _last_line(c_err), _last_line(e_err)
+    if out.emulator_died:
+        why = emu or f"exit {e_code}"
+        return f"the emulator stopped (exit {e_code}): {why}" + (
+            f"; controller: {ctl}" if ctl and ctl != emu else "")
+    line = f"controller failed (exit {code}): {ctl or 'no output'}"
+    if emu and emu != ctl and e_code not in (0, None):
+        line += f"; emulator: {emu}"
+    return line
+
+
+def merge(c: dict, emu: dict, p: Plan) -> dict:
+    """The controller's summary with the emulator's, frames lost either way."""
+    cf = c.get("frames", {})
+    ef = dict(emu.get("frames", {}))
+    ef["received"] = _rename(ef.get("received", {}), _EMULATOR_RECEIVED)
+    ef["sent"] = _rename(ef.get("sent", {}), _EMULATOR_SENT)
+    c["frames"] = {
+        "controller": cf, "emulator": ef,
+        "lost": {"controller_to_emulator": _lost(cf.get("sent", {}), ef.get("received", {}),
+                                                 CONTROLLER_TO_EMULATOR),
+                 "emulator_to_controller": _lost(ef.get("sent", {}), cf.get("received", {}),
+                                                 EMULATOR_TO_CONTROLLER)}}
+    c["run_id"] = p.run_id
+    c["log_dir"] = p.log_dir
+    c["bus"] = p.bus
+    c["emulator"] = {k: v for k, v in emu.items() if k != "frames"}
+    return c
 
 
 # the emulator's names for the classes it counts, in busio.cob_class terms
@@ -107,135 +333,108 @@ def _lost(sender: dict, receiver: dict, classes) -> dict:
             if sender.get(c, 0)}
 
 
-def _wait(controller: subprocess.Popen, live, log_dir: str | None) -> tuple[str, str]:
-    """The controller's output once it exits; meanwhile, with ``live``, feed rerun from
-    its growing recording (in this process, so the control loop pays nothing): every
-    LIVE_PERIOD_S, or five times as long as the last read took."""
-    if live is None:
-        return controller.communicate()
-    from servohil.telemetry import reader
+def _json(text: str) -> dict | None:
+    try:
+        value = json.loads(text) if text.strip() else None
+    except json.JSONDecodeError:
+        return None
+    return value if isinstance(value, dict) else None
 
-    path = os.path.join(log_dir, CONTROLLER_FILE)
-    emu_path = os.path.join(log_dir, EMULATOR_FILE)
-    period = LIVE_PERIOD_S
-    while True:
-        try:
-            out = controller.communicate(timeout=period)
-            break
-        except subprocess.TimeoutExpired:
-            t = time.monotonic()
-            # a file not yet there, or without a whole chunk yet: try again next time
-            with contextlib.suppress(Exception):
-                live.send(reader.read(path),
-                          reader.read(emu_path) if os.path.exists(emu_path) else None)
-            period = max(LIVE_PERIOD_S, 5 * (time.monotonic() - t))
-    live.send(reader.read(path), reader.read(emu_path) if os.path.exists(emu_path) else None)
-    live.rr.flush()
-    return out
+
+def _forget(log_dir: str | None, existed: bool) -> None:
+    """Remove the recordings of a run that never reached the bus (and its directory, if
+    this run made it and nothing else is in it)."""
+    if log_dir is None or not os.path.isdir(log_dir):
+        return
+    for name in (CONTROLLER_FILE, EMULATOR_FILE):
+        for path in (name, name + ".unfinished"):
+            with contextlib.suppress(OSError):
+                os.remove(os.path.join(log_dir, path))
+    if not existed:
+        with contextlib.suppress(OSError):
+            os.rmdir(log_dir)
+
+
+START_UP = (None, "starting", "designing the observer", "opening the bus")
+
+
+def interrupted_line(name: str, s: dict | None, phase: str | None, elapsed: float,
+                     log_dir: str | None, duration: float) -> str:
+    """The one line of an interrupted run: how far it got, the drives, the log.
+    ``phase``: the controller's when the signal came (its summary says, where it printed
+    one; else its board)."""
+    phase = (s or {}).get("interrupted_during", phase)
+    cycles = (s or {}).get("timing", {}).get("cycles", 0)
+    if cycles:
+        when = f"after {cycles * 1e-3:.1f} s of {duration:g} s"
+        if phase in ("stopping drives", "done"):
+            when += ", while stopping"
+    elif phase in START_UP:
+        when = f"after {elapsed:.1f} s, during start-up"
+    else:
+        when = f"after {elapsed:.1f} s, while {phase}"
+    drives = "drives stopped" if (s or {}).get("stopped_nodes") else "nothing was enabled"
+    if s is None or log_dir is None:
+        log = "nothing recorded" if log_dir is not None else "not recorded"
+    else:
+        log = f"log at {shown_dir(log_dir)}"
+    return f"interrupted by {name} {when}; {drives}; {log}"
 
 
 def main(args: argparse.Namespace) -> int:
-    _check_inputs(args)
-    run_id = new_run_id()
-    spec = args.bus or multicast_spec(run_id)
-    log_args: list[str] = ["--no-record"]
-    log_dir = None
-    if not args.no_record:
-        log_dir = os.path.abspath(run_directory(args.log_dir, run_id))
-        log_args = ["--log-dir", log_dir, "--run-id", run_id, "--run-start-ns",
-                    str(time.time_ns())]
-    py = [sys.executable, "-m", "servohil"]
-    emulator_cmd = [*py, "emulate", "--bus", spec, "--plant", args.plant, "--clock", args.clock,
-                    "--json", *log_args]
-    for fault in args.fault or []:
-        emulator_cmd += ["--fault", fault]
-    if args.timeout_periods:
-        emulator_cmd += ["--timeout-periods", str(args.timeout_periods)]
-    if args.eds:
-        emulator_cmd += ["--eds", os.path.abspath(args.eds)]
-    controller_cmd = [*py, "control", "--bus", spec, "--model", args.model, "--reference",
-                      args.reference, "--duration", repr(args.duration), "--clock", args.clock,
-                      "--dob-gain", args.dob_gain, "--dob-discretisation",
-                      args.dob_discretisation, "--quantize", args.quantize, "--json"]
-    if args.dob:
-        controller_cmd += ["--dob", args.dob]
-    if args.max_missing:
-        controller_cmd += ["--max-missing", str(args.max_missing)]
-    if args.no_cache:
-        controller_cmd.append("--no-cache")
-    if args.bitrate:
-        controller_cmd += ["--bitrate", str(args.bitrate)]
-    if args.force:
-        controller_cmd += ["--force"]
-    controller_cmd += log_args
-    live = None
-    if args.rerun or args.rerun_connect or args.rerun_save:
-        if args.no_record:
-            raise ServohilError("--rerun needs the recording: drop --no-record")
-        from servohil.telemetry.rerun_view import View, stream
-
-        live = View(stream("servohil", run_id, save=args.rerun_save,
-                           connect=args.rerun_connect, spawn=args.rerun))
-    emulator = subprocess.Popen(emulator_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                text=True)
-    controller = None
+    t0 = time.monotonic()
+    watch = progress.Watch()
+    signals = _Signals(watch.phase)
+    p: Plan | None = None
+    out = Outcome()
+    existed = False
     try:
-        controller = subprocess.Popen(controller_cmd, stdout=subprocess.PIPE,
-                                      stderr=subprocess.PIPE, text=True)
-        try:
-            c_out, c_err = _wait(controller, live, log_dir)
-        except KeyboardInterrupt:
-            controller.send_signal(signal.SIGINT)
-            c_out, c_err = controller.communicate()
-        emulator.send_signal(signal.SIGTERM)
-        try:
-            e_out, e_err = emulator.communicate(timeout=EMULATOR_STOP_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            emulator.kill()
-            e_out, e_err = emulator.communicate()
-            raise ServohilError("the emulator did not stop within "
-                                f"{EMULATOR_STOP_TIMEOUT_S:g} s of SIGTERM; killed") from None
+        watch.poll(None, "checking the inputs…")
+        _check_inputs(args)
+        p = plan(args)
+        existed = p.log_dir is not None and os.path.exists(p.log_dir)
+        if signals.first is None:
+            watch.poll(None, "starting the emulator and the controller…")
+            out = supervise(args, p, signals, watch)
     finally:
-        for p in (controller, emulator):
-            if p is not None and p.poll() is None:
-                p.kill()
-                p.wait()
-    if controller.returncode not in (0, 1) or not c_out.strip():
-        tail = (c_err.strip().splitlines() or ["no output"])[-1]
-        emu_tail = (e_err.strip().splitlines() or [""])[-1]
-        raise ServohilError(f"controller failed (exit {controller.returncode}): {tail}"
-                            + (f"; emulator: {emu_tail}" if emu_tail else ""))
-    summary = json.loads(c_out)
-    try:
-        emu = json.loads(e_out) if e_out.strip() else {}
-    except json.JSONDecodeError:
-        emu = {}
-    cf = summary.get("frames", {})
-    ef = dict(emu.get("frames", {}))
-    ef["received"] = _rename(ef.get("received", {}), _EMULATOR_RECEIVED)
-    ef["sent"] = _rename(ef.get("sent", {}), _EMULATOR_SENT)
-    summary["frames"] = {
-        "controller": cf, "emulator": ef,
-        "lost": {"controller_to_emulator": _lost(cf.get("sent", {}), ef.get("received", {}),
-                                                 CONTROLLER_TO_EMULATOR),
-                 "emulator_to_controller": _lost(ef.get("sent", {}), cf.get("received", {}),
-                                                 EMULATOR_TO_CONTROLLER)}}
-    summary["run_id"] = run_id
-    summary["log_dir"] = log_dir
-    summary["bus"] = spec
-    summary["emulator"] = {k: v for k, v in emu.items() if k != "frames"}
-    if args.json:
-        print(json.dumps(summary, sort_keys=True))
-    else:
-        from servohil.commands.summary import summary_text
+        watch.close()
+        signals.restore()
+        if p is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(p.board)
+    return _report(args, p, out, existed, signals, time.monotonic() - t0)
 
-        print(summary_text(summary))
-        lost = summary["frames"]["lost"]
-        print(f"  frames lost: controller->emulator {lost['controller_to_emulator']}, "
-              f"emulator->controller {lost['emulator_to_controller']}")
-        if log_dir:
-            print(f"  recorded to {log_dir}/ ({CONTROLLER_FILE}, {EMULATOR_FILE})")
-    if controller.returncode:
-        print(f"servohil run: controller stopped early: {summary.get('stop_reason')}",
-              file=sys.stderr)
-    return controller.returncode
+
+def _report(args, p: Plan | None, out: Outcome, existed: bool, signals: _Signals,
+            elapsed: float) -> int:
+    """Print the summary and the one line; the exit code."""
+    code, c_out, _c_err = out.controller
+    s = _json(c_out)
+    interrupted = signals.first or (None if out.emulator_died else
+                                  {130: "SIGINT", 143: "SIGTERM"}.get(code or 0))
+    if interrupted:
+        log_dir = None if p is None else p.log_dir
+        if s is None:  # nothing reached the bus
+            _forget(log_dir, existed)
+        else:
+            s = merge(s, _json(out.emulator[1]) or {}, p)
+            s["stop_reason"] = s.get("stop_reason") or f"interrupted by {interrupted}"
+            _print(args, s)
+        line = interrupted_line(interrupted, s, signals.phase, elapsed, log_dir, args.duration)
+        print(f"servohil run: {line}", file=sys.stderr)
+        return 128 + int(signal.Signals[interrupted])
+    if code not in (0, 1) or s is None or out.emulator_died:
+        raise ServohilError(failure_line(out))
+    s = merge(s, _json(out.emulator[1]) or {}, p)
+    _print(args, s)
+    if code:
+        where = f"; log at {shown_dir(p.log_dir)}" if p.log_dir else ""
+        print(f"servohil run: stopped early: {s.get('stop_reason')}{where}", file=sys.stderr)
+    return code or 0
+
+
+def _print(args, s: dict) -> None:
+    if args.json:
+        print(json.dumps(s, sort_keys=True))
+        return
+    print(run_text(s))

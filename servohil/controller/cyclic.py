@@ -97,19 +97,24 @@ class Record:
     late_tpdo: int = 0
     enabled: list[bool] = field(init=False)  # per drive: its last TPDO said Operation Enabled
     limited: list[int] = field(init=False)  # per drive: cycles with statusword bit 11 set
+    alloc: Callable[[str, tuple[int, ...], type], np.ndarray] | None = field(
+        default=None, repr=False)
+    """Where the arrays live, by name (default: np.zeros): e.g. shared memory that a
+    progress display reads from another process while the loop fills it."""
 
     def __post_init__(self) -> None:
         self.enabled = [False] * len(self.axes)
         self.limited = [0] * len(self.axes)
         shape = (self.n, len(self.axes))
-        self.counts = np.zeros(shape, dtype=np.int64)
-        self.command_permille = np.zeros(shape, dtype=np.int64)
-        self.fhat = np.zeros(shape)
-        self.statusword = np.zeros(shape, dtype=np.int64)
-        self.bridged = np.zeros(shape, dtype=bool)
-        self.sync_time = np.zeros(self.n)
-        self.scheduled = np.zeros(self.n)
-        self.compute_s = np.zeros(self.n)
+        alloc = self.alloc or (lambda _name, shape, dtype: np.zeros(shape, dtype))
+        self.counts = alloc("counts", shape, np.int64)
+        self.command_permille = alloc("command_permille", shape, np.int64)
+        self.fhat = alloc("fhat", shape, np.float64)
+        self.statusword = alloc("statusword", shape, np.int64)
+        self.bridged = alloc("bridged", shape, np.bool_)
+        self.sync_time = alloc("sync_time", (self.n,), np.float64)
+        self.scheduled = alloc("scheduled", (self.n,), np.float64)
+        self.compute_s = alloc("compute_s", (self.n,), np.float64)
         # np.zeros maps pages lazily: write them now, so the loop takes no page faults
         # (and the process's memory does not grow through the run as the record fills)
         for a in (self.counts, self.command_permille, self.fhat, self.statusword,
@@ -317,18 +322,21 @@ class Loop:
     loop ends there (`Record.interrupted`).  However the loop ends (a reason, a request,
     an exception), `quick_stop` runs before `run` returns: `disabled` then names the
     drives whose statusword confirmed it, `silent` those that had stopped answering.
+    ``alloc``: where the record's arrays live (see `Record`).
     """
 
     def __init__(self, port: MasterPort, drives: list[Drive], laws: list[AxisLaw], n: int,
                  ts: float, realtime: bool, max_missing: int = MAX_MISSING,
                  enable_timeout: float = 2.0, reference: np.ndarray | None = None, log=None,
                  stop_requested: Callable[[], str | None] = lambda: None,
-                 max_ignored: int = MAX_IGNORED, reset_faults: bool = False) -> None:
+                 max_ignored: int = MAX_IGNORED, reset_faults: bool = False,
+                 alloc: Callable[[str, tuple[int, ...], type], np.ndarray] | None = None
+                 ) -> None:
         self.port, self.drives, self.laws, self.n, self.ts = port, drives, laws, n, ts
         self.realtime, self.max_missing, self.enable_timeout = realtime, max_missing, enable_timeout
         self.reference, self.log, self.stop_requested = reference, log, stop_requested
         self.max_ignored, self.reset_faults = max_ignored, reset_faults
-        self.rec = Record(n=n, axes=tuple(d.axis for d in drives))
+        self.rec = Record(n=n, axes=tuple(d.axis for d in drives), alloc=alloc)
         self.scales = [d.scale for d in drives]
         self.missing_run = [0] * len(drives)
         self.ignored_run = [0] * len(drives)

@@ -36,12 +36,15 @@ class Run:
     axes: dict[str, AxisRun]
     contour_um: np.ndarray | None
     contour_counts: np.ndarray | None
+    um_per_count: dict[str, float] = field(default_factory=dict)
+    """Table travel of one count of each axis [µm]: R · 2π / counts per revolution."""
 
     @classmethod
     def of(cls, axes: dict[str, AxisRun], screw_constant: dict[str, float]) -> Run:
         """Joins the axes: contour error in µm of table travel and in counts (of X)."""
+        um = {n: screw_constant[n] * 2 * math.pi / a.cpr * 1e6 for n, a in axes.items()}
         if set(axes) != {"x", "y"}:
-            return cls(axes, None, None)
+            return cls(axes, None, None, um)
         x, y = axes["x"], axes["y"]
         to_m = [screw_constant[n] * 2 * math.pi / axes[n].cpr for n in ("x", "y")]
         meas = np.column_stack([x.data["counts"] * to_m[0], y.data["counts"] * to_m[1]])
@@ -49,15 +52,18 @@ class Run:
         d_m = np.full(meas.shape[0], np.nan)
         measured = np.isfinite(meas).all(axis=1)
         d_m[measured] = contour_error(meas[measured], path)
-        return cls(axes, d_m * 1e6, d_m / to_m[0])
+        return cls(axes, d_m * 1e6, d_m / to_m[0], um)
 
     def summary(self) -> dict:
         """RMS and max errors over the cycles that have a measurement."""
         out: dict = {"axes": {}}
         for name, a in self.axes.items():
             e = _measured(a.error_counts)
-            out["axes"][name] = {"rms_error_counts": float(np.sqrt(np.mean(e**2))),
-                                 "max_error_counts": float(np.max(np.abs(e)))}
+            rms, peak = float(np.sqrt(np.mean(e**2))), float(np.max(np.abs(e)))
+            out["axes"][name] = {"rms_error_counts": rms, "max_error_counts": peak}
+            if name in self.um_per_count:
+                out["axes"][name]["rms_error_um"] = rms * self.um_per_count[name]
+                out["axes"][name]["max_error_um"] = peak * self.um_per_count[name]
         if self.contour_um is not None:
             um, counts = _measured(self.contour_um), _measured(self.contour_counts)
             out["contour"] = {"rms_um": float(np.sqrt(np.mean(um**2))),
