@@ -220,20 +220,36 @@ def _end(listener, *procs):
     listener.shutdown()
 
 
+@pytest.fixture(params=[0, os.cpu_count() or 2], ids=lambda n: f"{n}-hogs")
+def cpu_hogs(request):
+    """``n`` busy processes at normal priority beside the run: every core loaded."""
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"])
+            for _ in range(request.param)]
+    yield request.param
+    for h in hogs:
+        h.kill()
+        h.wait()
+
+
 @pytest.mark.slow
-def test_sigkill_leaves_a_log_readable_to_within_a_second(tmp_path):
+def test_sigkill_leaves_a_log_readable_to_within_half_a_second(tmp_path, cpu_hogs):
     """SIGKILL the emulator together with its writer process (its process group), so
-    nothing finishes the file.  Lockstep (a loaded machine cannot stall it into a watchdog
-    fault); a listener notes the wall time of every SYNC, so the loss is measured in wall
-    time all the same.  The controller sees the drives fall silent and stops safely."""
+    nothing finishes the file; with a CPU hog on every core too, where a writer process
+    at SCHED_IDLE would get no core (it is lifted while it falls behind).  Lockstep (a
+    loaded machine cannot stall it into a watchdog fault); a listener notes the wall time
+    of every SYNC, so the loss is measured in wall time all the same.  The controller sees
+    the drives fall silent and stops safely."""
     listener, emulator, controller = _pair(tmp_path, "lockstep", emulator_session=True)
     sync_wall: list[float] = []
     try:
-        end = time.monotonic() + 90
-        while len(sync_wall) < 4000 and time.monotonic() < end:
+        end = time.monotonic() + 180
+        while len(sync_wall) < 4000 and time.monotonic() < end and controller.poll() is None:
             msg = listener.recv(timeout=1.0)
             if msg is not None and msg.arbitration_id == 0x080:
                 sync_wall.append(time.time())
+        if controller.poll() is not None:  # not what this test is about: say what it was
+            raise AssertionError("the controller stopped before 4000 SYNCs: "
+                                 + controller.communicate()[1].strip())
         assert len(sync_wall) >= 4000, "the run never got going"
         os.killpg(emulator.pid, signal.SIGKILL)
         killed_at = time.time()
@@ -250,10 +266,14 @@ def test_sigkill_leaves_a_log_readable_to_within_a_second(tmp_path):
     assert not log.finished
     truth = log["/emulator/truth/x"]
     syncs_logged = int((log["/can/rx"]["id"] == 0x080).sum())
-    lost_s = killed_at - sync_wall[syncs_logged - 1]
-    print(f"SIGKILL: {len(truth)} cycles and {syncs_logged} SYNCs readable; the last "
-          f"{lost_s:.3f} s before the kill lost")
-    assert len(truth) >= 1000 and lost_s <= 1.0
+    # the last SYNC readable in the file, as the listener heard it: nothing readable means
+    # everything since the first SYNC was lost
+    last_kept = sync_wall[syncs_logged - 1] if syncs_logged else sync_wall[0]
+    lost_s = killed_at - last_kept
+    print(f"SIGKILL with {cpu_hogs} CPU hogs: {len(truth)} cycles and {syncs_logged} SYNCs "
+          f"readable; the last {lost_s:.3f} s before the kill lost")
+    assert syncs_logged >= 1000 and len(truth) >= 1000
+    assert lost_s <= 0.5
     r = servohil("recover", str(path), "--json")
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)

@@ -15,18 +15,27 @@ batches are dropped and counted, never waited for.  The writer process (forked i
 each item into messages, which are encoded into the MCAP.  State of the translator set
 after the fork travels as `update` items.
 
-Crash safety: chunks reach the disk every `FLUSH_PERIOD_S` (`McapFile.flush`).  If the
+Crash safety: chunks reach the disk every `FLUSH_PERIOD_S` (`McapFile.flush`), and a
+writer process whose oldest unread batch is `BOOST_AFTER_S` old runs at the normal
+policy (at `BOOSTED_NICE` where permitted) until it has taken every batch sent
+(`Recorder.boosted`): at SCHED_IDLE it would get no core at all while other work keeps
+the machine busy, and what it has not written is what a crash loses.  Each batch
+carries the time it was sent; the writer process publishes the stamp of the last batch
+it has taken in a shared word, which the loop's side compares when it sends.  If the
 recording process dies without `close` (SIGKILL), the writer process sees the pipe's
-end, writes what it holds and finishes the file, noting ``"ended": "abandoned"`` in
-the ``recording`` metadata; what is lost is the last unsent batch (≤ `KICK_PERIOD_S`).  If both
-die, the file is unfinished and readable up to its last chunk (< 1 s lost).
+end, writes what it holds and finishes the file, noting ``"ended": "abandoned"`` in the
+``recording`` metadata; what is lost is the last unsent batch (≤ `KICK_PERIOD_S`).  If
+both die, the file is unfinished and readable up to its last chunk: the last
+`FLUSH_PERIOD_S` plus what waited unread (< 0.5 s).
 """
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import fcntl
 import json
+import mmap
 import os
 import pickle
 import select
@@ -41,17 +50,21 @@ from collections.abc import Callable, Iterable
 from servohil.telemetry.mcap_file import McapFile
 from servohil.telemetry.schemas import MESSAGE_ENCODING, SCHEMA_ENCODING, MsgSchema
 
-FLUSH_PERIOD_S = 0.5
+FLUSH_PERIOD_S = 0.25  # with the lag bound below, a killed run loses < 0.5 s
 KICK_PERIOD_S = 0.02  # a kick sends the batch once it is this old: ~50 pipe writes and
 # writer wake-ups a second instead of 1000 (each wake-up costs the loop's CPU an IPI)
 BATCH = 4096  # items: put sends at this size even without a kick (phases without kicks)
 BATCH_AGE_S = 0.2  # ... or when the batch is this old
 BUFFER_CAP = 256 << 20  # bytes of pickled batches waiting for the pipe; beyond: dropped
 LAG_BYTES = 256 << 10  # this much not yet taken by the writer process: it `lags`
+BOOST_AFTER_S = 0.1  # a batch unread this long: the writer process runs at SCHED_OTHER
+BOOSTED_NICE = -5  # ... at this nice where permitted: ahead of normal work (the hogs, a
+# lockstep loop) until it has caught up; a realtime loop at SCHED_FIFO is ahead of it still
 PIPE_SIZE = 1 << 20  # asked of the kernel (F_SETPIPE_SZ); capped by fs.pipe-max-size
 CLOSE_TIMEOUT_S = 120.0  # for the writer process to write its backlog and finish
 _F_SETPIPE_SZ = getattr(fcntl, "F_SETPIPE_SZ", 1031)
-_HEADER = 4  # bytes of batch length before each pickled batch
+_HEADER = 12  # before each pickled batch: its length (4 bytes), when it was sent (8, ns)
+READ_SIZE = 64 << 10  # the writer process takes at most this much at a time
 
 Message = tuple[int, int, int, bytes]
 """(channel id, log_time ns, publish_time ns, payload); the MCAP sequence field gets the
@@ -75,6 +88,15 @@ def _unread(fd: int) -> int:
         return 0
 
 
+def _set_policy(pid: int, policy: int) -> bool:
+    """Another process' scheduling policy (priority 0); whether it took."""
+    try:
+        os.sched_setscheduler(pid, policy, os.sched_param(0))
+    except (AttributeError, OSError):
+        return False
+    return True
+
+
 def _background() -> None:
     """SCHED_IDLE for the writer process: the scheduler preempts it at once for any
     normal task that wakes (a loop answering a SYNC).  A merely niced writer is not
@@ -86,6 +108,7 @@ def _background() -> None:
     except (AttributeError, OSError):
         with contextlib.suppress(OSError):
             os.nice(19)
+
 
 
 class Recorder:
@@ -109,10 +132,20 @@ class Recorder:
         loop that polls for its peer then blocks instead, so the writer gets the core: a
         SCHED_IDLE writer runs only where no loop does, and polling loops left it none
         (a SIGKILL test found its log 1.8 s behind, against the ≤ 1 s promised)."""
+        self.boosted = False
+        """The writer process runs at the normal policy because it fell behind (from a
+        batch unread for `BOOST_AFTER_S` until it has taken every batch sent); at
+        SCHED_IDLE otherwise."""
+        self.boosts = 0  # how many times it was
+        self.behind_max_s = 0.0  # the longest a batch waited unread, as seen when sending
         self.written = 0  # messages (known in the parent only after close)
         self.errors: list[str] = []
         self._items: list = []
         self._since = 0.0
+        self._waiting: collections.deque[int] = collections.deque()  # stamps (monotonic
+        # ns) of the batches sent and not yet known to be taken
+        self._taken = mmap.mmap(-1, 8)  # shared with the writer process: the stamp of the
+        # last batch it has taken
         self._out = bytearray()
         self._fd = -1
         self._result_fd = -1
@@ -214,7 +247,10 @@ class Recorder:
             if len(self._out) + len(blob) > self.cap:
                 self.dropped += len(items)
             else:
-                self._out += len(blob).to_bytes(_HEADER, "little")
+                stamp = time.monotonic_ns()
+                self._waiting.append(stamp)
+                self._out += len(blob).to_bytes(4, "little")
+                self._out += stamp.to_bytes(8, "little")
                 self._out += blob
         if self._out:
             self._push()
@@ -230,12 +266,41 @@ class Recorder:
             n = os.write(self._fd, self._out)
         except BlockingIOError:  # the pipe is full
             self.lags = True
+            self._boost_if_behind()
             return
         except OSError as exc:  # the writer process is gone: nothing can be recorded
             self._lost(f"writer process: {exc.strerror or exc}")
             return
         del self._out[:n]
         self.lags = len(self._out) + _unread(self._fd) > LAG_BYTES
+        self._boost_if_behind()
+
+    def behind_s(self) -> float:
+        """How long the oldest batch the writer process has not taken has waited (0 when
+        it has taken every batch sent)."""
+        taken = int.from_bytes(self._taken[:8], "little")
+        waiting = self._waiting
+        while waiting and waiting[0] <= taken:
+            waiting.popleft()
+        return (time.monotonic_ns() - waiting[0]) * 1e-9 if waiting else 0.0
+
+    def _boost_if_behind(self) -> None:
+        behind = self.behind_s()
+        self.behind_max_s = max(self.behind_max_s, behind)
+        if not self.boosted and behind > BOOST_AFTER_S:
+            self._boost(True)
+        elif self.boosted and behind == 0.0:
+            self._boost(False)
+
+    def _boost(self, on: bool) -> None:
+        """The writer process to the normal policy (``on``) or back to SCHED_IDLE: one
+        system call, only when the lag crosses a bound."""
+        if _set_policy(self._pid, os.SCHED_OTHER if on else os.SCHED_IDLE) or not on:
+            self.boosted = on
+            self.boosts += on
+        if on and self.boosted:
+            with contextlib.suppress(OSError):
+                os.setpriority(os.PRIO_PROCESS, self._pid, BOOSTED_NICE)
 
     def _lost(self, why: str) -> None:
         if len(self.errors) < 10:
@@ -259,15 +324,16 @@ class Recorder:
                 wait = max(0.0, next_flush - time.monotonic())
                 ready, _, _ = select.select([rfd], [], [], wait)
                 if ready:
-                    chunk = os.read(rfd, PIPE_SIZE)
+                    chunk = os.read(rfd, READ_SIZE)
                     if not chunk:
                         break
                     buf += chunk
                     start = 0
                     while len(buf) - start >= _HEADER:
-                        n = int.from_bytes(buf[start:start + _HEADER], "little")
+                        n = int.from_bytes(buf[start:start + 4], "little")
                         if len(buf) - start - _HEADER < n:
                             break
+                        stamp = buf[start + 4:start + _HEADER]
                         items = pickle.loads(buf[start + _HEADER:start + _HEADER + n])
                         start += _HEADER + n
                         for item in items:
@@ -281,6 +347,7 @@ class Recorder:
                                 summary, dropped, ended = item[1], item[2], "closed"
                             else:
                                 self._add(item)
+                        self._taken[:8] = stamp
                     del buf[:start]
                 if time.monotonic() >= next_flush:
                     self._writer.flush()
@@ -343,8 +410,7 @@ class Recorder:
         # the loop is over: nothing left to protect from the writer, and a SCHED_IDLE
         # writer gets no core at all while anything else on the machine is busy (under two
         # CPU hogs a lockstep run's emulator did not finish its file within 10 s)
-        with contextlib.suppress(AttributeError, OSError):
-            os.sched_setscheduler(self._pid, os.SCHED_OTHER, os.sched_param(0))
+        _set_policy(self._pid, os.SCHED_OTHER)
         flat = None if summary is None else _flat(summary, default=str)
         if not self.closed:
             self._items.append(("__close__", flat, self.dropped))
@@ -370,6 +436,8 @@ class Recorder:
             stats["errors"] = list(self.errors) + list(result.get("errors", []))
         stats.pop("ended", None)
         stats["backlog_max_bytes"] = self.backlog_max
+        stats["writer_boosts"] = self.boosts
+        stats["writer_behind_max_s"] = round(self.behind_max_s, 3)
         self.written = stats["messages"]
         self._stats = stats
         return stats
