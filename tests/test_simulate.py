@@ -131,7 +131,7 @@ def test_paper_writes_figures_and_table(tmp_path):
     assert len(table["tracking"]) == 3 * 2 * 2
     assert len(table["circle_contour"]) == 3 * 2
     for name in ("fig4_5_observer_gain.png", "fig6_paper1.png", "fig7_paper2.png",
-                 "table.md", "table.json"):
+                 "fig8_circle_contour.png", "table.md", "table.json"):
         assert (out / name).stat().st_size > 0
     assert (out / "fig6_paper1.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "| paper2 | asym | 1 |" in (out / "table.md").read_text()

@@ -73,7 +73,9 @@ def _replay_arguments(rp: argparse.ArgumentParser) -> None:
 
 def _export_arguments(ex: argparse.ArgumentParser) -> None:
     ex.add_argument("log", help="a run directory or an .mcap file")
-    ex.add_argument("--format", choices=("csv", "candump", "asc"), required=True)
+    ex.add_argument("--format", choices=("csv", "candump", "asc"), required=True,
+                    help="csv: the per-cycle signals, one row per cycle; candump: can-utils' "
+                         "log format (canplayer replays it); asc: Vector's ASCII log")
     ex.add_argument("--out", required=True, help="output file")
     ex.add_argument("--source", choices=("controller", "emulator"), default="controller",
                     help="whose log, in a run directory (default controller)")
@@ -158,8 +160,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(summary, sort_keys=True))
         return 0
-    print(f"{reference.name}, {args.duration:g} s, delay {args.delay}, quantize {args.quantize}, "
-          f"plant {plant.source}, model {model.source}")
+    print(f"{reference.name}, {args.duration:g} s, delay {args.delay} cycle(s), torque "
+          f"{args.quantize}; plant: {plant.source}, model: {model.source}")
     for name, a in summary["axes"].items():
         print(f"  axis {name} (DOB {settings[name].dob}): tracking error RMS "
               f"{a['rms_error_counts']:.2f} counts = {a['rms_error_um']:.3f} µm, max "
@@ -179,7 +181,7 @@ def _cmd_paper(args: argparse.Namespace) -> int:
         print(json.dumps(table, sort_keys=True))
     else:
         print(paper.markdown(table))
-        print(f"figures and table written to {args.out}/")
+        print(f"written to {args.out}/: {', '.join(paper.FIGURES)}, table.md, table.json")
     return 0
 
 
