@@ -23,7 +23,7 @@ from servohil.controller.tracking import AxisRun, Run
 from servohil.plant import dynamics
 from servohil.plant.machine import AXIS_NAMES, Axis, Machine
 
-SUBSTEPS = 10  # plant sub-steps per Ts (100 µs); see tests/test_plant.py for convergence
+SUBSTEPS = dynamics.SUBSTEPS
 
 
 @njit(cache=True, nogil=True)

@@ -36,7 +36,7 @@ import numpy as np
 
 from servohil.controller import dob
 from servohil.errors import ServohilError
-from servohil.plant.machine import Axis, Machine
+from servohil.plant.machine import AXIS_NAMES, Axis, Machine
 
 VS_MULTIPLE = 5.0
 TORQUE_SHARE = 0.5
@@ -224,7 +224,7 @@ def design(model: Machine, duration: float, max_velocity: float | None = None,
     if duration < 10:
         raise ServohilError(f"--duration {duration:g}: an identification reference needs at "
                             "least 10 s (five speeds both ways and two shakes)")
-    names = [n for n in ("x", "y") if n in model.axes]
+    names = [n for n in AXIS_NAMES if n in model.axes]
     lims = {n: limits(model.axis(n), max_velocity) for n in names}
     paths, segs = {}, {}
     for n in names:

@@ -14,6 +14,7 @@ import numpy as np
 from servohil.analysis.measurement import AxisMeasurement, Measurement
 from servohil.errors import ServohilError
 from servohil.plant import machine as machine_mod
+from servohil.protocol import scaling
 
 NEEDED = ("cycle", "position_counts", "measured", "command_permille")
 
@@ -68,7 +69,7 @@ def _axis(ch, axis, names) -> AxisMeasurement:
     measured = np.asarray(ch["measured"], dtype=bool)
     counts[pos[measured]] = np.asarray(ch["position_counts"], dtype=np.float64)[measured]
     permille = np.asarray(ch["command_permille"], dtype=np.float64)
-    quantum = axis.rated_torque / 1000.0
+    quantum = scaling.quantum_nm(axis.rated_torque)
     if "command_torque_nm" in names:
         nm = np.asarray(ch["command_torque_nm"], dtype=np.float64)
         nz = (permille != 0) & np.isfinite(nm)

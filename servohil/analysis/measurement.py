@@ -1,6 +1,6 @@
 """What the analysis sees: per axis the encoder counts, the torque commands, the reference.
 
-Only what the controller saw (issue 5): never the emulator's ground truth.  The
+Only what the controller saw: never the emulator's ground truth.  The
 command c_k is computed at cycle k from the counts θ_k; on the bus it takes effect at
 the next SYNC, so the torque acting during [k, k+1) is u_k = c_{k-d} with d the bus
 delay in cycles (1 for synchronous PDOs, `controller.law`).

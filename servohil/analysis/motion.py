@@ -34,7 +34,7 @@ from servohil.plant import dynamics
 from servohil.plant import params as P
 
 BANDWIDTH_HZ = 30.0  # the observer's triple pole: above it the model's own motion counts
-SUBSTEPS = 10  # per cycle, as the emulator integrates the plant
+SUBSTEPS = dynamics.SUBSTEPS  # per cycle, as the emulator integrates the plant
 
 
 @functools.lru_cache(maxsize=64)

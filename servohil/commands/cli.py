@@ -138,7 +138,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     plant = machine.load(args.plant)
     model = machine.load(args.model)
     reference = references.get(args.reference)
-    common = [a for a in ("x", "y") if a in plant.axes and a in model.axes]
+    common = [a for a in machine.AXIS_NAMES if a in plant.axes and a in model.axes]
     if not common:
         raise ServohilError(f"{args.plant} and {args.model} share no axis")
     settings = {name: settings_for(model.axis(name), model.source, args.dob,

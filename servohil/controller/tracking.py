@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from servohil.controller.contour import contour_error
+from servohil.plant.machine import AXIS_NAMES
 
 
 @dataclass
@@ -42,11 +43,11 @@ class Run:
     @classmethod
     def of(cls, axes: dict[str, AxisRun], screw_constant: dict[str, float]) -> Run:
         """Joins the axes: contour error in µm of table travel and in counts (of X)."""
-        um = {n: screw_constant[n] * 2 * math.pi / a.cpr * 1e6 for n, a in axes.items()}
-        if set(axes) != {"x", "y"}:
+        um = {n: screw_constant[n] * math.tau / a.cpr * 1e6 for n, a in axes.items()}
+        if set(axes) != set(AXIS_NAMES):
             return cls(axes, None, None, um)
         x, y = axes["x"], axes["y"]
-        to_m = [screw_constant[n] * 2 * math.pi / axes[n].cpr for n in ("x", "y")]
+        to_m = [screw_constant[n] * math.tau / axes[n].cpr for n in AXIS_NAMES]
         meas = np.column_stack([x.data["counts"] * to_m[0], y.data["counts"] * to_m[1]])
         path = np.column_stack([x.ref * screw_constant["x"], y.ref * screw_constant["y"]])
         d_m = np.full(meas.shape[0], np.nan)

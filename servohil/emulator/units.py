@@ -23,6 +23,7 @@ The plant stays in SI (rad, rad/s, N m).  The motor's physical encoder (the plan
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from fractions import Fraction
 
@@ -99,7 +100,7 @@ class DriveUnits:
 
     def velocity(self, omega: float) -> int:
         """Velocity units (position units per second) of a shaft speed [rad/s]."""
-        return round(omega * self._velocity / scaling.TWO_PI)  # type: ignore[attr-defined]
+        return round(omega * self._velocity / math.tau)
 
     @property
     def torque_sign(self) -> int:

@@ -55,7 +55,9 @@ from servohil.plant.params import (
     R,
 )
 
-TWO_PI = 2.0 * math.pi
+SUBSTEPS = 10
+"""Plant sub-steps per control period (100 µs at 1 kHz): the emulator, the simulator and
+the analysis integrate the plant alike (convergence: tests/test_plant.py)."""
 # state layout
 TH, OM, Z, TH_L, OM_L, TIME, HEAD = 0, 1, 2, 3, 4, 5, 6
 HISTORY = 64  # commands remembered for the transport delay (start time, torque) pairs
@@ -233,7 +235,7 @@ def friction_force(state, p, tab) -> float:
 @njit(cache=True, inline="always")
 def encoder_counts(theta: float, p) -> int:
     """Multi-turn integer encoder reading: floor(θ · counts/rev / 2π)."""
-    return math.floor(theta * p[CPR] / TWO_PI)
+    return math.floor(theta * p[CPR] / math.tau)
 
 
 @njit(cache=True, inline="always")

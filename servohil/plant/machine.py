@@ -1,4 +1,4 @@
-"""The machine description (TOML, DESIGN.md section 6): one schema for the true plant and the model.
+"""The machine description (TOML): one schema for the true plant and the model.
 
 A file holds ``[axes.x]`` and/or ``[axes.y]``, each with mechanics, a LuGre
 ``[axes.<name>.friction]`` table (symmetric eq. (4) when ``fc_neg``/``fs_neg`` are

@@ -1,7 +1,7 @@
 """CiA 402 power state machine: controlword in, state and statusword out. Pure functions.
 
-The drive side calls `next_state` with each new controlword (and the previous one, since fault
-reset acts on the rising edge of bit 7), `fault` when it detects a fault, and the `*_done`
+The drive side calls `transition` with each new controlword (and the previous one, since fault
+reset acts on the rising edge of bit 7; `next_state` when the transition number is not needed), `fault` when it detects a fault, and the `*_done`
 functions when an automatic transition completes. The master side uses the controlword
 constants and `state_from_statusword`.
 """
@@ -209,15 +209,6 @@ def quick_stop_done(state: State, quick_stop_option: int = DEFAULT_QUICK_STOP_OP
     if state is not State.QUICK_STOP_ACTIVE:
         return state
     return quick_stop_reaction(quick_stop_option).final_state
-
-
-def is_power_enabled(state: State) -> bool:
-    """Whether the drive applies torque (the emulator follows target torque or ramps)."""
-    return state in (
-        State.OPERATION_ENABLED,
-        State.QUICK_STOP_ACTIVE,
-        State.FAULT_REACTION_ACTIVE,
-    )
 
 
 def statusword(

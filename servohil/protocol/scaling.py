@@ -19,7 +19,6 @@ import math
 from dataclasses import dataclass
 from fractions import Fraction
 
-TWO_PI = 2.0 * math.pi
 PER_MILLE = 1000.0
 MNM_PER_NM = 1000.0
 PERMILLE_MAX = 0xFFFF  # UNSIGNED16 of 0x6072, 0x60E0, 0x60E1
@@ -108,11 +107,11 @@ class AxisScale:
 
     def rad(self, counts: int) -> float:
         """0x6064 → motor angle [rad]."""
-        return (self.polarity * counts) * TWO_PI / self.counts_per_rev
+        return (self.polarity * counts) * math.tau / self.counts_per_rev
 
     def counts(self, rad: float) -> float:
         """Motor angle [rad] → 0x6064 units (unrounded)."""
-        return self.polarity * rad * self.counts_per_rev / TWO_PI
+        return self.polarity * rad * self.counts_per_rev / math.tau
 
     def permille(self, torque_nm: float) -> int:
         """Torque [N m] → 0x6071 [per mille of 0x6076], rounded to the nearest step."""

@@ -39,7 +39,6 @@ from servohil.telemetry.common import (
     open_recorder,
 )
 
-TWO_PI = 2.0 * math.pi
 CONTOUR_BATCH = 100
 
 
@@ -182,9 +181,9 @@ class ControllerLog:
             counts, measured, permille, command, fhat, th, om, z, sw = a
             cpr = self.cpr[i]
             ref = self.ref[k, i] if k < len(self.ref) else math.nan
-            ref_counts = ref * cpr / TWO_PI
+            ref_counts = ref * cpr / math.tau
             if measured:
-                pos = counts * TWO_PI / cpr
+                pos = counts * math.tau / cpr
                 err = ref_counts - counts
             else:
                 pos = err = math.nan
@@ -208,7 +207,7 @@ class ControllerLog:
         if not self._pending or self.contour is None:
             return []
         rows, self._pending = self._pending, []
-        to_m = [self.model.axis(n).screw_constant * TWO_PI / self.cpr[i]
+        to_m = [self.model.axis(n).screw_constant * math.tau / self.cpr[i]
                 for i, n in enumerate(self.names)]
         pts = np.array([(r[2] * to_m[0], r[3] * to_m[1]) for r in rows], dtype=float)
         d = np.full(len(rows), np.nan)

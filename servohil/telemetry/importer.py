@@ -47,7 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from servohil.errors import ServohilError
-from servohil.protocol import cia402, frames, od, pdo
+from servohil.protocol import cia402, frames, od, pdo, scaling
 from servohil.protocol import objects as obj
 from servohil.protocol.frames import FrameError
 from servohil.telemetry import schemas
@@ -316,11 +316,11 @@ def from_frames(msgs: list, pdos: list[Pdo], nodes: dict[str, int], model,
         if rated is None and dictionary is not None:
             rated, where = rated_torque(dictionary, node), dictionary.source
         if rated is None:
-            rated, where = round(model.axis(name).rated_torque * 1000), model.source
+            rated, where = scaling.object_6076(model.axis(name).rated_torque), model.source
         if rated <= 0:
             raise ImportFailed(f"{source}: axis {name}: rated torque 0x6076 = {rated} mN m "
                                f"(from {where})")
-        quantum[name] = (rated / 1000.0) / 1000.0  # the drive's own expression
+        quantum[name] = scaling.quantum_nm(scaling.rated_torque_nm(rated))
         counts[f"rated_torque_mnm_{name}"] = rated
         counts[f"rated_torque_from_{name}"] = where
         counts[f"not_measured_{name}"] = int((~a.measured).sum())
@@ -371,7 +371,7 @@ def from_csv(path: str, model) -> Imported:
         c, tq = data[:, 1 + 2 * j], data[:, 2 + 2 * j]
         if (c != np.round(c)).any():
             raise ImportFailed(f"{path}: {name}_counts: encoder counts must be whole numbers")
-        q = model.axis(name).rated_torque / 1000.0
+        q = scaling.quantum_nm(model.axis(name).rated_torque)
         pm = np.round(tq / q)
         stats[f"torque_rounding_rms_mnm_{name}"] = float(np.sqrt(np.mean((pm * q - tq) ** 2))
                                                          * 1e3)
