@@ -30,25 +30,39 @@ def _rounds(j: dict) -> list:
 
 
 @pytest.mark.slow
-def test_the_rounds_their_files_and_the_json(tmp_path, capsys):
+def test_the_seeds_story_on_paper1_falls_tenfold_within_four_rounds(tmp_path, capsys):
+    """`model_sym` against `plant` on the seed's 30 s paper1: the rounds, their files and
+    the JSON; the negative-direction friction found in round 0, nothing false after it,
+    and the RMS tracking error of the last round run at most a tenth of round 0's."""
     out = tmp_path / "id"
     j = _identify(capsys, "--plant", "plant", "--model", "model_sym", "--reference", "paper1",
-                  "--duration", "8", "--rounds", "1", "--out", out, "--in-process")
+                  "--duration", "30", "--rounds", "4", "--out", out, "--in-process")
     assert set(j) >= {"rounds", "model", "fall", "report", "stopped"}
-    r0 = j["rounds"][0]
-    assert r0["round"] == 0 and set(r0["axes"]) == {"x", "y"}
-    assert r0["axes"]["x"]["rms_error_counts"] > 0
+    rounds = j["rounds"]
+    assert 2 <= len(rounds) <= 5 and [r["round"] for r in rounds] == list(range(len(rounds)))
     assert (out / "round0" / "model.toml").read_text() == machine.load("model_sym").text
     assert j["model"] == str(out / "model.toml")
-    final = machine.load(j["model"])  # parses: the model file the rounds wrote
-    assert set(final.axes) == {"x", "y"}
     assert (out / "report" / "index.html").is_file()
-    for r in j["rounds"]:
+    for r in rounds:
+        assert set(r["axes"]) == {"x", "y"}
         assert all(f["significant"] for f in r["findings"])
         assert r["claims"] == [f"{f['effect']} ({f['axis']})" for f in r["findings"]]
-    if len(j["rounds"]) > 1:  # round 1 ran the model round 0 wrote
-        assert j["rounds"][1]["model"] == str(out / "round1" / "model.toml")
-        assert "servohil:" in (out / "round1" / "model.toml").read_text()
+    assert sorted(rounds[0]["claims"]) == ["asymmetric_friction (x)", "asymmetric_friction (y)"]
+    for f in rounds[0]["findings"]:
+        lo, hi = f["main"]["interval_95"]
+        assert f["main"]["name"] == "fs_neg" and lo <= 27.0 <= hi  # the truth's 27 N
+    assert rounds[1]["model"] == str(out / "round1" / "model.toml")
+    assert "servohil: asymmetric_friction (x) claimed" in (out / "round1" / "model.toml"
+                                                            ).read_text()
+    assert all(not r["claims"] for r in rounds[1:])  # nothing false once it is found
+    assert j["stopped"] == "round 1 claimed nothing"
+    final = machine.load(j["model"])
+    for n in ("x", "y"):
+        f = final.axis(n).friction
+        assert f.fs_neg == pytest.approx(27.0, rel=0.02)
+        first, last = (rounds[k]["axes"][n]["rms_error_counts"] for k in (0, -1))
+        assert first / last >= 10, (n, first, last)
+        assert j["fall"][n] == pytest.approx(first / last)
 
 
 @pytest.mark.subprocess

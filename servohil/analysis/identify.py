@@ -4,9 +4,8 @@ Round r runs the controller with model r against the plant, diagnoses its log ag
 model r, and writes model r + 1 (model r's file with round r's claims, `model_writer`);
 the loop ends after the first round that claims nothing, or after round N.  The
 controller of round r + 1 compensates what round r found, so it drives the machine
-where round r's controller could not: the seed's symmetric controller makes the table
-creep in the negative direction, so one pass only bounds the negative friction from
-below, and each round under the updated controller moves the bound towards the truth.
+where round r's controller could not, and its run is a check of the claims: a model
+that explains the machine leaves a run in which nothing more is claimed.
 
 Each round's run comes from a `Runner`: the two processes over a bus (`servohil run`,
 lockstep or realtime; or `servohil control` alone against a real machine), or the

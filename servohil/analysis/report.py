@@ -21,6 +21,7 @@ import os
 
 import numpy as np
 
+from servohil.analysis import compare as cmp
 from servohil.errors import ServohilError
 from servohil.plant.effects import CATALOGUE
 
@@ -39,6 +40,7 @@ _LABELS = {"velocity": "motor velocity [rad/s]", "need": "torque the model needs
            "acceleration": "motor acceleration [rad/s²]",
            "angle": "motor angle, wrapped to (−π, π] [rad]", "position": "table position [mm]",
            "torque_rate": "rate of the torque [N·m/s]", "time": "time [s]"}
+_BY_DIRECTION = {"position_friction"}  # residuals shown times the direction of motion
 _FRICTION_UNITS = {"sigma0": "N/m", "sigma1": "N s/m", "sigma2": "N s/m", "fc_pos": "N",
                    "fs_pos": "N", "fc_neg": "N", "fs_neg": "N", "vs": "m/s"}
 
@@ -66,6 +68,7 @@ def variable(kind: str, ctx, sig) -> np.ndarray:
 
 
 def unit(effect: str, key: str) -> str:
+    """The SI unit of a parameter, as the catalogue (or the friction table) gives it."""
     base = key.split("[")[0]
     if base in _FRICTION_UNITS:
         return _FRICTION_UNITS[base]
@@ -73,6 +76,22 @@ def unit(effect: str, key: str) -> str:
         if p.name == base:
             return p.unit
     return ""
+
+
+# the unit a reader sees, and its factor from SI: torques of a few mN·m, knots along a
+# travel of millimetres, delays of milliseconds, a gain without a unit
+_SHOWN = {"N m": ("mN·m", 1e3), "m": ("mm", 1e3), "m/s": ("mm/s", 1e3), "s": ("ms", 1e3),
+          "1": ("", 1.0)}
+_SHOWN_PARAMETER = {("encoder_cyclic_error", "amplitude"): ("µrad", 1e6)}
+
+
+def shown_unit(effect: str, key: str) -> tuple[str, float]:
+    """(the unit a parameter is shown in, its factor from the SI value)."""
+    base = key.split("[")[0]
+    if (effect, base) in _SHOWN_PARAMETER:
+        return _SHOWN_PARAMETER[effect, base]
+    u = unit(effect, key)
+    return _SHOWN.get(u, (u, 1.0))
 
 
 def number(v: float, sigma: float | None = None) -> str:
@@ -86,34 +105,95 @@ def number(v: float, sigma: float | None = None) -> str:
     return f"{v:.4g}"
 
 
+def counts(v: float | None) -> str:
+    """An error in encoder counts: whole counts (thin-spaced thousands) from 100 up, else
+    three significant digits."""
+    if v is None or not math.isfinite(v):
+        return "?"
+    if abs(v) >= 100:
+        return f"{v:,.0f}".replace(",", "\u2009")
+    return f"{v:#.3g}"
+
+
+def _value(effect: str, key: str, v: float, sigma: float | None) -> str:
+    """One value in its shown unit; a fixed one (σ = 0: knot positions, harmonics) to the
+    resolution that names it."""
+    u, fac = shown_unit(effect, key)
+    if sigma == 0:
+        return f"{v * fac:.0f}" if key == "harmonic" else (
+            f"{v * fac:.3f}" if u == "mm" else f"{v * fac:.4g}")
+    return number(v * fac, None if sigma is None else sigma * fac)
+
+
 def parameters(f: dict) -> str:
-    """A finding's parameters as ``name = value ± σ unit`` (lists element by element)."""
+    """A finding's parameters as ``name = value ± σ unit`` in the units a reader uses (lists
+    element by element; a parameter the run does not determine says so)."""
     out = []
     unc = f.get("uncertainty") or {}
+    loose = set(f.get("not_determined") or ())
     for k, v in (f.get("params") or {}).items():
-        u = unit(f["effect"], k)
+        u = shown_unit(f["effect"], k)[0]
         s = unc.get(k)
+        tail = f" {u}" if u else ""
         if isinstance(v, list):
             ss = s if isinstance(s, list) else [None] * len(v)
-            vals = ", ".join(number(x, y) for x, y in zip(v, ss, strict=False))
-            out.append(f"{k} = [{vals}]" + (f" {u}" if u else ""))
+            vals = ", ".join(_value(f["effect"], k, x, y) for x, y in zip(v, ss, strict=False))
+            out.append(f"{k} = [{vals}]{tail}")
+        elif k in loose or s is None:
+            out.append(f"{k} = {_value(f['effect'], k, v, None)}{tail} (not determined by this "
+                       "run)")
         else:
-            out.append(f"{k} = {number(v, s)}" + (f" ± {number(s, s)}" if s else "")
-                       + (f" {u}" if u else ""))
+            fac = shown_unit(f["effect"], k)[1]
+            out.append(f"{k} = {_value(f['effect'], k, v, s)} ± {number(s * fac, s * fac)}"
+                       f"{tail}")
     return "; ".join(out)
 
 
-def interval(f: dict) -> str:
+def main_label(f: dict) -> str:
+    """The main parameter's name as a reader knows it: ``scale at 0.836 mm`` for a knot of
+    position friction, ``amplitude of order 6`` for a cogging harmonic."""
+    name = (f.get("main") or {}).get("name", "")
+    if "[" not in name:
+        return name
+    key, i = name.rstrip("]").split("[")
+    params = f.get("params") or {}
+    try:
+        if "position" in params:
+            return f"{key} at {params['position'][int(i)] * 1e3:.3f} mm"
+        if "harmonic" in params:
+            return f"{key} of order {params['harmonic'][int(i)]:.0f}"
+    except (IndexError, ValueError, TypeError):
+        pass
+    return name
+
+
+def main_value(f: dict) -> tuple[str, str]:
+    """(``value unit``, ``[lo, hi] unit``) of the main parameter in its shown unit; the
+    interval empty when there is none."""
     m = f.get("main") or {}
+    u, fac = shown_unit(f["effect"], m.get("name", ""))
+    s = m.get("sigma")
+    s = s * fac if isinstance(s, float | int) and math.isfinite(s) else None
+    tail = f" {u}" if u else ""
+    val = f"{number(m['value'] * fac, s)}{tail}"
     iv = m.get("interval_95")
     if not iv or None in iv[:2]:
-        s = m.get("sigma")
-        if s is None or not math.isfinite(s):
-            return ""
-        iv = (m["value"] - 1.96 * s, m["value"] + 1.96 * s)
-    s = m.get("sigma")
-    return (f"{m['name']} ∈ [{number(iv[0], s)}, {number(iv[1], s)}]"
-            f" {unit(f['effect'], m['name'])}").rstrip()
+        if s is None:
+            return val, ""
+        iv = (m["value"] - 1.96 * s / fac, m["value"] + 1.96 * s / fac)
+    return val, f"[{number(iv[0] * fac, s)}, {number(iv[1] * fac, s)}]{tail}"
+
+
+def interval(f: dict) -> str:
+    iv = main_value(f)[1]
+    return f"{main_label(f)} ∈ {iv}" if iv else ""
+
+
+def claim_summary(f: dict) -> str:
+    """``asymmetric_friction (x) fs_neg = 27.02 N, 95 % [26.85, 27.20] N``."""
+    val, iv = main_value(f)
+    return (f"{f['effect']} ({f['axis']}) {main_label(f)} = {val}"
+            + (f", 95 % {iv}" if iv else ""))
 
 
 def _robust_xlim(ax, x: np.ndarray) -> None:
@@ -186,6 +266,10 @@ def _claim_figures(w: _Writer, d) -> None:
             j = _sample(ctx0.idx)
             fig, ax = plt.subplots(figsize=(7.5, 3.6))
             r0, r1 = ctx0.r * 1e3, ctx1.r * 1e3
+            ylabel = "torque residual [mN·m]"
+            if f.effect in _BY_DIRECTION:  # a friction scale flips with the direction
+                r0, r1 = r0 * np.sign(sig.omega), r1 * np.sign(sig.omega)
+                ylabel = "torque residual × sign of velocity [mN·m]"
             ax.scatter(x[j], r0[j], s=2, alpha=0.15, color="C0", rasterized=True)
             ax.scatter(x[j], r1[j], s=2, alpha=0.15, color="C1", rasterized=True)
             for r, c, lab in ((r0, "C0", "before the claim"), (r1, "C1", "after it")):
@@ -198,36 +282,67 @@ def _claim_figures(w: _Writer, d) -> None:
                     np.abs(x[ctx0.idx]), 5))))
             ax.axhline(0, color="0.5", lw=0.6)
             ax.set_xlabel(_LABELS[kind])
-            ax.set_ylabel("torque residual [mN·m]")
+            ax.set_ylabel(ylabel)
             ax.set_title(f"axis {f.axis}: {f.effect} — residual before and after the claim")
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8, loc="best")
             w.save(fig, f"claim_{len(w.figs)}_{f.effect}_{f.axis}.png",
-                   f"axis {f.axis}: {f.effect} claimed; the torque residual against "
-                   f"{_LABELS[kind].split(' [')[0]} before (blue) and after (orange) it",
+                   f"axis {f.axis}: {f.effect} claimed; the torque residual"
+                   f"{' (times the sign of the velocity)' if f.effect in _BY_DIRECTION else ''}"
+                   f" against {_LABELS[kind].split(' [')[0]} before (blue) and after (orange) "
+                   "it",
                    "claims")
 
 
-def _waterfall(w: _Writer, water: list[dict]) -> None:
+def waterfall_axes(d) -> list[dict]:
+    """Per round of claims (round 0: the model as given): what was added and, per axis,
+    the torque residual [mN·m RMS] and the k-step prediction error [counts RMS]."""
+    steps = [None, *_steps(d)]
+    return [{"added": None if st is None else ", ".join(f"{f.effect} ({f.axis})" for f in st),
+             "axes": {n: {"torque_rms_mnm": fig["torque_rms_mnm"],
+                          "prediction_rms_counts": fig["prediction_rms_counts"]}
+                      for n, fig in r.figures.items()}}
+            for st, r in zip(steps, d.rounds, strict=False)]
+
+
+def _waterfall(w: _Writer, water: list[dict], floors: dict[str, float]) -> None:
+    """Per axis, the error after each round of claims as points joined by a line, on a log
+    scale (a fall of 100× and the floor in one view); a point worse than its axis' point of
+    the round before is red and says so."""
     plt = w.plt
     labels = [x["added"] or "model as given" for x in water]
-    fig, axs = plt.subplots(1, 2, figsize=(11, 3.8))
+    names = list(water[0]["axes"])
+    fig, axs = plt.subplots(1, 2, figsize=(12, 4.2))
     for ax, key, ylabel in ((axs[0], "torque_rms_mnm", "torque residual RMS [mN·m]"),
                             (axs[1], "prediction_rms_counts",
-                             "k-step prediction error RMS [counts]")):
-        vals = [x[key] for x in water]
-        colors = ["C0"] + ["C3" if b > a else "C2" for a, b in itertools.pairwise(vals)]
-        bars = ax.bar(range(len(vals)), vals, color=colors)
-        for b, v in zip(bars, vals, strict=True):
-            ax.annotate(f"{v:.3g}", (b.get_x() + b.get_width() / 2, v), ha="center",
-                        va="bottom", fontsize=8)
-        ax.set_xticks(range(len(vals)), [_wrap(lab) for lab in labels], fontsize=8)
+                             "10-step prediction error RMS [counts]")):
+        for j, name in enumerate(names):
+            vals = [x["axes"][name][key] for x in water]
+            worse = [False] + [b > a * 1.005 for a, b in itertools.pairwise(vals)]
+            ax.plot(range(len(vals)), vals, "-o", color=f"C{j}", label=f"axis {name}")
+            for i, (x, v, bad) in enumerate(zip(water, vals, worse, strict=True)):
+                if bad:
+                    ax.plot(i, v, "o", ms=9, mfc="none", mec="C3", mew=2)
+                below = sum(x["axes"][n][key] > v for n in names)  # labels stacked down
+                ax.annotate((f"{v:.3g}" if key == "torque_rms_mnm" else counts(v))
+                            + (" worse" if bad else ""), (i, v), textcoords="offset points",
+                            xytext=(7, 3 - 11 * below), fontsize=7,
+                            color="C3" if bad else f"C{j}")
+            if key == "torque_rms_mnm" and name in floors:
+                ax.axhline(floors[name] * 1e3 * 3, color=f"C{j}", ls="--", lw=0.8,
+                           label=f"axis {name}: 3× this run's floor")
+        ax.set_yscale("log")
+        ax.set_xticks(range(len(labels)), [_wrap(lab) for lab in labels], fontsize=8)
+        ax.set_xlim(-0.3, len(labels) - 0.4)
         ax.set_ylabel(ylabel)
-        ax.grid(alpha=0.3, axis="y")
-    axs[0].set_title("all axes: torque residual after each round of claims")
-    axs[1].set_title("all axes: prediction error (red: worse than the step before)")
-    w.save(fig, "waterfall.png", "the torque residual and the prediction error after each "
-           "round of claims, all axes (RMS over the axes); red bars got worse", "waterfall")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=7, loc="best")
+    axs[0].set_title("torque residual per axis after each round of claims", fontsize=10)
+    axs[1].set_title("prediction error per axis (red: worse than the round before)",
+                     fontsize=10)
+    w.save(fig, "waterfall.png", "the torque residual and the 10-step prediction error of "
+           "each axis after each round of claims (log scale; dashed: 3× the run's noise "
+           "floor, what a claim must explain); a point ringed red got worse", "waterfall")
 
 
 def _wrap(label: str, width: int = 22) -> str:
@@ -241,11 +356,35 @@ def _wrap(label: str, width: int = 22) -> str:
     return "\n".join([*lines, cur])
 
 
+WINDOWS = 50  # windowed simulations drawn per axis and model
+WINDOW_STEP = 5  # cycles between the points drawn along a window
+
+
+def window_paths(ctx) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(starts, steps, error [rad]) of the windowed simulations `compare` scores: the model
+    of ``ctx`` from its reconstructed state at each start, driven by the recorded torque,
+    against the readings ``steps`` cycles on."""
+    sig, res = ctx.sig, ctx.base
+    window = round(cmp.WINDOW_S / sig.ts)
+    ws = cmp.starts_in(sig.mask & res.determined, window, 0, sig.n, 4 * WINDOWS)
+    chosen: list[int] = []
+    for k in ws:  # windows that do not overlap, spread over the run
+        if not chosen or k >= chosen[-1] + window:
+            chosen.append(int(k))
+    ws = np.array(chosen[:: max(1, -(-len(chosen) // WINDOWS))], np.int64)
+    steps = np.unique(np.r_[np.arange(1, window + 1, WINDOW_STEP), window])
+    err = np.full((ws.size, steps.size), np.nan)
+    for j, h in enumerate(steps):
+        err[:, j] = cmp.paths(ctx.axis, res.motion, res.z, sig, ws, int(h))[0]
+    return ws, steps, err
+
+
 def _axis_figures(w: _Writer, d) -> None:
     plt = w.plt
     first, last = d.rounds[0], d.final
     for name, sig in d.signals.items():
         ctx0, ctx1 = first.contexts[name], last.contexts[name]
+        claimed = any(f.axis == name for f in d.added)
         i = _sample(ctx0.idx)
         r0, r1 = ctx0.r[i] * 1e3, ctx1.r[i] * 1e3
         keys = [("time", sig.t[i]), ("velocity", sig.omega[i]),
@@ -255,17 +394,18 @@ def _axis_figures(w: _Writer, d) -> None:
         for ax, (kind, x) in zip(axs.ravel(), keys, strict=True):
             if kind == "time":
                 ax.plot(x, r0, lw=0.6, label="model as given")
-                if d.added:
+                if claimed:
                     ax.plot(x, r1, lw=0.6, label="with the claims")
             else:
                 ax.scatter(x, r0, s=2, alpha=0.3, label="model as given", rasterized=True)
-                if d.added:
+                if claimed:
                     ax.scatter(x, r1, s=2, alpha=0.3, label="with the claims",
                                rasterized=True)
             if kind == "angle":
                 ax.set_xlim(-math.pi, math.pi)
             elif kind != "time":
                 _robust_xlim(ax, x)
+            ax.locator_params(axis="x", nbins=6)
             ax.set_xlabel(_LABELS[kind])
             ax.set_ylabel("torque residual [mN·m]")
             ax.set_title(f"axis {name}: residual against {_LABELS[kind].split(' [')[0]}",
@@ -275,29 +415,41 @@ def _axis_figures(w: _Writer, d) -> None:
         w.save(fig, f"residual_{name}.png", f"axis {name}: torque residual (recorded minus "
                "what the model needs) against time, velocity, motor angle and table position",
                f"axis {name}")
-        fig, axs = plt.subplots(2, 1, figsize=(11, 6), sharex=True)
+        fig, axs = plt.subplots(3, 1, figsize=(11, 8), sharex=True)
         cpr = d.measurement.model.axis(name).encoder_counts / (2 * math.pi)
         t = sig.t
-        sim = first.figures[name]["_simulation"]
         axs[0].plot(t, sig.theta * cpr, label="measured", lw=0.8)
-        axs[0].plot(t, sim * cpr, label="model driven by the recorded torque", lw=0.8)
+        ref = d.measurement.axes[name].reference
+        if ref is not None and ref.size == sig.n:
+            axs[0].plot(t, ref * cpr, label="reference", lw=0.8, ls="--")
         axs[0].set_ylabel("position [counts]")
-        axs[0].set_title(f"axis {name}: measured position against the model's simulation")
+        axs[0].set_title(f"axis {name}: the motion analysed")
         axs[0].legend(fontsize=8)
-        ends, pred = first.figures[name]["_prediction"]
-        axs[1].plot(t[ends], (sig.theta[ends] - pred) * cpr, lw=0.6, label="model as given")
-        if d.added:
-            e1, p1 = last.figures[name]["_prediction"]
-            axs[1].plot(t[e1], (sig.theta[e1] - p1) * cpr, lw=0.6, label="with the claims")
+        models = [("model as given", ctx0)] + ([("with the claims", ctx1)] if claimed else [])
+        for j, (lab, ctx) in enumerate(models):
+            starts, steps, err = window_paths(ctx)
+            for i, k in enumerate(starts):
+                axs[1].plot(t[k + steps], err[i] * cpr, color=f"C{j}", lw=0.7,
+                            label=lab if i == 0 else None)
         axs[1].set_ylabel("error [counts]")
-        axs[1].set_xlabel("time [s]")
-        axs[1].set_title(f"axis {name}: {d.options.horizon}-step prediction error")
+        axs[1].set_title(f"axis {name}: measured minus the model simulated over "
+                         f"{cmp.WINDOW_S:g} s windows from the reconstructed state, driven by "
+                         "the recorded torque", fontsize=10)
         axs[1].legend(fontsize=8)
+        ends, pred = first.figures[name]["_prediction"]
+        axs[2].plot(t[ends], (sig.theta[ends] - pred) * cpr, lw=0.6, label="model as given")
+        if claimed:
+            e1, p1 = last.figures[name]["_prediction"]
+            axs[2].plot(t[e1], (sig.theta[e1] - p1) * cpr, lw=0.6, label="with the claims")
+        axs[2].set_ylabel("error [counts]")
+        axs[2].set_xlabel("time [s]")
+        axs[2].set_title(f"axis {name}: {d.options.horizon}-step prediction error", fontsize=10)
+        axs[2].legend(fontsize=8)
         for ax in axs:
             ax.grid(alpha=0.3)
-        w.save(fig, f"trajectory_{name}.png", f"axis {name}: measured against the model "
-               "driven by the recorded torque (simulation and k-step prediction)",
-               f"axis {name}")
+        w.save(fig, f"trajectory_{name}.png", f"axis {name}: the motion, and the model "
+               "driven by the recorded torque against it (windowed simulations and k-step "
+               "prediction)", f"axis {name}")
 
 
 def write(d, directory: str, rounds: list[dict] | None = None) -> str:
@@ -310,10 +462,11 @@ def write(d, directory: str, rounds: list[dict] | None = None) -> str:
     out = d.to_json()
     w = _Writer(directory)
     _claim_figures(w, d)
-    _waterfall(w, out["waterfall"])
+    water = waterfall_axes(d)
+    _waterfall(w, water, d.floors)
     _axis_figures(w, d)
     with open(os.path.join(directory, "index.html"), "w", encoding="utf-8") as f:
-        f.write(page(out, w, rounds))
+        f.write(page(out, w, rounds, water))
     return directory
 
 
@@ -343,7 +496,7 @@ def _prediction(f: dict) -> str:
             continue
         a, b = ab[:2]
         cls = " class='worse'" if b > a else ""
-        parts.append(f"<span{cls}>{what} {a:.3g} → {b:.3g}</span>")
+        parts.append(f"<span{cls}>{what} {counts(a)} → {counts(b)}</span>")
     return "<br>".join(parts)
 
 
@@ -354,7 +507,7 @@ def _rounds_html(rounds: list[dict] | None) -> str:
     e = html.escape
     names = list(rounds[0]["axes"])
     rows = [[str(r["round"]), e(r["model"]),
-             *[f"{r['axes'][n]['rms_error_counts']:.1f}" for n in names],
+             *[counts(r['axes'][n]['rms_error_counts']) for n in names],
              e(", ".join(r["claims"]) or "none")] for r in rounds]
     return ("<h2>Identification rounds</h2><p>Each round runs the controller with the "
             "round's model, diagnoses the log and writes the next model.</p>"
@@ -362,7 +515,8 @@ def _rounds_html(rounds: list[dict] | None) -> str:
                       "claims"], rows, set(range(2, 2 + len(names)))))
 
 
-def page(out: dict, w: _Writer, rounds: list[dict] | None = None) -> str:
+def page(out: dict, w: _Writer, rounds: list[dict] | None = None,
+         water: list[dict] | None = None) -> str:
     e = html.escape
     s, b = out["settings"], out["baseline"]
     claimed = [f for f in out["findings"] if f.get("significant")]
@@ -375,13 +529,23 @@ def page(out: dict, w: _Writer, rounds: list[dict] | None = None) -> str:
     rest = _table(["axis", "effect", "parameters", "held-out reduction", "why not claimed"],
                   [[e(f["axis"]), e(f["effect"]), e(parameters(f)), f"{f['reduction']:.1%}",
                     e(f.get("note", ""))] for f in others], {3}) if others else ""
-    water = out["waterfall"]
+    water = water or [{"added": x["added"], "axes": {}} for x in out["waterfall"]]
+    names = list(out["axes"])
     wrows = []
     for i, x in enumerate(water):
-        worse = i > 0 and x["prediction_rms_counts"] > water[i - 1]["prediction_rms_counts"]
-        pred = f"{x['prediction_rms_counts']:.2f}"
-        wrows.append([e(x["added"] or "model as given"), f"{x['torque_rms_mnm']:.4f}",
-                      f"<span class='worse'>{pred} (worse)</span>" if worse else pred])
+        row = [e(x["added"] or "model as given")]
+        for key, fmt in (("torque_rms_mnm", lambda v: f"{v:.4f}"),
+                         ("prediction_rms_counts", counts)):
+            for n in names:
+                v = x["axes"].get(n, {}).get(key)
+                before = water[i - 1]["axes"].get(n, {}).get(key) if i else None
+                cell = "?" if v is None else fmt(v)
+                worse = before is not None and v is not None and v > before * 1.005
+                row.append(f"<span class='worse'>{cell} (worse)</span>" if worse else cell)
+        wrows.append(row)
+    water_table = _table(["after", *[f"torque residual {n} [mN·m RMS]" for n in names],
+                          *[f"10-step prediction {n} [counts RMS]" for n in names]], wrows,
+                         set(range(1, 1 + 2 * len(names))))
     conf = out.get("confounded") or []
     conf_html = (_table(["axis", "effects", "what the run cannot tell apart",
                          "what would separate them"],
@@ -393,13 +557,26 @@ def page(out: dict, w: _Writer, rounds: list[dict] | None = None) -> str:
                         [[e(u.get("axis", "")), e(u.get("effect", "")), e(u.get("message", "")),
                           e(u.get("reveal", ""))] for u in unobs]) if unobs else ""
     u = out["unexplained"]
-    left = _table(["axis", "torque residual RMS [mN·m]", "structured", "lives in",
-                   "share it explains", "spectrum peaks [Hz]", "motor-angle orders"],
-                  [[e(n), f"{a['torque_rms_mnm']:.4f}", "yes" if a["structured"] else "no",
-                    e(a["where"]), f"{a['where_explained']:.0%}",
-                    ", ".join(f"{x:.2f}" for x in a["spectrum_peaks_hz"][:3]),
-                    ", ".join(str(int(o)) for o in a.get("angle_orders", [])[:3])]
-                   for n, a in u["axes"].items()], {1, 4})
+    left_rows = []
+    for n, a in u["axes"].items():
+        at_floor = not a["structured"]
+        where = ("— (at the floor)" if at_floor else
+                 f"{e(a['where'])} ({a['where_explained']:.0%})" if a["where_explained"] >= 0.1
+                 else "no conditioning holds it")
+        left_rows.append([
+            e(n), f"{a['torque_rms_mnm']:.4f}", f"{a['floor_mnm']:.4f}",
+            "?" if not math.isfinite(a.get("times_floor", math.nan)) else
+            f"{a['times_floor']:.1f}", counts(a["prediction_rms_counts"]),
+            counts(a["window_simulation_rms_counts"]),
+            e(a.get("note", "")) if not a.get("usable", True) else where,
+            "—" if at_floor else ", ".join(f"{x:.2f}" for x in a["spectrum_peaks_hz"][:3]),
+            "—" if at_floor else ", ".join(str(int(o)) for o in a.get("angle_orders", [])[:3])])
+    left = _table(["axis", "torque residual [mN·m RMS]", "noise floor [mN·m RMS]",
+                   "× floor", "10-step prediction [counts RMS]",
+                   f"{out['axes'][next(iter(out['axes']))]['window_s']:g} s simulations "
+                   "[counts RMS]", "where it lives (share it explains)",
+                   "spectrum peaks [Hz]", "motor-angle orders [/rev]"], left_rows,
+                  {1, 2, 3, 4, 5})
     info = out.get("information") or {}
     info_html = _table(["axis", "condition of the joint information", "least separable",
                         "correlation"],
@@ -408,19 +585,21 @@ def page(out: dict, w: _Writer, rounds: list[dict] | None = None) -> str:
                          f"{a.get('least_separable', {}).get('correlation', math.nan):+.2f}"]
                         for n, a in info.items()], {1, 3}) if info else ""
     axes = "".join(f"<h2>Axis {e(n)}</h2>{w.section(f'axis {n}')}" for n in out["axes"])
+    span = (f"{s['duration_s']:.1f} s recorded, {s['analysed_s']:.1f} s of it analysed on "
+            f"{len(s['segments_s'])} segments" if s.get("segments_s")
+            else f"{s['duration_s']:.1f} s analysed")
     return f"""<!doctype html><html><head><meta charset="utf-8">
 <title>servohil diagnose: {e(os.path.basename(str(s['log'])))}</title><style>{_STYLE}</style>
 </head><body>
 <h1>diagnose {e(str(s['log']))}</h1>
-<p>Model {e(str(s['model']))}; {s['duration_s']:.1f} s analysed. The model as given leaves a
-torque residual of {b['torque_rms_mnm']:.4f} mN·m RMS and a {s['horizon_cycles']}-step
-prediction error of {b['prediction_rms_counts']:.2f} counts RMS (fit {b['fit_percent']:.1f} % of
-the increments).</p>
+<p>Model {e(str(s['model']))}; {e(span)}. The model as given leaves a torque residual of
+{b['torque_rms_mnm']:.4f} mN·m RMS and a {s['horizon_cycles']}-step prediction error of
+{counts(b['prediction_rms_counts'])} counts RMS (it predicts {b['fit_percent']:.1f} % of the
+{s['horizon_cycles']}-cycle increments).</p>
 {_rounds_html(rounds)}
 <h2>Claims</h2>{claims}
 {w.section('claims')}
-<h2>Waterfall</h2>{_table(["after", "torque residual RMS [mN·m]",
-                            "prediction error RMS [counts]"], wrows, {1, 2})}
+<h2>Waterfall</h2>{water_table}
 {w.section('waterfall')}
 <h2>What this run cannot separate or see</h2>{conf_html}{unobs_html}{info_html}
 <h2>What is left</h2><p class='note'>{e(u['note'])}</p>{left}

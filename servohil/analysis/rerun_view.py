@@ -1,8 +1,9 @@
 """`diagnose --rerun / --rerun-save FILE.rrd`: the report's series streamed to rerun.
 
 Entities per axis A: ``diagnose/A/residual_mnm/model`` and ``.../with_findings`` (the
-torque residual), ``diagnose/A/position_counts/measured`` and ``.../simulation``,
-``diagnose/A/prediction_error_counts``; ``diagnose/waterfall_mnm`` (a bar chart, static).
+torque residual), ``diagnose/A/position_counts/measured`` and ``.../reference``,
+``diagnose/A/prediction_error_counts``; ``diagnose/A/waterfall_mnm`` (the axis' torque
+residual after each round of claims, a bar chart, static).
 Timeline ``t``: seconds from the start of the log.  The stream itself (file, spawned
 viewer) is the telemetry's `rerun_view.stream`.
 """
@@ -13,6 +14,7 @@ import math
 
 import numpy as np
 
+from servohil.analysis.report import waterfall_axes
 from servohil.errors import ServohilError
 
 MAX_POINTS = 50_000
@@ -40,11 +42,14 @@ def stream(d, spawn: bool = False, save: str | None = None) -> None:
         series(f"diagnose/{name}/residual_mnm/with_findings", t, last.contexts[name].r[i] * 1e3)
         cpr = d.measurement.model.axis(name).encoder_counts / (2 * math.pi)
         series(f"diagnose/{name}/position_counts/measured", t, sig.theta[i] * cpr)
-        series(f"diagnose/{name}/position_counts/simulation", t,
-               first.figures[name]["_simulation"][i] * cpr)
+        ref = d.measurement.axes[name].reference
+        if ref is not None and ref.size == sig.n:
+            series(f"diagnose/{name}/position_counts/reference", t, ref[i] * cpr)
         ends, pred = first.figures[name]["_prediction"]
         series(f"diagnose/{name}/prediction_error_counts", sig.t[ends],
                (sig.theta[ends] - pred) * cpr)
-    rec.log("diagnose/waterfall_mnm",
-            rr.BarChart([w["torque_rms_mnm"] for w in d.waterfall()]), static=True)
+    water = waterfall_axes(d)
+    for name in d.signals:
+        rec.log(f"diagnose/{name}/waterfall_mnm",
+                rr.BarChart([w["axes"][name]["torque_rms_mnm"] for w in water]), static=True)
     rec.flush()

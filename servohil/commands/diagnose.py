@@ -1,4 +1,9 @@
-"""`servohil diagnose LOG --model FILE`: arguments, text output, --json, --write-model, --report."""
+"""`servohil diagnose LOG --model FILE`: arguments, text output, --json, --write-model, --report.
+
+``servohil diagnose DIRECTORY`` diagnoses every run directory under it (each holding a
+controller log) through the sweep engine (`servohil.sweep.logs`: the local cores, or a
+Dask cluster with ``--scheduler``) and says which effects were claimed in how many logs.
+"""
 
 from __future__ import annotations
 
@@ -30,7 +35,8 @@ _hz = _bounded(float, 0.99, 200.01, "1..200 Hz")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("log", help="a run directory or the controller's .mcap")
+    p.add_argument("log", help="a run directory or the controller's .mcap; or a directory "
+                   "of run directories: each diagnosed, and the effects claimed counted")
     p.add_argument("--model", default=None, help="the model (TOML or shipped name; default: "
                    "the model recorded in the log)")
     p.add_argument("--horizon", type=_count, default=10, help="k-step prediction horizon [cycles]")
@@ -49,6 +55,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--alpha", type=_fraction, default=None,
                    help="significance level, Bonferroni over the candidates (default 0.01)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.add_argument("--workers", type=_count, default=None,
+                   help="with a directory of runs: local worker processes (default: one per "
+                        "core)")
+    p.add_argument("--scheduler", default=None, metavar="tcp://HOST:8786",
+                   help="with a directory of runs: diagnose them on this Dask scheduler")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -76,6 +87,11 @@ def main(args: argparse.Namespace) -> int:
     from servohil.plant import machine
 
     model = machine.load(args.model) if args.model else None
+    if _is_directory_of_runs(args.log):
+        return _directory(args, model)
+    if args.workers or args.scheduler:
+        raise ServohilError("--workers and --scheduler are for a directory of run "
+                            f"directories; {args.log} is one log")
     with progress.phase(f"reading {args.log}"):
         meas = measurement_from_log(args.log, model)
     # the analysis' own bar only where the terminal shows no phase line of ours
@@ -108,6 +124,94 @@ def main(args: argparse.Namespace) -> int:
     else:
         print(text(out))
     return 0
+
+
+def _is_directory_of_runs(path: str) -> bool:
+    """A directory that is not itself a run directory (it holds no .mcap of its own)."""
+    p = Path(path)
+    return p.is_dir() and not any(f.suffix == ".mcap" for f in p.iterdir())
+
+
+def _directory(args: argparse.Namespace, model) -> int:
+    """Every run directory under ``args.log`` diagnosed; the effects claimed counted."""
+    import time
+
+    from servohil.sweep import logs
+
+    for flag, given in (("--write-model", args.write_model), ("--report", args.report),
+                        ("--rerun", args.rerun), ("--rerun-save", args.rerun_save)):
+        if given:
+            raise ServohilError(f"{flag} is for one log; {args.log} is a directory of runs "
+                                "(give one of them)")
+    paths = logs.run_logs(args.log)
+    if not paths:
+        raise ServohilError(f"{args.log}: no run directories (holding a controller.mcap) "
+                            "under it")
+    o = options(args, False)
+    fields = {k: getattr(o, k) for k in ("horizon", "iterate", "bandwidth", "min_reduction",
+                                         "alpha")}
+    t0 = time.monotonic()
+    with progress.ticker(len(paths), "logs diagnosed") as tick:
+        seen = [0]
+
+        def advance(done: int, _total: int) -> None:
+            tick(done - seen[0])
+            seen[0] = done
+
+        outcomes = logs.diagnose_all(paths, model.text if model else None, fields,
+                                     workers=args.workers, scheduler=args.scheduler,
+                                     progress=advance)
+    out = logs.claimed_counts(outcomes)
+    out["failed"] = {str(paths[i]): e for i, e in out["failed"].items()}
+    out.update(directory=str(args.log), seconds=time.monotonic() - t0,
+               where=args.scheduler or "local",
+               model=model.source if model else "the model each log recorded",
+               per_log=[_log_summary(str(p), o) for p, o in zip(paths, outcomes, strict=True)])
+    if args.json:
+        print(json.dumps(finite(out), sort_keys=True))
+    else:
+        print(directory_text(out))
+    return 0
+
+
+def _log_summary(path: str, outcome) -> dict:
+    """One log of a directory: its claims (with their values and intervals), what it could
+    not separate or observe, and what is left; or why it could not be diagnosed."""
+    if outcome.error is not None:
+        return {"log": path, "error": outcome.error}
+    d = outcome.value
+    return {"log": path, "error": None, "claims": d["claims"],
+            "findings": [f for f in d["findings"] if f["significant"]],
+            "confounded": [c["message"] for c in d["confounded"]],
+            "unobservable": [f"{u['effect']} ({u['axis']})" for u in d["unobservable"]],
+            "baseline": d["baseline"], "waterfall": d["waterfall"],
+            "unexplained": {"torque_rms_mnm": d["unexplained"]["torque_rms_mnm"],
+                            "structured": d["unexplained"]["structured"]},
+            "not_written": d["not_written"], "duration_s": d["settings"]["duration_s"]}
+
+
+def directory_text(out: dict) -> str:
+    """The text output of a directory of runs: how often each effect was claimed, then a
+    line per log."""
+    n, ok = out["logs"], out["diagnosed"]
+    lines = [f"diagnose {out['directory']}: {n} logs, {ok} diagnosed, {n - ok} failed, "
+             f"{out['seconds']:.1f} s ({out['where']}; model: {out['model']})"]
+    if out["claimed"]:
+        lines.append(f"effects claimed (in how many of the {ok} logs diagnosed):")
+        lines += [f"  {c['effect']} ({c['axis']}): {c['logs']}" for c in out["claimed"]]
+    else:
+        lines.append(f"no effect claimed in any of the {ok} logs diagnosed")
+    from servohil.analysis.report import claim_summary
+
+    lines.append("per log:")
+    for r in out["per_log"]:
+        if r["error"] is not None:
+            lines.append(f"  {r['log']}: not diagnosed: {r['error']}")
+            continue
+        claims = "; ".join(claim_summary(f) for f in r["findings"]) or "nothing claimed"
+        extra = "".join(f"; cannot separate: {c.split(';')[0]}" for c in r["confounded"])
+        lines.append(f"  {r['log']}: {claims}{extra}")
+    return "\n".join(lines)
 
 
 def information_lines(info: dict) -> list[str]:

@@ -75,30 +75,12 @@ def _bus_runner(args: argparse.Namespace):
     return run
 
 
-def _units(effect: str, key: str) -> str:
-    from servohil.plant.effects import CATALOGUE
-
-    for p in CATALOGUE[effect].params if effect in CATALOGUE else ():
-        if p.name == key.split("[")[0]:
-            return f" {p.unit}" if p.unit else ""
-    return ""
-
-
-def claim_text(c: dict) -> str:
-    """``asymmetric_friction (x) fs_neg = 26.7 N, 95 % [25.4, 28.1]``."""
-    from servohil.analysis.model_writer import claim_note
-
-    m = c["main"]
-    iv = claim_note(c, None, "").split("95 % ")
-    unit = _units(c["effect"], m["name"])
-    return (f"{c['effect']} ({c['axis']}) {m['name']} = {m['value']:.4g}{unit}"
-            + (f", 95 % {iv[1]}" if len(iv) > 1 else ""))
-
-
 def round_text(r) -> str:
+    from servohil.analysis.report import claim_summary, counts
+
     j = r.to_json()
-    axes = ", ".join(f"{n} {a['rms_error_counts']:.1f}" for n, a in j["axes"].items())
-    claims = "; ".join(claim_text(c) for c in j["findings"]) or "none"
+    axes = ", ".join(f"{n} {counts(a['rms_error_counts'])}" for n, a in j["axes"].items())
+    claims = "; ".join(claim_summary(c) for c in j["findings"]) or "none"
     return (f"round {j['round']}: {j['model']}\n  RMS tracking error [counts]: {axes}\n"
             f"  claims: {claims}")
 
