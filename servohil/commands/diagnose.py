@@ -97,7 +97,7 @@ def main(args: argparse.Namespace) -> int:
     # the analysis' own bar only where the terminal shows no phase line of ours
     long_log = meas.n * meas.ts >= LONG_LOG_S and not progress.shown()
     with progress.phase("diagnosing: compare, locate, explain"
-                        + (f", {args.iterate} rounds" if args.iterate > 1 else "")):
+                        + (f", {args.iterate} rounds" if (args.iterate or 1) > 1 else "")):
         d = diagnose(meas, options(args, long_log))
     out = d.to_json()
     if args.write_model:
