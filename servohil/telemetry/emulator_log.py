@@ -70,6 +70,15 @@ def _torque_effects(axis) -> list[tuple[str, object]]:
     return out
 
 
+def _load_kernels(plant) -> None:
+    """Load the numba kernel the writer process calls (`_truth`) before it is forked: it
+    inherits the kernel loaded instead of starting numba itself at idle priority, behind
+    the loops, which left a backlog for the emulator's exit to wait for."""
+    for axis in plant.axes.values():
+        p, tab = axis.kernel_params()
+        dynamics.friction_force(dynamics.initial_state(), p, tab)
+
+
 class EmulatorLog:
     """The recorder of `servohil emulate`; attach with `attach(emulator)`."""
 
@@ -92,6 +101,7 @@ class EmulatorLog:
         self.emulator = None
         self.params: dict[int, tuple] = {}  # node id -> (plant parameters, tables)
         self.put = self.rec.put
+        _load_kernels(plant)
         self.rec.start()
 
     def attach(self, emulator) -> None:
