@@ -43,6 +43,13 @@ def test_the_seeds_story_on_paper1_falls_tenfold_within_four_rounds(tmp_path, ca
     assert (out / "round0" / "model.toml").read_text() == machine.load("model_sym").text
     assert j["model"] == str(out / "model.toml")
     assert (out / "report" / "index.html").is_file()
+    assert j["report"] == rounds[-1]["report"] == str(out / "report")
+    for r in rounds[:-1]:  # each earlier round's report beside its model, linked from all
+        assert r["report"] == str(out / f"round{r['round']}" / "report")
+        page = (out / f"round{r['round']}" / "report" / "index.html").read_text()
+        assert f"<h1>identify {out}: round {r['round']}, " in page
+    assert "<a href='../round0/report/index.html'>0</a>" in (out / "report" / "index.html"
+                                                            ).read_text()
     for r in rounds:
         assert set(r["axes"]) == {"x", "y"}
         assert all(f["significant"] for f in r["findings"])

@@ -99,3 +99,14 @@ def test_an_effect_of_a_kind_the_file_has_is_updated_in_place(tmp_path):
                                      ([1.23456789e-4, 2.0], [1.23457e-4, 2.0]), (0.0, 0.0)])
 def test_rounded(v, want):
     assert rounded(v) == want
+
+
+def test_a_value_the_log_did_not_determine_says_so():
+    base = machine.load("model_sym")
+    loose = {**ASYM, "not_determined": ["fc_neg"], "interval_95": {"fs_neg": [26.4, 28.0]}}
+    lines = write_text(base, _found(base), [loose], LOG).splitlines()
+    fc = next(ln for ln in lines if ln.startswith("fc_neg"))
+    assert fc.endswith(f"{NOTE} asymmetric_friction (x) claimed from {LOG}, moved with "
+                       "fs_neg, not determined by the log"), fc
+    fs = next(ln for ln in lines if ln.startswith("fs_neg"))
+    assert fs.endswith("95 % [26.4, 28]"), fs

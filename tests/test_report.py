@@ -67,6 +67,8 @@ def test_numbers_and_angles():
     assert (w > -math.pi).all() and (w <= math.pi).all()
     np.testing.assert_allclose(np.cos(w), np.cos(th))
     np.testing.assert_allclose(w[:4], [0.0, 0.1, -0.1, -0.1], atol=1e-12)
+    # the motor-angle panel spans (−π, π] only for a motor that turned a revolution
+    assert report._turns(np.linspace(-1, 6, 50)) and not report._turns(np.linspace(-0.3, 0.3, 50))
 
 
 def test_parameters_in_the_units_a_reader_uses():

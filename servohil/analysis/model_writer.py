@@ -60,6 +60,9 @@ def _friction_effect(key: str) -> str:
 def claim_note(claim: dict, key: str | None, log: str) -> str:
     """Where a value came from: the claim, the log, the 95 % interval of ``key``."""
     what = f"{claim['effect']} ({claim['axis']}) claimed from {log}"
+    if key is not None and key in (claim.get("not_determined") or ()):
+        return what + f", moved with {claim.get('main', {}).get('name', 'the claim')}, not " \
+                      "determined by the log"
     lo_hi = _interval(claim, key)
     if lo_hi is not None:
         what += f", 95 % [{_num(lo_hi[0])}, {_num(lo_hi[1])}]"

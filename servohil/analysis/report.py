@@ -206,6 +206,12 @@ def _robust_xlim(ax, x: np.ndarray) -> None:
             ax.set_xlim(lo - pad, hi + pad)
 
 
+def _turns(theta: np.ndarray) -> bool:
+    """Whether the motor turned a revolution or more (its angle then fills (−π, π];
+    otherwise the panel shows the range it covered)."""
+    return bool(np.ptp(theta[np.isfinite(theta)]) >= 2 * math.pi) if theta.size else False
+
+
 def _binned(x: np.ndarray, r: np.ndarray, bins: int = BINS) -> tuple[np.ndarray, np.ndarray]:
     ok = np.isfinite(x) & np.isfinite(r)
     x, r = x[ok], r[ok]
@@ -275,7 +281,9 @@ def _claim_figures(w: _Writer, d) -> None:
             for r, c, lab in ((r0, "C0", "before the claim"), (r1, "C1", "after it")):
                 xm, rm = _binned(x[ctx0.idx], r[ctx0.idx])
                 ax.plot(xm, rm, "-o", ms=3, color=c, lw=1.5, label=f"{lab} (binned mean)")
-            if kind != "angle":
+            if kind == "angle" and _turns(sig.theta_f):
+                ax.set_xlim(-math.pi, math.pi)
+            else:
                 _robust_xlim(ax, x[ctx0.idx])
             if kind == "velocity" and f.effect == "stribeck":
                 ax.set_xscale("symlog", linthresh=max(1e-3, float(np.percentile(
@@ -401,7 +409,7 @@ def _axis_figures(w: _Writer, d) -> None:
                 if claimed:
                     ax.scatter(x, r1, s=2, alpha=0.3, label="with the claims",
                                rasterized=True)
-            if kind == "angle":
+            if kind == "angle" and _turns(sig.theta_f):
                 ax.set_xlim(-math.pi, math.pi)
             elif kind != "time":
                 _robust_xlim(ax, x)
@@ -452,8 +460,11 @@ def _axis_figures(w: _Writer, d) -> None:
                "prediction)", f"axis {name}")
 
 
-def write(d, directory: str, rounds: list[dict] | None = None) -> str:
-    """Figures and index.html of a diagnosis (``rounds``: identify's, shown first)."""
+def write(d, directory: str, rounds: list[dict] | None = None,
+          title: str | None = None) -> str:
+    """Figures and index.html of a diagnosis (``rounds``: identify's, shown first, each
+    linked to its own report where it has one; ``title``: the page's heading, by default
+    ``diagnose LOG``)."""
     try:
         os.makedirs(directory, exist_ok=True)
     except OSError as exc:
@@ -466,7 +477,7 @@ def write(d, directory: str, rounds: list[dict] | None = None) -> str:
     _waterfall(w, water, d.floors)
     _axis_figures(w, d)
     with open(os.path.join(directory, "index.html"), "w", encoding="utf-8") as f:
-        f.write(page(out, w, rounds, water))
+        f.write(page(out, w, rounds, water, title, directory))
     return directory
 
 
@@ -500,13 +511,21 @@ def _prediction(f: dict) -> str:
     return "<br>".join(parts)
 
 
-def _rounds_html(rounds: list[dict] | None) -> str:
-    """`servohil identify`'s rounds: claims and RMS tracking error per axis."""
+def _rounds_html(rounds: list[dict] | None, directory: str) -> str:
+    """`servohil identify`'s rounds: claims and RMS tracking error per axis; a round with a
+    ``report`` (its directory) links to it."""
     if not rounds:
         return ""
     e = html.escape
+
+    def cell(r: dict) -> str:
+        if not r.get("report"):
+            return str(r["round"])
+        href = os.path.relpath(os.path.join(r["report"], "index.html"), directory)
+        return f"<a href='{e(href)}'>{r['round']}</a>"
+
     names = list(rounds[0]["axes"])
-    rows = [[str(r["round"]), e(r["model"]),
+    rows = [[cell(r), e(r["model"]),
              *[counts(r['axes'][n]['rms_error_counts']) for n in names],
              e(", ".join(r["claims"]) or "none")] for r in rounds]
     return ("<h2>Identification rounds</h2><p>Each round runs the controller with the "
@@ -516,7 +535,8 @@ def _rounds_html(rounds: list[dict] | None) -> str:
 
 
 def page(out: dict, w: _Writer, rounds: list[dict] | None = None,
-         water: list[dict] | None = None) -> str:
+         water: list[dict] | None = None, title: str | None = None,
+         directory: str = ".") -> str:
     e = html.escape
     s, b = out["settings"], out["baseline"]
     claimed = [f for f in out["findings"] if f.get("significant")]
@@ -589,14 +609,14 @@ def page(out: dict, w: _Writer, rounds: list[dict] | None = None,
             f"{len(s['segments_s'])} segments" if s.get("segments_s")
             else f"{s['duration_s']:.1f} s analysed")
     return f"""<!doctype html><html><head><meta charset="utf-8">
-<title>servohil diagnose: {e(os.path.basename(str(s['log'])))}</title><style>{_STYLE}</style>
-</head><body>
-<h1>diagnose {e(str(s['log']))}</h1>
+<title>servohil {e(title or "diagnose " + os.path.basename(str(s['log'])))}</title>
+<style>{_STYLE}</style></head><body>
+<h1>{e(title or "diagnose " + str(s['log']))}</h1>
 <p>Model {e(str(s['model']))}; {e(span)}. The model as given leaves a torque residual of
 {b['torque_rms_mnm']:.4f} mN·m RMS and a {s['horizon_cycles']}-step prediction error of
 {counts(b['prediction_rms_counts'])} counts RMS (it predicts {b['fit_percent']:.1f} % of the
 {s['horizon_cycles']}-cycle increments).</p>
-{_rounds_html(rounds)}
+{_rounds_html(rounds, directory)}
 <h2>Claims</h2>{claims}
 {w.section('claims')}
 <h2>Waterfall</h2>{water_table}

@@ -8,6 +8,7 @@ Dask cluster with ``--scheduler``) and says which effects were claimed in how ma
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 from pathlib import Path
@@ -229,9 +230,21 @@ def information_lines(info: dict) -> list[str]:
         units = a.get("units", {})
         if small:
             lines.append("     smallest claimable change: " + ", ".join(
-                f"{p} {v:.3g}{' ' + units[p] if p in units else ''}"
+                _smallest(p, v, units.get(p, ""))
                 for p, v in small.items() if v is not None and math.isfinite(v)))
     return lines
+
+
+_READ = {"N m": ("mN·m", 1e3), "s": ("ms", 1e3)}  # the units a reader of torques and delays uses
+
+
+def _smallest(name: str, v: float, unit: str) -> str:
+    """``fs_neg 0.0636 N``; a knot's scale as ``scale at -0.51 mm``, a torque in mN·m."""
+    if name.startswith("scale@") and name.endswith("mm"):
+        with contextlib.suppress(ValueError):
+            name = f"scale at {float(name[6:-2]):.2f} mm"
+    shown, factor = _READ.get(unit, (unit, 1.0))
+    return f"{name} {v * factor:.3g}{' ' + shown if shown else ''}"
 
 
 def finite(x):

@@ -9,6 +9,7 @@ import subprocess
 import sys
 
 from servohil.argtypes import positive_float, positive_int
+from servohil.commands import progress
 from servohil.errors import ServohilError
 
 
@@ -102,18 +103,26 @@ def main(args: argparse.Namespace) -> int:
     runner = (offline_runner(plant, reference, args.duration) if args.in_process
               else _bus_runner(args))
 
-    def progress(r) -> None:
+    def show_round(r) -> None:
         if not args.json:
             print(round_text(r), flush=True)
 
     options = Options() if args.iterate is None else Options(iterate=args.iterate)
-    ident = identify(args.model, runner, args.out, args.rounds, options, progress)
+    ident = identify(args.model, runner, args.out, args.rounds, options, show_round)
     out = ident.to_json()
     out["fall"] = fall(ident)
     from servohil.analysis import report
 
-    out["report"] = report.write(ident.rounds[-1].diagnosis, os.path.join(args.out, "report"),
-                                 rounds=out["rounds"])
+    with progress.phase("writing the reports"):
+        # the last round's at DIR/report, the earlier ones beside their model
+        for r, row in zip(ident.rounds, out["rounds"], strict=True):
+            row["report"] = (os.path.join(args.out, "report") if r is ident.rounds[-1] else
+                             os.path.join(os.path.dirname(r.model_file), "report"))
+        for r, row in zip(ident.rounds, out["rounds"], strict=True):
+            report.write(r.diagnosis, row["report"], rounds=out["rounds"],
+                         title=f"identify {args.out}: round {r.index}, "
+                               f"its log diagnosed against {r.model_file}")
+    out["report"] = out["rounds"][-1]["report"]
     if args.json:
         from servohil.commands.diagnose import finite
 
