@@ -293,10 +293,10 @@ def status_line(board: Board, tally: Tally, axes: Sequence[str]) -> str:
     errors = ", ".join(f"{name} {r:.0f} counts ({r * board.um_per_count(i):.2f} µm)"
                        for i, (name, r) in enumerate(zip(axes, rms, strict=False)))
     pct = 100.0 * tally.missed / tally.cycles
-    line = (f"running {tally.cycles * ts:5.1f} / {board.n * ts:g} s   RMS error {errors}   "
+    line = (f"running {tally.cycles * ts:5.1f} / {board.n * ts:g} s · RMS error {errors} · "
             f"missed {tally.missed} ({pct:.2f} %)")
     if tally.worst_period_error_s > ts:
-        line += f"   worst SYNC {tally.worst_period_error_s * 1e3:.1f} ms late"
+        line += f" · a SYNC {tally.worst_period_error_s * 1e3:.1f} ms late"
     return line
 
 
@@ -340,9 +340,12 @@ class Watch:
                 text = status_line(self.board, self.tally.update(), self.axes)
         if text is not None and text != self._text:
             from rich.spinner import Spinner
+            from rich.text import Text
 
             self._text = text
-            self._live.update(Spinner("dots", text=text))
+            line = Text(text)  # one line, never wrapped: cut to the terminal's width
+            line.truncate(max(self._live.console.width - 2, 10), overflow="ellipsis")
+            self._live.update(Spinner("dots", text=line))
 
     def close(self) -> None:
         if self._live is not None:

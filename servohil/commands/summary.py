@@ -31,7 +31,7 @@ def _bus(spec: str) -> str:
                and int(ipaddress.IPv6Address(channel)) >> 80 == MULTICAST_GROUP_PREFIX)
     except (ServohilError, ValueError):
         return spec
-    return "udp_multicast (this run's own host-local group)" if own else spec
+    return "udp_multicast (its own host-local group)" if own else spec
 
 
 def _frames(counts: dict) -> str:
@@ -43,7 +43,7 @@ def _settings(s: dict) -> str:
     dobs = sorted(set(st.get("dob", {}).values()))
     return (f"{st['reference']}, {st.get('duration_s', 0):g} s, {st['clock']} clock; "
             f"model: {st.get('model', '?')}, DOB {'/'.join(dobs) or '?'}, torque "
-            f"{st.get('quantize', '?')}; bus: {_bus(s.get('bus') or st['bus'])}")
+            f"{st.get('quantize', '?')}")
 
 
 def _drives(s: dict) -> str:
@@ -82,6 +82,7 @@ def summary_text(s: dict) -> str:
     tm = s.get("timing")
     if tm:
         lines += _timing(s, tm, warnings)
+    lines.append(f"  bus: {_bus(s.get('bus') or s['settings']['bus'])}")
     if s.get("bus_load"):
         b = s["bus_load"]
         lines.append(f"  bus load {100 * b['load']:.1f} % of {b['bitrate'] / 1000:g} kbit/s "
