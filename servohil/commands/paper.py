@@ -51,8 +51,9 @@ SEED, BUS = (0, "none"), (1, "shaped")  # (delay, quantize): the seed's case, th
 CASES = {SEED: "seed: delay 0, continuous torque", BUS: "bus: delay 1, per-mille torque"}
 STYLE = {("sym", SEED): ("tab:blue", "-"), ("sym", BUS): ("tab:cyan", "--"),
          ("asym", SEED): ("tab:orange", "-"), ("asym", BUS): ("tab:brown", "--")}
-"""Colour and line per (controller, case): the bus case is drawn first, the seed's on top."""
-ORDER = (("sym", BUS), ("sym", SEED), ("asym", BUS), ("asym", SEED))
+"""Colour and line per (controller, case): the seed's case is drawn first, the bus's dashed
+line on top (the seed's continuous torque chatters into a band that would hide it)."""
+ORDER = (("sym", SEED), ("sym", BUS), ("asym", SEED), ("asym", BUS))
 
 
 def gain_figure(model: machine.Machine, path: Path) -> dict:
@@ -88,7 +89,7 @@ def _um_axis(ax, um_per_count: float) -> None:
     """A right-hand axis in µm of table travel beside one in encoder counts."""
     ax.secondary_yaxis("right", functions=(lambda c: c * um_per_count,
                                             lambda u: u / um_per_count)).set_ylabel(
-        "[µm of table travel]")
+        "error [µm of table travel]")
 
 
 def tracking_figure(runs: dict, ref: str, number: int, path: Path, um_per_count: float) -> None:
@@ -133,7 +134,7 @@ def circle_figure(runs: dict, circle: references.Circle, screw: float, path: Pat
     ref = np.linspace(0, 2 * np.pi, 361)
     for ax, dob in zip(axes, ("sym", "asym"), strict=True):
         deviations = {}
-        for case in (BUS, SEED):
+        for case in (SEED, BUS):
             x, y = runs[(dob, case)].axes["x"], runs[(dob, case)].axes["y"]
             # X = A sin ωt, Y = A (1 − cos ωt): the centre is (0, A), the radius A
             px = x.data["counts"] * 2 * np.pi / x.cpr
@@ -148,11 +149,12 @@ def circle_figure(runs: dict, circle: references.Circle, screw: float, path: Pat
             color, style = STYLE[(dob, case)]
             ax.plot(phi, d, style, color=color, lw=0.7, alpha=0.85, label=CASES[case])
         ax.set_theta_zero_location("E")
-        ax.set_rlabel_position(112.5)
-        ax.tick_params(axis="y", labelsize=8)
-        for label in ax.get_yticklabels():  # readable over the trace
-            label.set_bbox({"facecolor": "white", "alpha": 0.75, "edgecolor": "none",
-                            "pad": 0.5})
+        ticks = [r for r in ax.get_yticks() if -span <= r <= span]
+        ax.set_yticks(ticks, labels=[])  # labelled below, on a white ground over the trace
+        for r in ticks:
+            ax.text(np.deg2rad(112.5), r, f"{r:g}", fontsize=8, ha="center", va="center",
+                    zorder=5, bbox={"facecolor": "white", "alpha": 0.8, "edgecolor": "none",
+                                    "pad": 0.5})
         name = "symmetric" if dob == "sym" else "asymmetric"
         ax.set_title(f"{name} controller: radial deviation [µm]", pad=22)
         ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.06))
