@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
+from typing import Any
 
 import numpy as np
 from numba import njit
@@ -73,7 +74,7 @@ def default_dob(axis: Axis) -> str:
     return "asym" if axis.friction.asymmetric else "sym"
 
 
-def settings_for(axis: Axis, source: str, dob: str | None, **settings) -> Settings:
+def settings_for(axis: Axis, source: str, dob: str | None, **settings: Any) -> Settings:
     """Settings for one axis of a model, the DOB by default as `default_dob` chooses."""
     dob = dob or default_dob(axis)
     if dob == "asym" and not axis.friction.asymmetric:
@@ -116,7 +117,8 @@ def design(axis: Axis, settings: Settings) -> AxisDesign:
     return AxisDesign(arrays["amd"], arrays["bmd"], arrays["flq"], dob)
 
 
-def _value(a: np.ndarray):
+def _value(a: np.ndarray) -> Any:
+    """A 0-d array's Python scalar (the design's ints and floats); other arrays as they are."""
     return a.item() if a.ndim == 0 else a
 
 
@@ -134,18 +136,19 @@ def _design_arrays(axis: Axis, settings: Settings) -> dict[str, np.ndarray]:
 
 
 @njit(cache=True, inline="always")
-def _command(x, m, u0, x0, flq, r, tmax, mode, fric, out) -> float:
+def _command(x: np.ndarray, m: int, u0: np.ndarray, x0: np.ndarray, flq: np.ndarray, r: float,
+             tmax: float, mode: int, fric: np.ndarray, out: np.ndarray) -> float:
     fhat = dobmod.friction_estimate(x, mode, fric)
     c = u0[m] + flq[0] * (x[0] - x0[m, 0]) + flq[1] * (x[1] - x0[m, 1]) + r * fhat
     out[1] = fhat
     out[2] = x[0]
     out[3] = x[1]
     out[4] = x[2]
-    return min(max(c, -tmax), tmax)
+    return float(min(max(c, -tmax), tmax))
 
 
 @njit(cache=True, inline="always")
-def _quantize(c, quantum, shaped, qerr, tmax) -> float:
+def _quantize(c: float, quantum: float, shaped: bool, qerr: np.ndarray, tmax: float) -> float:
     if quantum <= 0.0:
         return c
     v = c + qerr[0] if shaped else c
@@ -158,9 +161,12 @@ def _quantize(c, quantum, shaped, qerr, tmax) -> float:
 
 
 @njit(cache=True)
-def law_step(theta, k, xhat, pend, qerr, out, u0, x0, flq, r, tmax, delay, quantum, shaped,
-             mode, gain_kind, disc_kind, fric, amd, bmd, bmgd1, bmgd2, ts, poly, grid, table,
-             ad_table, bd_table) -> float:
+def law_step(theta: float, k: int, xhat: np.ndarray, pend: np.ndarray, qerr: np.ndarray,
+             out: np.ndarray, u0: np.ndarray, x0: np.ndarray, flq: np.ndarray, r: float,
+             tmax: float, delay: int, quantum: float, shaped: bool, mode: int, gain_kind: int,
+             disc_kind: int, fric: np.ndarray, amd: np.ndarray, bmd: np.ndarray,
+             bmgd1: np.ndarray, bmgd2: np.ndarray, ts: float, poly: np.ndarray, grid: np.ndarray,
+             table: np.ndarray, ad_table: np.ndarray, bd_table: np.ndarray) -> float:
     """One cycle; returns the torque command to apply at cycle k + delay.
 
     ``out`` receives [command, F̂, θ̂, ω̂, ẑ] of the state the command was computed from.
@@ -224,7 +230,7 @@ class AxisLaw:
         self.qerr = np.zeros(1)
         self.out = np.zeros(5)
 
-    def kernel_args(self) -> tuple:
+    def kernel_args(self) -> tuple[Any, ...]:
         """Arguments of `law_step` after (θ, k, xhat, pend, qerr, out)."""
         return (self.u0, self.x0, self.flq, self.axis.screw_constant, self.axis.torque_limit,
                 self.settings.delay, self.quantum, self.settings.quantize == "shaped",

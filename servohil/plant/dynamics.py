@@ -74,13 +74,13 @@ def initial_state(theta: float = 0.0) -> np.ndarray:
 
 
 @njit(cache=True, inline="always")
-def external_torque(theta: float, p, tab) -> float:
+def external_torque(theta: float, p: np.ndarray, tab: np.ndarray) -> float:
     """Load + cogging torque at the motor [N m] (rigid axis; see `_motor_torque`)."""
-    return p[LOAD] + _cogging(theta, tab)
+    return float(p[LOAD] + _cogging(theta, tab))
 
 
 @njit(cache=True, inline="always")
-def _cogging(theta, tab):
+def _cogging(theta: float, tab: np.ndarray) -> float:
     t = 0.0
     for i in range(tab.shape[0]):
         if tab[i, 0] == TAB_COGGING:
@@ -89,7 +89,7 @@ def _cogging(theta, tab):
 
 
 @njit(cache=True, inline="always")
-def friction_scale(theta_load: float, p, tab) -> float:
+def friction_scale(theta_load: float, p: np.ndarray, tab: np.ndarray) -> float:
     """s(x): piecewise linear in table position x = R·θ, held beyond the end points."""
     x = p[R] * theta_load
     prev_x = 0.0
@@ -101,62 +101,65 @@ def friction_scale(theta_load: float, p, tab) -> float:
         xi, si = tab[i, 1], tab[i, 2]
         if not found:
             if x <= xi:
-                return si
+                return float(si)
             found = True
         elif x <= xi:
-            return prev_s + (si - prev_s) * (x - prev_x) / (xi - prev_x)
+            return float(prev_s + (si - prev_s) * (x - prev_x) / (xi - prev_x))
         prev_x, prev_s = xi, si
-    return prev_s
+    return float(prev_s)
 
 
 @njit(cache=True, inline="always")
-def _friction(omega_load, z, scale, p):
+def _friction(omega_load: float, z: float, scale: float, p: np.ndarray) -> tuple[float, float]:
     """(F, a): LuGre force of eq. (2) with g scaled by s(x), and the decay rate σ0|v|/(s·g)."""
     v = p[R] * omega_load
     a = bristle_rate_coefficient(v, p) / scale
-    return p[S0] * z + p[S1] * (v - a * z) + p[S2] * v, a
+    return float(p[S0] * z + p[S1] * (v - a * z) + p[S2] * v), a
 
 
 @njit(cache=True, inline="always")
-def _rates(theta, omega, z, torque, p, tab):
+def _rates(theta: float, omega: float, z: float, torque: float, p: np.ndarray,
+           tab: np.ndarray) -> tuple[float, float, float]:
     """(dω/dt, F, a) of the rigid axis."""
     scale = friction_scale(theta, p, tab)
     f, a = _friction(omega, z, scale, p)
-    return (p[GAIN] * torque + external_torque(theta, p, tab) - p[R] * f) / p[JT], f, a
+    return float((p[GAIN] * torque + external_torque(theta, p, tab) - p[R] * f) / p[JT]), f, a
 
 
 @njit(cache=True, inline="always")
-def accel(theta: float, omega: float, z: float, torque: float, p, cog):
+def accel(theta: float, omega: float, z: float, torque: float, p: np.ndarray,
+          cog: np.ndarray) -> tuple[float, float]:
     """(dω/dt, F): angular acceleration and friction force at a state (rigid axis)."""
     acc, f, _a = _rates(theta, omega, z, torque, p, cog)
     return acc, f
 
 
 @njit(cache=True, inline="always")
-def coupling_torque(dtheta: float, domega: float, p) -> float:
+def coupling_torque(dtheta: float, domega: float, p: np.ndarray) -> float:
     """Spring and damper between motor and table, with the backlash dead band."""
     half = 0.5 * p[BACKLASH]
     if dtheta > half:
-        return p[STIFFNESS] * (dtheta - half) + p[DAMPING] * domega
+        return float(p[STIFFNESS] * (dtheta - half) + p[DAMPING] * domega)
     if dtheta < -half:
-        return p[STIFFNESS] * (dtheta + half) + p[DAMPING] * domega
+        return float(p[STIFFNESS] * (dtheta + half) + p[DAMPING] * domega)
     return 0.0
 
 
 @njit(cache=True)
-def _two_mass_rates(thm, omm, thl, oml, z, torque, p, tab):
+def _two_mass_rates(thm: float, omm: float, thl: float, oml: float, z: float, torque: float,
+                    p: np.ndarray, tab: np.ndarray) -> tuple[float, float, float, float]:
     """(motor accel, load accel, F, a) of the two-mass axis."""
     jl = p[LOAD_SHARE] * p[JT]
     jm = p[JT] - jl
     tc = coupling_torque(thm - thl, omm - oml, p)
     f, a = _friction(oml, z, friction_scale(thl, p, tab), p)
-    acc_m = (p[GAIN] * torque + _cogging(thm, tab) - tc) / jm
-    acc_l = (tc + p[LOAD] - p[R] * f) / jl
+    acc_m = float((p[GAIN] * torque + _cogging(thm, tab) - tc) / jm)
+    acc_l = float((tc + p[LOAD] - p[R] * f) / jl)
     return acc_m, acc_l, f, a
 
 
 @njit(cache=True)
-def _command_at(state, tau):
+def _command_at(state: np.ndarray, tau: float) -> float:
     """The command acting at plant time τ: the newest one started at or before τ."""
     best_t = -np.inf
     best_u = 0.0
@@ -165,11 +168,11 @@ def _command_at(state, tau):
         if best_t < t_i <= tau:
             best_t = t_i
             best_u = state[HIST0 + 2 * i + 1]
-    return best_u if best_t > -np.inf else 0.0
+    return float(best_u) if best_t > -np.inf else 0.0
 
 
 @njit(cache=True, inline="always")
-def push_command(state, torque):
+def push_command(state: np.ndarray, torque: float) -> None:
     """Record ``torque`` as commanded from now on (the delay effect's history)."""
     head = int(state[HEAD]) % HISTORY
     state[HIST0 + 2 * head] = state[TIME]
@@ -178,7 +181,8 @@ def push_command(state, torque):
 
 
 @njit(cache=True, inline="always")
-def advance(state, torque: float, dt: float, nsub: int, p, tab) -> None:
+def advance(state: np.ndarray, torque: float, dt: float, nsub: int, p: np.ndarray,
+            tab: np.ndarray) -> None:
     """Advance ``state`` in place by dt with a new command held from now on."""
     push_command(state, torque)
     delay = p[DELAY]
@@ -226,20 +230,20 @@ def advance(state, torque: float, dt: float, nsub: int, p, tab) -> None:
 
 
 @njit(cache=True, inline="always")
-def friction_force(state, p, tab) -> float:
+def friction_force(state: np.ndarray, p: np.ndarray, tab: np.ndarray) -> float:
     """The friction force F [N] at a state (ground truth)."""
     f, _a = _friction(state[OM_L], state[Z], friction_scale(state[TH_L], p, tab), p)
     return f
 
 
 @njit(cache=True, inline="always")
-def encoder_counts(theta: float, p) -> int:
+def encoder_counts(theta: float, p: np.ndarray) -> int:
     """Multi-turn integer encoder reading: floor(θ · counts/rev / 2π)."""
-    return math.floor(theta * p[CPR] / math.tau)
+    return math.floor(theta * float(p[CPR]) / math.tau)
 
 
 @njit(cache=True, inline="always")
-def read_encoder(state, p, tab) -> int:
+def read_encoder(state: np.ndarray, p: np.ndarray, tab: np.ndarray) -> int:
     """What the motor encoder reports: its angle plus the cyclic reading error, quantised."""
     theta = state[TH]
     for i in range(tab.shape[0]):
@@ -248,7 +252,8 @@ def read_encoder(state, p, tab) -> int:
     return encoder_counts(theta, p)
 
 
-def simulate_open_loop(state0, torques, dt: float, nsub: int, p, tab) -> np.ndarray:
+def simulate_open_loop(state0: np.ndarray, torques: np.ndarray, dt: float, nsub: int,
+                       p: np.ndarray, tab: np.ndarray) -> np.ndarray:
     """[θ, ω, z] after each period for a torque sequence (tests, convergence study)."""
     state = initial_state()
     state[: len(state0)] = state0

@@ -11,30 +11,31 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 from numba import njit
 
 from servohil.plant.params import FCN, FCP, FSN, FSP, S0, S1, S2, VS
 
 
 @njit(cache=True, inline="always")
-def stribeck_g(v: float, p) -> float:
+def stribeck_g(v: float, p: np.ndarray) -> float:
     """g(v) of eq. (5); with fc_neg = fc_pos and fs_neg = fs_pos it is eq. (4).
 
     At v = 0 eq. (5) gives (Fs+ + Fs-)/2.
     """
     if v > 0.0:
-        return p[FCP] + (p[FSP] - p[FCP]) * math.exp(-v / p[VS])
+        return float(p[FCP] + (p[FSP] - p[FCP]) * math.exp(-v / p[VS]))
     if v < 0.0:
-        return p[FCN] + (p[FSN] - p[FCN]) * math.exp(v / p[VS])
-    return 0.5 * (p[FSP] + p[FSN])
+        return float(p[FCN] + (p[FSN] - p[FCN]) * math.exp(v / p[VS]))
+    return float(0.5 * (p[FSP] + p[FSN]))
 
 
 @njit(cache=True, inline="always")
-def bristle_rate_coefficient(v: float, p) -> float:
+def bristle_rate_coefficient(v: float, p: np.ndarray) -> float:
     """sigma0 |v| / g(v): the decay rate [1/s] of z in eq. (3) at velocity v."""
     if v == 0.0 or p[S0] == 0.0:
         return 0.0
-    return p[S0] * abs(v) / stribeck_g(v, p)
+    return float(p[S0] * abs(v) / stribeck_g(v, p))
 
 
 @njit(cache=True, inline="always")
@@ -52,13 +53,13 @@ def relax(z: float, v: float, a: float, h: float) -> float:
 
 
 @njit(cache=True, inline="always")
-def bristle_advance(z: float, v: float, h: float, p) -> float:
+def bristle_advance(z: float, v: float, h: float, p: np.ndarray) -> float:
     """Eq. (3), dz/dt = v − σ0|v| z / g(v), advanced exactly over h with v held."""
     return relax(z, v, bristle_rate_coefficient(v, p), h)
 
 
 @njit(cache=True, inline="always")
-def lugre_force(z: float, v: float, p) -> float:
+def lugre_force(z: float, v: float, p: np.ndarray) -> float:
     """F = sigma0 z + sigma1 dz/dt + sigma2 v, eq. (2) with dz/dt from eq. (3)."""
     dz = v - bristle_rate_coefficient(v, p) * z
-    return p[S0] * z + p[S1] * dz + p[S2] * v
+    return float(p[S0] * z + p[S1] * dz + p[S2] * v)

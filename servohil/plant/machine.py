@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import tomllib
+from collections.abc import Collection
 from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
@@ -201,7 +202,8 @@ def _table(source: str, key: str, value: Any) -> dict[str, Any]:
     return value
 
 
-def _unknown(source: str, prefix: str, table: dict[str, Any], known) -> None:
+def _unknown(source: str, prefix: str, table: dict[str, Any],
+             known: Collection[str]) -> None:
     for k in table:
         if k not in known:
             raise DescriptionError(source, f"{prefix}.{k}", "unknown key")

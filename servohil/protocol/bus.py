@@ -31,6 +31,7 @@ import ipaddress
 import secrets
 import socket
 import time
+from collections.abc import Iterable
 from pathlib import Path
 
 import can
@@ -149,7 +150,7 @@ def resolve(spec: str | None = DEFAULT_BUS_SPEC) -> dict[str, object]:
                             f"(known: {known})")
     valid = known_options(interface)
     unknown = sorted(set(options) - valid) if valid is not None else []
-    if unknown:
+    if unknown and valid is not None:
         shown = sorted(k for k in valid if not k.startswith("_"))
         raise ServohilError(f"bus spec {spec!r}: unknown key {unknown[0]!r} for {interface}"
                             f"{_did_you_mean(unknown[0], shown)}; valid: {', '.join(shown)}")
@@ -197,11 +198,11 @@ def _lean_multicast(kwargs: dict[str, object]) -> can.BusABC:
     config = dict(can.util.load_config(config=dict(kwargs)))
     del config["interface"]
     channel = config.pop("channel", None)
-    return (LeanUdpMulticastBus(**config) if channel is None  # type: ignore[arg-type]
-            else LeanUdpMulticastBus(channel, **config))  # type: ignore[arg-type]
+    return (LeanUdpMulticastBus(**config) if channel is None
+            else LeanUdpMulticastBus(channel, **config))
 
 
-def _did_you_mean(word: str, choices) -> str:
+def _did_you_mean(word: str, choices: Iterable[str]) -> str:
     close = difflib.get_close_matches(word, sorted(choices), n=1)
     return f" (did you mean {close[0]!r}?)" if close else ""
 
@@ -240,7 +241,7 @@ def known_options(interface: str) -> frozenset[str] | None:
         return None
     init = found
     args = init.args
-    keys = {a.arg for a in args.args[1:] + args.kwonlyargs}
+    keys: set[object] = {a.arg for a in args.args[1:] + args.kwonlyargs}
     kw = args.kwarg.arg if args.kwarg else None
     for node in ast.walk(init):
         if isinstance(node, ast.Call):

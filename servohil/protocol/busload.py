@@ -10,6 +10,7 @@ bits; the load of a cycle is the sum over its frames divided by bitrate × perio
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 DEFAULT_BITRATE = 1_000_000
 """CiA 301's highest bitrate, assumed when neither the bus spec nor --bitrate gives one."""
@@ -45,7 +46,7 @@ class BusLoad:
         """Fraction of the bus time the cycle's frames take."""
         return self.bits_per_cycle / (self.bitrate * self.period_s)
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         return {"load": self.load, "bits_per_cycle": self.bits_per_cycle,
                 "period_s": self.period_s, "bitrate": self.bitrate,
                 "bitrate_source": self.bitrate_source,

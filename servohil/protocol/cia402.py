@@ -1,8 +1,9 @@
 """CiA 402 power state machine: controlword in, state and statusword out. Pure functions.
 
 The drive side calls `transition` with each new controlword (and the previous one, since fault
-reset acts on the rising edge of bit 7; `next_state` when the transition number is not needed), `fault` when it detects a fault, and the `*_done`
-functions when an automatic transition completes. The master side uses the controlword
+reset acts on the rising edge of bit 7; `next_state` when the transition number is not
+needed), `fault` when it detects a fault, and the `*_done` functions when an automatic
+transition completes. The master side uses the controlword
 constants and `state_from_statusword`.
 """
 

@@ -59,31 +59,46 @@ MIN_LENGTH = UDP_HEADER + _ID + 3 + sum(len(k) + 1 for k in _FLAG_KEYS)
 def program(cob_ids: Iterable[int]) -> list[tuple[int, int, int, int]]:
     """The filter as (code, jt, jf, k) instructions."""
     p = UDP_HEADER
-    ins: list = []
+    ins: list[tuple[int, str | None, str | None, int | str] | str] = []  # and labels
 
     def op(code: int, k: int | str = 0, jt: str | None = None, jf: str | None = None) -> None:
-        ins.append([code, jt, jf, k])
+        ins.append((code, jt, jf, k))
 
-    op(_LD_LEN), op(_JGE, MIN_LENGTH, None, "accept")  # a read past the end would drop it
-    op(_LDB, p), op(_JEQ, _MAP11, None, "accept")
-    op(_LDB, p + len(udp_wire.HEAD) - 1), op(_JEQ, _FLOAT64, None, "accept")
-    op(_LDW, p + _ARB_AT), op(_JEQ, _ARB_KEY, None, "accept")
-    op(_LDB, p + _ID), op(_JGE, 0x80, "wider", None)
-    op(_ST, 0), op(_LDX_IMM, 1), op(_JA, "flags")  # fixint: the id is the byte
+    op(_LD_LEN)
+    op(_JGE, MIN_LENGTH, None, "accept")  # a read past the end would drop it
+    op(_LDB, p)
+    op(_JEQ, _MAP11, None, "accept")
+    op(_LDB, p + len(udp_wire.HEAD) - 1)
+    op(_JEQ, _FLOAT64, None, "accept")
+    op(_LDW, p + _ARB_AT)
+    op(_JEQ, _ARB_KEY, None, "accept")
+    op(_LDB, p + _ID)
+    op(_JGE, 0x80, "wider", None)
+    op(_ST, 0)  # fixint: the id is the byte
+    op(_LDX_IMM, 1)
+    op(_JA, "flags")
     ins.append("wider")
     op(_JEQ, 0xCC, None, "u16")
-    op(_LDB, p + _ID + 1), op(_ST, 0), op(_LDX_IMM, 2), op(_JA, "flags")
+    op(_LDB, p + _ID + 1)
+    op(_ST, 0)
+    op(_LDX_IMM, 2)
+    op(_JA, "flags")
     ins.append("u16")
     op(_JEQ, 0xCD, None, "accept")
-    op(_LDH, p + _ID + 1), op(_ST, 0), op(_LDX_IMM, 3)
+    op(_LDH, p + _ID + 1)
+    op(_ST, 0)
+    op(_LDX_IMM, 3)
     ins.append("flags")  # X: the id's length; then three keys, each followed by False
     at = p + _ID
-    for k in _FLAG_KEYS:
-        op(_LDB_X, at), op(_JEQ, k[0], None, "accept")
-        at += len(k)
-        op(_LDB_X, at), op(_JEQ, _FALSE, None, "accept")
+    for key in _FLAG_KEYS:
+        op(_LDB_X, at)
+        op(_JEQ, key[0], None, "accept")
+        at += len(key)
+        op(_LDB_X, at)
+        op(_JEQ, _FALSE, None, "accept")
         at += 1
-    op(_LD_MEM, 0), op(_JA, "ids")
+    op(_LD_MEM, 0)
+    op(_JA, "ids")
     ins.append("accept")
     op(_RET, ACCEPT)
     ins.append("ids")  # in blocks, so that every conditional jump stays within 255
@@ -104,13 +119,13 @@ def program(cob_ids: Iterable[int]) -> list[tuple[int, int, int, int]]:
             labels[x] = count
         else:
             count += 1
-    out = []
+    out: list[tuple[int, int, int, int]] = []
     for x in ins:
         if isinstance(x, str):
             continue
         code, jt, jf, k = x
         here = len(out)
-        if code == _JA:
+        if isinstance(k, str):  # _JA to a label
             out.append((code, 0, 0, labels[k] - here - 1))
             continue
         out.append((code, 0 if jt is None else labels[jt] - here - 1,

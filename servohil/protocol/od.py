@@ -12,6 +12,7 @@ and reason.
 
 from __future__ import annotations
 
+import builtins
 import configparser
 import math
 import re
@@ -573,7 +574,7 @@ class OdValues:
         self._values[(index, subindex)] = value
         self.unset.discard((index, subindex))
 
-    def provide(self, keys: set[Key]) -> None:
+    def provide(self, keys: builtins.set[Key]) -> None:  # `set` is a method here
         """The owner computes these entries: they always have a value."""
         self.provided |= keys
         self.unset -= keys

@@ -28,6 +28,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from dataclasses import fields as dataclass_fields
 from enum import Enum
+from typing import Any
 
 import can
 
@@ -216,10 +217,10 @@ class PdoLayout:
         object.__setattr__(self, "_struct", fast)
         object.__setattr__(self, "_keys", tuple(o.key for o in self.objects if not o.is_dummy))
 
-    def __getstate__(self) -> dict:  # the compiled struct does not pickle: it is rebuilt
+    def __getstate__(self) -> dict[str, Any]:  # the compiled struct does not pickle: it is rebuilt
         return {f.name: getattr(self, f.name) for f in dataclass_fields(self)}
 
-    def __setstate__(self, state: dict) -> None:
+    def __setstate__(self, state: dict[str, Any]) -> None:
         for name, value in state.items():
             object.__setattr__(self, name, value)
         self.__post_init__()

@@ -92,7 +92,8 @@ class SdoUpload(_Transfer):
             if command & EXPEDITED:
                 self.size_indicated = bool(command & SIZE_INDICATED)
                 size = 4 - ((command >> 2) & 0x3) if self.size_indicated else 4
-                return self._finish(response[4 : 4 + size])
+                self._finish(response[4 : 4 + size])
+                return None
             self._initiated = True
             if command & SIZE_INDICATED:
                 self._size = int.from_bytes(response[4:8], "little")
@@ -104,7 +105,8 @@ class SdoUpload(_Transfer):
         if command & NO_MORE_SEGMENTS:
             if self._size is not None and len(self._buffer) != self._size:
                 raise self._fail(AbortCode.DATA_TYPE_LENGTH_MISMATCH)
-            return self._finish(bytes(self._buffer))
+            self._finish(bytes(self._buffer))
+            return None
         if self._size is not None and len(self._buffer) > self._size:
             raise self._fail(AbortCode.DATA_TYPE_LENGTH_MISMATCH)
         return self._segment_request()
@@ -125,7 +127,6 @@ class SdoUpload(_Transfer):
     def _finish(self, data: bytes) -> None:
         self.data = bytes(data)
         self.done = True
-        return None
 
 
 class SdoDownload(_Transfer):

@@ -24,6 +24,7 @@ import select
 import socket
 import struct
 import time
+from typing import Any
 
 import can
 from can import CanProtocol
@@ -145,7 +146,7 @@ def unpack(datagram: bytes, timestamp: float) -> can.Message:
     return msg
 
 
-def receive_timestamp(ancillary: list) -> float:
+def receive_timestamp(ancillary: list[tuple[int, int, bytes]]) -> float:
     """The kernel's receive time (SO_TIMESTAMPNS) of a datagram, as python-can computes it."""
     if len(ancillary) != 1:
         raise can.CanOperationError("Only requested a single extra field but got a "
@@ -157,7 +158,7 @@ def receive_timestamp(ancillary: list) -> float:
     if nanoseconds >= 1e9:
         raise can.CanOperationError(f"Timestamp nanoseconds field was out of range: "
                                     f"{nanoseconds} not less than 1e9")
-    return seconds + nanoseconds * 1.0e-9
+    return float(seconds + nanoseconds * 1.0e-9)
 
 
 _LOG = logging.getLogger("can.bus")  # where BusABC.recv logs what it received
@@ -168,7 +169,7 @@ class LeanUdpMulticastBus(UdpMulticastBus):
     its own socket: the same frames, the same timestamps, filters and errors.  Where the
     socket has no nanosecond timestamps (not Linux) it is python-can's bus unchanged."""
 
-    def __init__(self, *args, **kwargs) -> None:
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         multicast = self._multicast
         self._socket: socket.socket = multicast._socket

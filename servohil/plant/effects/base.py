@@ -10,11 +10,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar, TypeVar
 
 import numpy as np
 
 from servohil.plant.params import TAB_COGGING, TAB_ENCODER, TAB_POSITION_FRICTION
+
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
+FrictionT = TypeVar("FrictionT", bound="DataclassInstance")  # machine.Friction (it imports us)
 
 
 @dataclass(frozen=True)
@@ -108,7 +113,7 @@ class FrictionEffect(Effect):
     def contribute(self, terms: Terms) -> None:  # acts through the friction parameters
         pass
 
-    def apply(self, friction):
+    def apply(self, friction: FrictionT) -> FrictionT:
         """The friction parameters with this effect's values set."""
         from dataclasses import replace
 

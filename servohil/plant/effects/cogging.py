@@ -5,10 +5,12 @@ TOML: ``amplitude`` [N m], ``harmonic`` [cycles per motor revolution], ``phase``
 three lists of equal length.
 """
 
+from typing import Any
+
 from servohil.plant.effects.base import Effect, Param, Terms
 
 
-def harmonics_check(values: dict) -> tuple[str, str] | None:
+def harmonics_check(values: dict[str, Any]) -> tuple[str, str] | None:
     """amplitude, harmonic and phase lists must have equal lengths."""
     n = len(values["amplitude"])
     for key in ("harmonic", "phase"):
