@@ -10,6 +10,7 @@ batch's.  For ``servohil diagnose DIRECTORY``: `run_logs(directory)` lists the l
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -43,8 +44,9 @@ def diagnose_one(task: LogTask) -> dict[str, Any]:
     return diagnose(measurement_from_log(task.path, model), Options(**task.options)).to_json()
 
 
-def diagnose_all(paths: list[str | Path], model_text: str | None = None,
-                 options: dict[str, Any] | None = None, **where) -> list[engine.Outcome]:
+def diagnose_all(paths: Sequence[str | Path], model_text: str | None = None,
+                 options: dict[str, Any] | None = None,
+                 **where: Any) -> list[engine.Outcome]:
     """Every log diagnosed; ``where``: `engine.run_all`'s workers, scheduler, progress."""
     tasks = [LogTask(str(p), model_text, dict(options or {})) for p in paths]
     return engine.run_all(diagnose_one, tasks, **where)
