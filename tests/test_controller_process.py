@@ -102,3 +102,18 @@ def test_following_error_limit_stops_the_run(glue_bus, capsys, tmp_path):
         wait_for(lambda d=d: d.nmt and d.nmt[-1] == 0x80)
         assert d.torques[-1] == 0
         assert d.controlwords[-2:] == [0x02, 0x00]
+
+
+def test_the_recorder_is_what_the_session_and_the_loop_ask_for(tmp_path):
+    """telemetry's ControllerLog implements the controller layer's recorder protocols."""
+    from servohil.controller import references
+    from servohil.controller.recorder import LoopRecorder, SessionRecorder
+
+    args = control_args("unused", "--log-dir", str(tmp_path))
+    log = control._open_log(args, machine.load(args.model), ["x", "y"],
+                            references.get(args.reference), 10)
+    try:
+        assert isinstance(log, SessionRecorder) and isinstance(log, LoopRecorder)
+        assert log.lags is False
+    finally:
+        log.close(None)

@@ -190,3 +190,21 @@ def test_an_rpdo_mapping_that_cannot_change_is_one_line_and_nothing_armed(glue_b
                               "enabled")
     assert all(d.controlwords == [] and d.written(0x1016, 1) == [] for d in drives)
     assert 0x01 not in drives[0].nmt
+
+
+def test_an_exception_in_the_loop_still_ends_in_the_whole_stop(glue_bus, monkeypatch):
+    """Whatever leaves the session (here a bug in the loop, once the drives are enabled),
+    its exit runs the stop sequence: quick stop, disable, watchdogs disarmed, NMT
+    pre-operational."""
+    network, channel = glue_bus
+    drives = [CanopenDrive(network, 1), CanopenDrive(network, 2, PDO1_INVALID)]
+
+    def broken(self, cyc):
+        raise RuntimeError("a bug in the loop")
+
+    monkeypatch.setattr(control.cyclic.Loop, "_cycles", broken)
+    with pytest.raises(RuntimeError, match="a bug in the loop"):
+        control.main(control_args(channel))
+    for d in drives:
+        assert "enabled" in d.states  # it had been enabled
+        _stopped_whole(d)

@@ -7,6 +7,8 @@ with delay = 1 cycle, then stop: zero torque and quick stop through the RPDOs, t
 statusword's confirmation, disable, the watchdogs disarmed, NMT pre-operational.
 `--dry-run` sends no NMT command and writes nothing: it reads and prints the plan.
 `--configure-only` writes the configuration, reads it back, prints it and enables nothing.
+Each phase is a method of `Session`, which owns the bus port, the recorder and the
+drives; leaving it runs the stop sequence, whatever happened.
 Exit 0 after a clean run; 1 when the run was cut short (a drive faulted or went silent);
 2 for bad input or a drive that cannot be used; 130 after SIGINT and 143 after SIGTERM
 (128 + the signal's number).
@@ -29,7 +31,7 @@ import os
 import signal
 import sys
 from collections.abc import Iterator
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -40,6 +42,7 @@ from servohil.commands.summary import summary_text
 from servohil.controller import configuration, cyclic, inspection, master, references
 from servohil.controller.busio import MasterPort
 from servohil.controller.law import TS, AxisLaw, settings_for
+from servohil.controller.recorder import SessionRecorder
 from servohil.controller.tracking import AxisRun, Run
 from servohil.errors import ServohilError
 from servohil.plant import machine
@@ -228,138 +231,249 @@ def _run(args, signals: _Signals, model, reference, names, settings, n: int,
         shown.phase("designing the observer")
     laws = [] if args.dry_run or args.configure_only else _laws(model, names, settings,
                                                                 reference, n)
-    log = bus = port = None
-    drives: list[inspection.Drive] = []
-    loop: cyclic.Loop | None = None
-    rec = None
-    load = None
-    failure: ServohilError | None = None
-    problems: list[str] = []  # met by the stop sequence: reported on the one stderr line
-    finished = ""  # "dry run" / "configure only": left before enabling, as asked
-    try:
-        log = _open_log(args, model, names, reference, n)
-        shown.phase("opening the bus")
-        bus = open_bus(args.bus)
-        port = _Port(bus, [model.axis(a).node_id for a in names], signals)
-        if log is not None:
-            log.echoes_of(port.own)
-            port.on_frame = log.frame
-            log.event(0, "start", " ".join(sys.argv[1:]))
-        shown.phase("booting drives")
-        if args.dry_run and not args.boot:
-            master.find(port, args.boot_timeout)
+    with Session(args, signals, model, names, reference, n, shown) as session:
+        try:
+            ended = _phases(session, laws)
+        except _Stop:
+            if session.port is None:  # interrupted while the bus was being opened
+                raise
+            ended = Ended(load=session.load)  # signals.first says which
+        problems = session.stop()
+        interrupted = signals.first
+        if ended.finished and interrupted is None:
+            report = _configuration_report(args, session.drives, model, ended.load,
+                                           ended.finished)
+            session.close_log(report, ended.finished)
+            _print_configuration(args, report)
+            if ended.refusal is not None:
+                raise ended.refusal
+            return 0
+        summary = _summary(args, model, reference, session.drives,
+                           dict(zip(names, settings, strict=True)), ended.rec, session.port)
+        summary.update(session.stop_summary())
+        if interrupted:
+            summary["stop_reason"] = f"interrupted by {interrupted}"
+            summary["interrupted_during"] = signals.during
+        recording = session.close_log(summary, summary.get("stop_reason") or "end")
+        if recording is not None:
+            summary["recording"] = recording
+    shown.close()
+    print(json.dumps(summary, sort_keys=True) if args.json else summary_text(summary))
+    also = f"; while stopping: {'; '.join(problems)}" if problems else ""
+    if ended.rec is not None and ended.rec.stop_reason:
+        print(f"servohil control: stopped: {ended.rec.stop_reason}{also}", file=sys.stderr)
+        return 1
+    if interrupted:
+        what = "drives stopped" if session.stopped_nodes() else "nothing was enabled"
+        print(f"servohil control: interrupted by {interrupted}; {what}{also}", file=sys.stderr)
+        return exit_code(interrupted)
+    return 0
+
+
+@dataclass
+class Ended:
+    """How the phases of a session ended, short of an error."""
+
+    finished: str = ""  # "dry run" / "configure only": left before enabling, as asked
+    load: busload.BusLoad | None = None  # the cycle's bus load, as planned or configured
+    rec: cyclic.Record | None = None  # the run's record
+    refusal: ServohilError | None = None  # the dry run's: raised once its plan is printed
+
+
+def _phases(session: Session, laws: list[AxisLaw]) -> Ended:
+    """Open, boot, inspect; the dry run ends there, --configure-only once configured; a
+    run arms, enables and runs.  A refusal or an abort raises (the session stops)."""
+    args = session.args
+    session.open()
+    session.boot()
+    load = session.inspect()
+    refusal = _refusal(args, session.drives, load)
+    if args.dry_run:
+        session.record_drives()
+        return Ended("dry run", load, refusal=refusal)
+    if refusal is not None:
+        raise refusal
+    load = session.configure()
+    if args.configure_only:
+        return Ended("configure only", load)
+    return Ended(load=load, rec=session.run(session.start(laws)))
+
+
+class Session:
+    """One controller session, owning the bus port, the recorder and the drives.
+
+    Its phases, in order: `open` (recorder, bus), `boot`, `inspect` (read and plan),
+    `configure` (by SDO, read back), `start` (watchdogs armed, NMT start: the loop that
+    enables), `run`; then `stop`, the stop sequence of every drive this session armed
+    (quick stop through the RPDOs in the loop, then disable, watchdogs disarmed, NMT
+    pre-operational, per node).  Leaving the ``with`` block runs `stop` whatever
+    happened, so no drive is left enabled or armed; an error leaving it is recorded, and
+    carries what the stop met on its one line.
+    """
+
+    def __init__(self, args, signals: _Signals, model: machine.Machine, names: list[str],
+                 reference, n: int, shown: progress.Publisher) -> None:
+        self.args, self.signals, self.model, self.names = args, signals, model, names
+        self.reference, self.n, self.shown = reference, n, shown
+        self.log: SessionRecorder | None = None
+        self.bus = None
+        self.port: _Port | None = None
+        self.drives: list[inspection.Drive] = []
+        self.load: busload.BusLoad | None = None
+        self.loop: cyclic.Loop | None = None
+        self.problems: list[str] = []  # met by the stop sequence
+        self._stopped = False
+        self._log_open = False
+
+    def __enter__(self) -> Session:
+        return self
+
+    def __exit__(self, _type, exc, _tb) -> None:
+        try:
+            problems = self.stop()
+            if isinstance(exc, ServohilError) and problems:  # one line: the error, then these
+                exc.args = (f"{exc}; while stopping: {'; '.join(problems)}",)
+            if exc is not None and self._log_open:
+                what = "interrupted" if isinstance(exc, _Stop) else f"error: {exc}"
+                self.close_log({"stop_reason": "interrupted"} if isinstance(exc, _Stop)
+                               else {"error": str(exc)}, what)
+        finally:
+            if self.bus is not None:
+                self.bus.shutdown()
+
+    # --- the phases ------------------------------------------------------------------------
+
+    def open(self) -> None:
+        """The recorder (unless --no-record), then the bus and the master's port on it."""
+        args = self.args
+        self.log = _open_log(args, self.model, self.names, self.reference, self.n)
+        self._log_open = self.log is not None
+        self.shown.phase("opening the bus")
+        self.bus = open_bus(args.bus)
+        self.port = _Port(self.bus, [self.model.axis(a).node_id for a in self.names],
+                          self.signals)
+        if self.log is not None:
+            self.log.echoes_of(self.port.own)
+            self.port.on_frame = self.log.frame
+            self.log.event(0, "start", " ".join(sys.argv[1:]))
+
+    def boot(self) -> None:
+        """NMT reset communication per node and the boot-ups (the dry run without --boot
+        only finds the drives by SDO)."""
+        self.shown.phase("booting drives")
+        if self.args.dry_run and not self.args.boot:
+            master.find(self._port, self.args.boot_timeout)
         else:
-            master.boot(port, args.boot_timeout, broadcast=args.nmt_broadcast)
-        cycle_us = 1000 if args.clock == "realtime" else 0
-        for name in names:
-            a = model.axis(name)
-            d = inspection.inspect(port, a.node_id, name, a.polarity)
+            master.boot(self._port, self.args.boot_timeout, broadcast=self.args.nmt_broadcast)
+
+    def inspect(self) -> busload.BusLoad:
+        """Each axis' drive read (identity, state, faults, units, PDOs) and its
+        configuration planned; the cycle's bus load as planned."""
+        cycle_us = 1000 if self.args.clock == "realtime" else 0
+        for name in self.names:
+            a = self.model.axis(name)
+            d = inspection.inspect(self._port, a.node_id, name, a.polarity)
             configuration.plan(d, cycle_us, HEARTBEAT_TIMEOUT_MS, a.torque_limit, a.safety)
-            drives.append(d)
-        load = _bus_load(args, drives)
-        if args.dry_run:
-            if log is not None:
-                log.drives(drives, port.nodes)
-            finished = "dry run"
-            _check_all(args, drives, load, report=True)
-            raise _Finished
-        _check_all(args, drives, load)
-        shown.phase("configuring drives")
-        for d in drives:
-            configuration.apply(port, d)
-        load = _bus_load(args, drives, configured=True)
-        port.sends_also(d.rpdo.cob_id for d in drives if d.rpdo is not None)
-        if log is not None:
-            log.echoes_of(port.own)
-            log.drives(drives, port.nodes)
-        if args.configure_only:
-            finished = "configure only"
-            raise _Finished
+            self.drives.append(d)
+        self.load = _bus_load(self.args, self.drives)
+        return self.load
+
+    def configure(self) -> busload.BusLoad:
+        """The plan written by SDO and read back (nothing armed, nothing enabled); the bus
+        load of the PDOs as the drives now hold them."""
+        self.shown.phase("configuring drives")
+        for d in self.drives:
+            configuration.apply(self._port, d)
+        self.load = _bus_load(self.args, self.drives, configured=True)
+        self._port.sends_also(d.rpdo.cob_id for d in self.drives if d.rpdo is not None)
+        if self.log is not None:
+            self.log.echoes_of(self._port.own)
+        self.record_drives()
+        return self.load
+
+    def start(self, laws: list[AxisLaw]) -> cyclic.Loop:
+        """Watchdogs armed, the master's heartbeat on, NMT start: the loop that enables
+        the drives and runs (from here on a signal only asks it to end)."""
+        port, drives = self._port, self.drives
         for d, law in zip(drives, laws, strict=True):
             law.quantum = d.torque_quantum if law.quantum else 0.0
             configuration.apply(port, d, at_start=True)
         port.heartbeat_period = HEARTBEAT_PERIOD_S
-        signals.hold()  # from the NMT start on, a signal ends the loop at its next cycle
+        self.signals.hold()
         master.start(port, [d.node_id for d in drives])
         for law in laws:
             law.reset(0.0)
         cols = [AXIS_NAMES.index(d.axis) for d in drives]
-        ref = reference.at(np.arange(n) * TS)[0][:, cols]
+        ref = self.reference.at(np.arange(self.n) * TS)[0][:, cols]
         cpr = np.array([d.counts_per_rev for d in drives], dtype=float)
-        shown.reference(ref * cpr / (2 * np.pi),
-                        [model.axis(d.axis).screw_constant * 2 * np.pi / c * 1e6
-                         for d, c in zip(drives, cpr, strict=True)])
-        shown.phase("enabling drives")
-        loop = cyclic.Loop(port, drives, laws, n, TS, args.clock == "realtime",
-                           max_missing=args.max_missing, max_ignored=args.max_ignored,
-                           log=log, reference=ref, stop_requested=signals.requested,
-                           reset_faults=args.reset_faults, alloc=shown.alloc)
-        rec = loop.run()
-    except _Finished:
-        pass
-    except _Stop:
-        pass  # signals.first says which
-    except ServohilError as exc:
-        failure = exc
-        if not finished:
-            raise
-    finally:
-        signals.hold()  # the stop sequence runs to its end
-        touched = [d for d in drives if d.armed]
-        if touched and port is not None:
-            shown.phase("stopping drives")
-            problems = master.stop(port, touched,
-                                   cycled=loop.disabled if loop is not None else set(),
-                                   silent=loop.silent if loop is not None else set())
-            if problems and failure is not None:  # one line: the failure, then these
-                failure.args = (f"{failure}; while stopping: {'; '.join(problems)}",)
-        if port is not None:
-            port.heartbeat_period = None
-        if bus is not None:
-            bus.shutdown()
-        if log is not None and (failure is not None or port is None) and not finished:
-            log.event(0, "stop", f"error: {failure}" if failure else "interrupted",
-                      port.syncs if port is not None else 0)
-            log.close({"error": str(failure)} if failure else {"stop_reason": "interrupted"})
-    interrupted = signals.first
-    if port is None:  # interrupted while the bus was being opened
-        raise _Stop(interrupted)
-    if finished and interrupted is None:
-        report = _configuration_report(args, drives, model, load, finished)
-        if log is not None:
-            log.event(0, "stop", finished, port.syncs)
-            log.close(report)
-        _print_configuration(args, report)
-        if failure is not None:
-            raise failure
-        return 0
-    summary = _summary(args, model, reference, drives, dict(zip(names, settings, strict=True)),
-                       rec, port)
-    if load is not None:
-        summary["bus_load"] = load.as_dict()
-    if loop is not None:
-        summary["stop"] = {"drives": {str(k): v for k, v in loop.stop_outcome.items()},
-                           "silent": sorted(loop.silent)}
-    summary["stopped_nodes"] = [d.node_id for d in drives if d.armed]
-    if problems:
-        summary["stop_problems"] = problems
-    if interrupted:
-        summary["stop_reason"] = f"interrupted by {interrupted}"
-        summary["interrupted_during"] = signals.during
-    if log is not None:
-        log.event(0, "stop", summary.get("stop_reason") or "end", port.syncs)
-        summary["recording"] = log.close(summary)
-    shown.close()
-    print(json.dumps(summary, sort_keys=True) if args.json else summary_text(summary))
-    also = f"; while stopping: {'; '.join(problems)}" if problems else ""
-    if rec is not None and rec.stop_reason:
-        print(f"servohil control: stopped: {rec.stop_reason}{also}", file=sys.stderr)
-        return 1
-    if interrupted:
-        what = "drives stopped" if any(d.armed for d in drives) else "nothing was enabled"
-        print(f"servohil control: interrupted by {interrupted}; {what}{also}", file=sys.stderr)
-        return exit_code(interrupted)
-    return 0
+        self.shown.reference(ref * cpr / (2 * np.pi),
+                             [self.model.axis(d.axis).screw_constant * 2 * np.pi / c * 1e6
+                              for d, c in zip(drives, cpr, strict=True)])
+        self.shown.phase("enabling drives")
+        args = self.args
+        self.loop = cyclic.Loop(port, drives, laws, self.n, TS, args.clock == "realtime",
+                                max_missing=args.max_missing, max_ignored=args.max_ignored,
+                                log=self.log, reference=ref,
+                                stop_requested=self.signals.requested,
+                                reset_faults=args.reset_faults, alloc=self.shown.alloc)
+        return self.loop
+
+    def run(self, loop: cyclic.Loop) -> cyclic.Record:
+        """The enable phase, the control cycles and the RPDO quick stop (`cyclic.Loop`)."""
+        return loop.run()
+
+    def stop(self) -> list[str]:
+        """The stop sequence of the drives armed (`master.stop`), once; the master's
+        heartbeat off.  What it met, for the one stderr line."""
+        if self._stopped:
+            return self.problems
+        self._stopped = True
+        self.signals.hold()  # the stop sequence runs to its end
+        touched = [d for d in self.drives if d.armed]
+        if touched and self.port is not None:
+            self.shown.phase("stopping drives")
+            loop = self.loop
+            self.problems = master.stop(self.port, touched,
+                                        cycled=loop.disabled if loop is not None else set(),
+                                        silent=loop.silent if loop is not None else set())
+        if self.port is not None:
+            self.port.heartbeat_period = None
+        return self.problems
+
+    # --- what it leaves ----------------------------------------------------------------------
+
+    def record_drives(self) -> None:
+        if self.log is not None:
+            self.log.drives(self.drives, self._port.nodes)
+
+    def stopped_nodes(self) -> list[int]:
+        return [d.node_id for d in self.drives if d.armed]
+
+    def stop_summary(self) -> dict:
+        """The summary's keys of the stop: bus load, per-drive outcome, problems."""
+        out: dict = {}
+        if self.load is not None:
+            out["bus_load"] = self.load.as_dict()
+        if self.loop is not None:
+            out["stop"] = {"drives": {str(k): v for k, v in self.loop.stop_outcome.items()},
+                           "silent": sorted(self.loop.silent)}
+        out["stopped_nodes"] = self.stopped_nodes()
+        if self.problems:
+            out["stop_problems"] = self.problems
+        return out
+
+    def close_log(self, summary: dict, reason: str) -> dict | None:
+        """The stop event and the summary into the recording, closed; its counts."""
+        if not self._log_open or self.log is None:
+            return None
+        self._log_open = False
+        self.log.event(0, "stop", reason, self.port.syncs if self.port is not None else 0)
+        return self.log.close(summary)
+
+    @property
+    def _port(self) -> _Port:
+        assert self.port is not None, "the session's bus is not open"
+        return self.port
 
 
 def _laws(model, names, settings, reference, n: int) -> list[AxisLaw]:
@@ -377,20 +491,20 @@ def _laws(model, names, settings, reference, n: int) -> list[AxisLaw]:
     return laws
 
 
-class _Finished(Exception):
-    """The dry run or --configure-only has done what it does; nothing is enabled."""
-
-
-def _check_all(args, drives: list[inspection.Drive], load: busload.BusLoad,
-               report: bool = False) -> None:
-    """Every refusal before anything is written: the drives' own, then the bus load.
-    With ``report`` (the dry run) the plan is still printed, the refusal after it."""
-    for d in drives:
-        inspection.check(d, args.reset_faults)
+def _refusal(args, drives: list[inspection.Drive], load: busload.BusLoad
+             ) -> ServohilError | None:
+    """The first reason not to write anything, if any: the drives' own, then the bus
+    load."""
+    try:
+        for d in drives:
+            inspection.check(d, args.reset_faults)
+    except ServohilError as exc:
+        return exc
     if load.load > busload.LOAD_LIMIT and not args.force:
-        raise ServohilError(f"{load.line()} is above {100 * busload.LOAD_LIMIT:g} %: the "
-                            "cycle would not fit reliably (a faster bus, fewer drives, or "
-                            "--force)")
+        return ServohilError(f"{load.line()} is above {100 * busload.LOAD_LIMIT:g} %: the "
+                             "cycle would not fit reliably (a faster bus, fewer drives, or "
+                             "--force)")
+    return None
 
 
 def _bitrate(args) -> tuple[int, str]:

@@ -52,6 +52,7 @@ from servohil import realtime as realtime_sched
 from servohil.controller.busio import MasterPort
 from servohil.controller.inspection import Drive
 from servohil.controller.law import AxisLaw
+from servohil.controller.recorder import LoopRecorder
 from servohil.protocol import cia402, frames
 from servohil.protocol import objects as obj
 from servohil.protocol.bus import LOCKSTEP_SPIN_S
@@ -172,7 +173,7 @@ class _Cycle:
     """The SYNC schedule and the TPDO collection shared by the enable and control phases."""
 
     def __init__(self, port: MasterPort, drives: list[Drive], ts: float, realtime: bool,
-                 log=None):
+                 log: LoopRecorder | None = None):
         self.port, self.drives, self.ts, self.realtime = port, drives, ts, realtime
         self.log = log
         self.by_cob = {d.tpdo.cob_id: i for i, d in enumerate(drives)}
@@ -181,7 +182,6 @@ class _Cycle:
         self.slot = 0
         self.wait = 0.9 * ts if realtime else LOCKSTEP_TPDO_TIMEOUT_S
         self.spin = 0.0 if realtime else LOCKSTEP_SPIN_S
-        self.recorder = getattr(log, "rec", None)  # while it lags, no polling
         self.late_tpdo = 0
         self.missed_last = False
         self._wall = self._t_sync = 0.0  # of the last SYNC sent
@@ -225,7 +225,7 @@ class _Cycle:
             left = deadline - time.perf_counter()
             if left <= 0:
                 return
-            lags = self.recorder is not None and self.recorder.lags
+            lags = self.log is not None and self.log.lags  # while it lags, no polling
             msg = self.port.recv(left, spin=0.0 if lags else self.spin)
             if msg is None:
                 return
@@ -316,8 +316,8 @@ def _enable(cyc: _Cycle, timeout: float, enabled: list[bool],
 class Loop:
     """The enable phase, ``n`` control cycles and the RPDO half of the stop.
 
-    ``log`` (a recorder with ``put`` and ``kick``) gets one small tuple per cycle and a
-    kick once the cycle's RPDOs are out.  ``stop_requested`` (e.g. a signal came) is
+    ``log`` (`LoopRecorder`) gets one small tuple per cycle and a kick once the cycle's
+    RPDOs are out.  ``stop_requested`` (e.g. a signal came) is
     asked before every cycle, the enable phase's included; when it names a reason the
     loop ends there (`Record.interrupted`).  However the loop ends (a reason, a request,
     an exception), `quick_stop` runs before `run` returns: `disabled` then names the
@@ -327,7 +327,8 @@ class Loop:
 
     def __init__(self, port: MasterPort, drives: list[Drive], laws: list[AxisLaw], n: int,
                  ts: float, realtime: bool, max_missing: int = MAX_MISSING,
-                 enable_timeout: float = 2.0, reference: np.ndarray | None = None, log=None,
+                 enable_timeout: float = 2.0, reference: np.ndarray | None = None,
+                 log: LoopRecorder | None = None,
                  stop_requested: Callable[[], str | None] = lambda: None,
                  max_ignored: int = MAX_IGNORED, reset_faults: bool = False,
                  alloc: Callable[[str, tuple[int, ...], type], np.ndarray] | None = None
@@ -345,6 +346,7 @@ class Loop:
         self.disabled: set[int] = set()  # nodes whose TPDO confirmed the stop and disable
         self.silent: set[int] = set()
         self.cyc: _Cycle | None = None
+        self._emcy_seen = 0  # EMCYs already judged
 
     def _axis(self, k: int, i: int, fields: dict | None, logged: list) -> str | None:
         """Cycle k of drive i from its TPDO (None: bridged): RPDO out; a stop reason."""
@@ -429,43 +431,56 @@ class Loop:
         return rec
 
     def _cycles(self, cyc: _Cycle) -> None:
-        rec, port, log = self.rec, self.port, self.log
-        emcy_seen = len(port.emcy)
+        """The ``n`` control cycles, until one gives a stop reason or a stop is asked."""
+        rec, port = self.rec, self.port
+        self._emcy_seen = len(port.emcy)
         port.bootups.clear()  # from here on a boot-up means a drive reset itself
         for k in range(self.n):
             if (why := self.stop_requested()) is not None:
                 rec.interrupted = why
                 break
-            failed = sum(port.send_failures.values())
-            scheduled, t_sync = cyc.send_sync()
-            rec.sync_time[k], rec.scheduled[k] = t_sync, scheduled
-            logged: list = [None] * len(self.drives)
-            compute = 0.0
-            for i, fields in cyc.each_drive():  # each axis as its TPDO is in, then bridged
-                t_rx = time.perf_counter()
-                rec.stop_reason = self._axis(k, i, fields, logged)
-                compute += time.perf_counter() - t_rx
-                if rec.stop_reason:
-                    break
-            rec.compute_s[k] = compute
-            rec.cycles = k + 1
-            if log is not None and None not in logged:
-                log.put(("cycle", k, port.syncs, t_sync, scheduled, rec.compute_s[k],
-                         tuple(logged)))
-                log.kick()
-            if rec.stop_reason is None and sum(port.send_failures.values()) > failed:
-                errors = "; ".join(port.bus_errors) or "no reason given"
-                rec.stop_reason = f"the bus refused frames ({errors})"
-            if rec.stop_reason is None and port.bootups:
-                rec.stop_reason = (f"node(s) {sorted(port.bootups)}: unexpected boot-up "
-                                   "(the drive reset itself)")
-            while rec.stop_reason is None and len(port.emcy) > emcy_seen:
-                _t, node, code = port.emcy[emcy_seen]
-                emcy_seen += 1
-                if code not in NOT_FATAL_EMCY:
-                    rec.stop_reason = f"node {node}: EMCY 0x{code:04X}"
+            rec.stop_reason = self._cycle(cyc, k)
             if rec.stop_reason:
                 break
+
+    def _cycle(self, cyc: _Cycle, k: int) -> str | None:
+        """Control cycle k: SYNC, each axis as its TPDO comes in (then the bridged ones),
+        the record; a stop reason from an axis, else from the bus."""
+        rec, port, log = self.rec, self.port, self.log
+        failed = sum(port.send_failures.values())
+        scheduled, t_sync = cyc.send_sync()
+        rec.sync_time[k], rec.scheduled[k] = t_sync, scheduled
+        logged: list = [None] * len(self.drives)
+        compute = 0.0
+        why = None
+        for i, fields in cyc.each_drive():
+            t_rx = time.perf_counter()
+            why = self._axis(k, i, fields, logged)
+            compute += time.perf_counter() - t_rx
+            if why:
+                break
+        rec.compute_s[k] = compute
+        rec.cycles = k + 1
+        if log is not None and None not in logged:
+            log.put(("cycle", k, port.syncs, t_sync, scheduled, compute, tuple(logged)))
+            log.kick()
+        return why or self._bus_events(failed)
+
+    def _bus_events(self, failed: int) -> str | None:
+        """A stop reason from the bus since the cycle began (``failed`` sends before it):
+        a refused send, a drive's boot-up, a fatal EMCY."""
+        port = self.port
+        if sum(port.send_failures.values()) > failed:
+            errors = "; ".join(port.bus_errors) or "no reason given"
+            return f"the bus refused frames ({errors})"
+        if port.bootups:
+            return f"node(s) {sorted(port.bootups)}: unexpected boot-up (the drive reset itself)"
+        while len(port.emcy) > self._emcy_seen:
+            _t, node, code = port.emcy[self._emcy_seen]
+            self._emcy_seen += 1
+            if code not in NOT_FATAL_EMCY:
+                return f"node {node}: EMCY 0x{code:04X}"
+        return None
 
 
 def run(port: MasterPort, drives: list[Drive], laws: list[AxisLaw], n: int, ts: float,

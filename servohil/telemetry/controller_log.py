@@ -43,7 +43,8 @@ CONTOUR_BATCH = 100
 
 
 class ControllerLog:
-    """The recorder of `servohil control`; hooks: `frame`, `cycle`, `event`."""
+    """The recorder of `servohil control` (a `controller.recorder.SessionRecorder`);
+    hooks: `frame`, `cycle`, `event`."""
 
     def __init__(self, path: str, run_id: str, args, model, names: list[str],
                  reference_rad: np.ndarray, time_base: TimeBase) -> None:
@@ -77,6 +78,11 @@ class ControllerLog:
         self.put = self.rec.put
         self.kick = self.rec.kick
         self.rec.start()
+
+    @property
+    def lags(self) -> bool:
+        """The writer process has fallen behind (`Recorder.lags`)."""
+        return self.rec.lags
 
     # --- set-up from the main thread ----------------------------------------------------
 

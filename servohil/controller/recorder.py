@@ -1,0 +1,53 @@
+"""What the master hands its recording to: the interface, not the recorder.
+
+The controller layer sits below telemetry, so it names the recorder it needs by a
+`typing.Protocol`; `telemetry.controller_log.ControllerLog` is the implementation.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from typing import Protocol, runtime_checkable
+
+
+@runtime_checkable
+class LoopRecorder(Protocol):
+    """The cyclic loop's side: one small tuple per cycle, events, and the writer's lag."""
+
+    @property
+    def lags(self) -> bool:
+        """The writer has fallen behind: a lockstep loop then blocks on the bus instead of
+        polling, leaving the CPU to the writer."""
+        ...
+
+    def put(self, item: tuple) -> None:
+        """One record (a cycle, a frame, an event) for the writer; never blocks."""
+        ...
+
+    def kick(self) -> None:
+        """The cycle's RPDOs are out: hand what was put to the writer now."""
+        ...
+
+    def event(self, node: int, name: str, detail: object = "", syncs: int = 0) -> None:
+        ...
+
+
+@runtime_checkable
+class SessionRecorder(LoopRecorder, Protocol):
+    """The controller session's side: the bus port's frames, the drives, the end."""
+
+    def frame(self, item: tuple) -> None:
+        """`MasterPort.on_frame`: (direction, t, syncs, can.Message)."""
+        ...
+
+    def drives(self, drives: list, node_ids: Iterable[int]) -> None:
+        """The drives as inspected and configured (scaling, PDO layouts)."""
+        ...
+
+    def echoes_of(self, cob_ids: Iterable[int]) -> None:
+        """The COB-IDs this master sends (heard back on a multicast bus: not logged)."""
+        ...
+
+    def close(self, summary: dict | None) -> dict:
+        """Finish the recording with the run's summary; the recording's own counts."""
+        ...
