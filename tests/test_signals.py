@@ -157,8 +157,14 @@ def test_a_signal_before_the_bus_is_opened(capsys, monkeypatch):
 def _when(moment: str):
     """A predicate on the frames the listener hears: the moment to send the signal."""
     enabled = itertools.count()
-    if moment == "boot":
-        return lambda m: m.arbitration_id == 0x000 and m.data[0] == 0x82
+    if moment == "boot":  # a drive's boot-up after our reset: the emulator is running too
+        reset: list[bool] = []
+
+        def booted(m) -> bool:
+            if m.arbitration_id == 0x000 and m.data[0] == 0x82:
+                reset.append(True)
+            return bool(reset) and m.arbitration_id & 0x780 == 0x700 and m.data[0] == 0x00
+        return booted
     if moment == "enable":  # the shutdown controlword, the first of the enable sequence
         return lambda m: m.arbitration_id == 0x201 and m.data[0] == 0x06
     return lambda m: (m.arbitration_id == 0x181 and m.data[0] & 0x6F == 0x27
