@@ -41,7 +41,7 @@ def test_controller_boots_enables_and_runs_against_canopen_local_nodes(glue_bus,
         assert d.torques[-1] == 0
         assert d.get(0x6060) == 10
         # heartbeat watchdog armed, disarmed at the end
-        assert d.written(0x1016, 1) == [(0x7F << 16) | 200, 0]
+        assert d.written(0x1016, 1) == [(0x7F << 16) | control.HEARTBEAT_TIMEOUT_MS["lockstep"], 0]
         assert d.state == "switch on disabled"
 
 

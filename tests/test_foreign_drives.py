@@ -147,7 +147,7 @@ def test_a_run_on_drives_that_take_their_mode_by_rpdo(glue_bus, capsys):
         wait_for(lambda d=d: d.nmt and d.nmt[-1] == 0x80)
         assert d.controlwords[-2:] == [0x02, 0x00] and d.torques[-1] == 0
         assert d.state == "switch on disabled" and d.get(0x6061) == 10
-        assert d.written(0x1016, 1) == [(0x7F << 16) | 200, 0]
+        assert d.written(0x1016, 1) == [(0x7F << 16) | control.HEARTBEAT_TIMEOUT_MS["lockstep"], 0]
 
 
 def test_a_drive_without_a_heartbeat_consumer_is_refused_at_the_dry_run(glue_bus, capsys):
@@ -192,7 +192,7 @@ def test_a_run_on_foreign_drives(glue_bus, capsys):
         assert d.nmt[0] == 0x82 and d.nmt[-1] == 0x80
         assert d.controlwords[-2:] == [0x02, 0x00] and d.torques[-1] == 0
         assert d.state == "switch on disabled"
-        assert d.written(0x1016, 1) == [(0x7F << 16) | 200, 0]
+        assert d.written(0x1016, 1) == [(0x7F << 16) | control.HEARTBEAT_TIMEOUT_MS["lockstep"], 0]
 
 
 def test_a_drive_without_cst_is_refused_at_the_dry_run_reading_only(glue_bus, capsys):

@@ -2,7 +2,7 @@
 
 Realtime arms the SYNC watchdog (0x1006 = 1000 µs, 0x2100 periods) and the heartbeat
 consumer (0x1016, 200 ms); lockstep has no SYNC period, so only the heartbeat watchdog
-can catch the loss.  A test process on the same bus listens, timestamps the last SYNC
+(1 s there) can catch the loss.  A test process on the same bus listens, timestamps the last SYNC
 and the EMCY frames, and prints the delay it measured.
 """
 
@@ -26,7 +26,7 @@ from servohil.telemetry.writer import KICK_PERIOD_S
 pytestmark = [pytest.mark.subprocess, pytest.mark.slow]
 
 _runs = itertools.count()
-HEARTBEAT_TIMEOUT_S = 0.2
+HEARTBEAT_TIMEOUT_S = 1.0  # lockstep's (realtime arms 0.2 s and the SYNC watchdog)
 SYNC_TIMEOUT_S = 20 * 1e-3  # 0x2100 default periods x 0x1006
 
 

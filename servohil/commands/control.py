@@ -53,7 +53,10 @@ from servohil.protocol.bus import open_bus, parse_bus_spec
 from servohil.telemetry.common import add_log_arguments
 
 HEARTBEAT_PERIOD_S = 0.02
-HEARTBEAT_TIMEOUT_MS = 200
+HEARTBEAT_TIMEOUT_MS = {"realtime": 200, "lockstep": 1000}
+"""The drives' watch on the master's heartbeat (0x1016).  Lockstep arms no SYNC watchdog
+(0x1006 = 0) and tolerates a loaded machine stalling either process for a few hundred
+ms; a master silent for a second there is gone."""
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -373,7 +376,8 @@ class Session:
         for name in self.names:
             a = self.model.axis(name)
             d = inspection.inspect(self._port, a.node_id, name, a.polarity)
-            configuration.plan(d, cycle_us, HEARTBEAT_TIMEOUT_MS, a.torque_limit, a.safety)
+            configuration.plan(d, cycle_us, HEARTBEAT_TIMEOUT_MS[self.args.clock], a.torque_limit,
+                               a.safety)
             self.drives.append(d)
         self.load = _bus_load(self.args, self.drives)
         return self.load

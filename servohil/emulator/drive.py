@@ -486,13 +486,22 @@ class DriveNode:
         if self.nmt.state is None:
             return self._take()
         self.heartbeat.poll(now)
-        if self.consumer.expired(now):
-            self._timeout("heartbeat", now)
         w = self.watchdogs
-        if now >= w.sync_deadline(self._watchdog_armed()):
-            self._timeout("sync", now)
-        if w.rpdo_last and self._watchdog_armed() and w.rpdos_overdue(now):
-            self._timeout("rpdo", now)
+        due = [(self.consumer.deadline(), "heartbeat"),
+               (w.sync_deadline(self._watchdog_armed()), "sync")]
+        if w.rpdo_last and self._watchdog_armed():
+            due.append((w.rpdo_deadline(), "rpdo"))
+        for when, cause in sorted(due):  # a process woken late names the first to expire
+            if when > now:
+                break
+            if cause == "heartbeat":
+                if self.consumer.expired(now):
+                    self._timeout("heartbeat", now)
+            elif cause == "sync":
+                if now >= w.sync_deadline(self._watchdog_armed()):
+                    self._timeout("sync", now)
+            elif self._watchdog_armed() and w.rpdos_overdue(now):
+                self._timeout("rpdo", now)
         self.device.poll(now)
         self._events_changed(now)
         return self._take()
