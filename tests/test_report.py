@@ -99,3 +99,5 @@ def test_parameters_in_the_units_a_reader_uses():
     assert report.parameters(delay) == "delay = 4.85 ± 0.12 ms"
     assert report.counts(36496.2) == "36\u2009496" and report.counts(0.68712) == "0.687"
     assert report.counts(1.0) == "1.00" and report.counts(None) == "?"
+    assert report.number(-0.2, 12.0) == "0" and report.number(-0.004, 0.3) == "0.00"
+    assert report.number(-0.2, 0.1) == "-0.20"

@@ -40,6 +40,8 @@ _LABELS = {"velocity": "motor velocity [rad/s]", "need": "torque the model needs
            "acceleration": "motor acceleration [rad/s²]",
            "angle": "motor angle, wrapped to (−π, π] [rad]", "position": "table position [mm]",
            "torque_rate": "rate of the torque [N·m/s]", "time": "time [s]"}
+_NEAR_REST = {"stribeck", "asymmetric_friction"}  # velocity on a symlog axis: they live
+# at a creep or a breakaway close to rest
 _BY_DIRECTION = {"position_friction"}  # residuals shown times the direction of motion
 _FRICTION_UNITS = {"sigma0": "N/m", "sigma1": "N s/m", "sigma2": "N s/m", "fc_pos": "N",
                    "fs_pos": "N", "fc_neg": "N", "fs_neg": "N", "vs": "m/s"}
@@ -101,8 +103,13 @@ def number(v: float, sigma: float | None = None) -> str:
     if sigma is not None and math.isfinite(sigma) and sigma > 0:
         digits = max(0, 1 - math.floor(math.log10(sigma)))
         if abs(v) < 1e5 and digits <= 8:
-            return f"{v:.{digits}f}"
-    return f"{v:.4g}"
+            return _no_minus_zero(f"{v:.{digits}f}")
+    return _no_minus_zero(f"{v:.4g}")
+
+
+def _no_minus_zero(text: str) -> str:
+    """``-0`` or ``-0.00`` (a small negative value rounded away) shown as ``0``."""
+    return text[1:] if text.startswith("-") and not text.strip("-0.") else text
 
 
 def counts(v: float | None) -> str:
@@ -285,7 +292,7 @@ def _claim_figures(w: _Writer, d) -> None:
                 ax.set_xlim(-math.pi, math.pi)
             else:
                 _robust_xlim(ax, x[ctx0.idx])
-            if kind == "velocity" and f.effect == "stribeck":
+            if kind == "velocity" and f.effect in _NEAR_REST:
                 ax.set_xscale("symlog", linthresh=max(1e-3, float(np.percentile(
                     np.abs(x[ctx0.idx]), 5))))
             ax.axhline(0, color="0.5", lw=0.6)
@@ -327,7 +334,8 @@ def _waterfall(w: _Writer, water: list[dict], floors: dict[str, float]) -> None:
         for j, name in enumerate(names):
             vals = [x["axes"][name][key] for x in water]
             worse = [False] + [b > a * 1.005 for a, b in itertools.pairwise(vals)]
-            ax.plot(range(len(vals)), vals, "-o", color=f"C{j}", label=f"axis {name}")
+            ax.plot(range(len(vals)), vals, "-o", color=f"C{j}", label=f"axis {name}",
+                    ms=9 - 3 * min(j, 2), lw=2.5 - 0.8 * min(j, 2), zorder=2 + j)
             for i, (x, v, bad) in enumerate(zip(water, vals, worse, strict=True)):
                 if bad:
                     ax.plot(i, v, "o", ms=9, mfc="none", mec="C3", mew=2)
@@ -511,6 +519,16 @@ def _prediction(f: dict) -> str:
     return "<br>".join(parts)
 
 
+def _fit(percent: float, horizon: int) -> str:
+    """The fit of the k-step prediction in words: a negative one is worse than none."""
+    if not math.isfinite(percent):
+        return "no fit figure"
+    if percent < 0:
+        return (f"worse than predicting no motion at all: a fit of {percent:.0f} % of the "
+                f"{horizon}-cycle increments")
+    return f"it predicts {percent:.1f} % of the {horizon}-cycle increments"
+
+
 def _rounds_html(rounds: list[dict] | None, directory: str) -> str:
     """`servohil identify`'s rounds: claims and RMS tracking error per axis; a round with a
     ``report`` (its directory) links to it."""
@@ -614,8 +632,7 @@ def page(out: dict, w: _Writer, rounds: list[dict] | None = None,
 <h1>{e(title or "diagnose " + str(s['log']))}</h1>
 <p>Model {e(str(s['model']))}; {e(span)}. The model as given leaves a torque residual of
 {b['torque_rms_mnm']:.4f} mN·m RMS and a {s['horizon_cycles']}-step prediction error of
-{counts(b['prediction_rms_counts'])} counts RMS (it predicts {b['fit_percent']:.1f} % of the
-{s['horizon_cycles']}-cycle increments).</p>
+{counts(b['prediction_rms_counts'])} counts RMS ({_fit(b['fit_percent'], s['horizon_cycles'])}).</p>
 {_rounds_html(rounds, directory)}
 <h2>Claims</h2>{claims}
 {w.section('claims')}
