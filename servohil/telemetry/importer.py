@@ -207,41 +207,48 @@ def _sdo_rated(msgs: list, node: int) -> int | None:
     return None
 
 
-def from_frames(msgs: list, pdos: list[Pdo], nodes: dict[str, int], model,
-                source: str, dictionary: od.ObjectDictionary | None = None) -> Imported:
-    """The control cycles of a frame log (see the module's docstring)."""
-    by_cob = {p.cob_id: p for p in pdos}
-    pos_pdo, torque_pdo, sw_pdo = {}, {}, {}
+@dataclass
+class _Roles:
+    """Per axis, the COB-IDs of the PDOs carrying what the import needs."""
+
+    position: dict[str, int] = field(default_factory=dict)  # TPDO with 0x6064
+    statusword: dict[str, int] = field(default_factory=dict)  # TPDO with 0x6041
+    torque: dict[str, int] = field(default_factory=dict)  # RPDO with 0x6071
+
+
+def _roles(pdos: list[Pdo], nodes: dict[str, int], source: str) -> _Roles:
+    r = _Roles()
     for name, node in nodes.items():
         for p in pdos:
-            keys = p.keys
             if p.node != node:
                 continue
-            if p.tpdo and obj.POSITION_ACTUAL in keys:
-                pos_pdo[name] = p.cob_id
-            if p.tpdo and obj.STATUSWORD in keys:
-                sw_pdo[name] = p.cob_id
-            if not p.tpdo and obj.TARGET_TORQUE in keys:
-                torque_pdo[name] = p.cob_id
-        for what, table, key in (("TPDO with the position actual 0x6064", pos_pdo, "TPDO"),
-                                 ("RPDO with the target torque 0x6071", torque_pdo, "RPDO")):
+            if p.tpdo and obj.POSITION_ACTUAL in p.keys:
+                r.position[name] = p.cob_id
+            if p.tpdo and obj.STATUSWORD in p.keys:
+                r.statusword[name] = p.cob_id
+            if not p.tpdo and obj.TARGET_TORQUE in p.keys:
+                r.torque[name] = p.cob_id
+        for what, table, key in (("TPDO with the position actual 0x6064", r.position, "TPDO"),
+                                 ("RPDO with the target torque 0x6071", r.torque, "RPDO")):
             if name not in table:
                 raise ImportFailed(f"{source}: axis {name} (node {node}): no {what} in the "
                                    f"PDO mapping given ({key}s known: "
                                    f"{_cobs(pdos, key == 'TPDO') or 'none'})")
-    cycles: list[dict] = []  # per SYNC: {cob: decoded}, its time, its index
-    syncs = 0
-    counts = {"frames": len(msgs), "syncs": 0, "pdo_short": 0, "pdo_duplicate": 0,
-              "pdo_before_first_sync": 0}
+    return r
+
+
+def _sync_cycles(msgs: list, pdos: list[Pdo], counts: dict, source: str) -> list[dict]:
+    """Per SYNC: its time, its index and the PDOs that followed it, decoded by COB-ID."""
+    by_cob = {p.cob_id: p for p in pdos}
+    cycles: list[dict] = []
     cur = None
     for m in msgs:
         if m.is_error_frame or m.is_remote_frame or m.is_extended_id:
             continue
         cob = m.arbitration_id
         if cob == frames.SYNC_COB_ID:
-            cur = {"t": float(m.timestamp), "index": syncs, "pdo": {}}
+            cur = {"t": float(m.timestamp), "index": len(cycles), "pdo": {}}
             cycles.append(cur)
-            syncs += 1
             continue
         p = by_cob.get(cob)
         if p is None:
@@ -256,78 +263,103 @@ def from_frames(msgs: list, pdos: list[Pdo], nodes: dict[str, int], model,
             counts["pdo_duplicate"] += 1
         else:
             cur["pdo"][cob] = vals
-    counts["syncs"] = syncs
-    if not syncs:
+    counts["syncs"] = len(cycles)
+    if not cycles:
         raise ImportFailed(f"{source}: no SYNC (COB-ID 0x080) in the log: not a synchronous "
                            "PDO run")
+    return cycles
 
-    def control(c) -> bool:
-        """Every drive's RPDO followed this SYNC commanding Enable Operation, and its TPDO
-        said Operation Enabled."""
-        for name in nodes:
-            rpdo = c["pdo"].get(torque_pdo[name])
-            if rpdo is None:
-                return False
-            cw = rpdo.get(obj.CONTROLWORD)
-            if cw is not None and cia402.decode_command(cw, cw) \
-                    is not cia402.Command.ENABLE_OPERATION:
-                return False
-            if name in sw_pdo:
-                sw = c["pdo"].get(sw_pdo[name], {}).get(obj.STATUSWORD)
-                if sw is None or cia402.state_from_statusword(sw) \
-                        is not cia402.State.OPERATION_ENABLED:
-                    return False
-        return True
 
-    ctl = [i for i, c in enumerate(cycles) if control(c)]
-    if len(ctl) < 2:
-        raise ImportFailed(f"{source}: {syncs} SYNCs but {len(ctl)} control cycles (every "
-                           "drive in Operation Enabled with an RPDO after the SYNC): not a "
-                           "torque-mode run, or the PDO mapping does not match the log")
-    span = cycles[ctl[0]:ctl[-1] + 1]
-    n = len(span)
-    t = np.array([c["t"] for c in span])
+def _is_control(c: dict, roles: _Roles) -> bool:
+    """Every drive's RPDO followed this SYNC commanding Enable Operation, and its TPDO said
+    Operation Enabled (where the controlword and statusword are mapped)."""
+    for name, cob in roles.torque.items():
+        rpdo = c["pdo"].get(cob)
+        if rpdo is None:
+            return False
+        cw = rpdo.get(obj.CONTROLWORD)
+        if cw is not None and cia402.decode_command(cw, cw) \
+                is not cia402.Command.ENABLE_OPERATION:
+            return False
+        if name in roles.statusword:
+            sw = c["pdo"].get(roles.statusword[name], {}).get(obj.STATUSWORD)
+            if sw is None or cia402.state_from_statusword(sw) \
+                    is not cia402.State.OPERATION_ENABLED:
+                return False
+    return True
+
+
+def _period(t: np.ndarray, source: str) -> float:
     diffs = np.diff(t)
     period = float(np.median(diffs)) if diffs.size else 0.0
     if not (math.isfinite(period) and period > 0):
         raise ImportFailed(f"{source}: the SYNCs' timestamps do not increase: cannot tell "
                            "the cycle period")
-    period = round(period * 1e6) * 1e-6  # the logs' timestamps are µs at best
+    return round(period * 1e6) * 1e-6  # the logs' timestamps are µs at best
+
+
+def _axis_cycles(span: list[dict], name: str, roles: _Roles) -> AxisCycles:
+    """One axis over the control cycles; a cycle without its RPDO holds the last torque."""
+    n = len(span)
+    a = AxisCycles(np.zeros(n, np.int64), np.zeros(n, bool), np.zeros(n, np.int64),
+                   np.zeros(n, np.int64))
+    last = 0
+    for i, c in enumerate(span):
+        pos = c["pdo"].get(roles.position[name])
+        if pos is not None:
+            a.counts[i] = pos[obj.POSITION_ACTUAL]
+            a.measured[i] = True
+        sw = c["pdo"].get(roles.statusword.get(name, -1), {}).get(obj.STATUSWORD)
+        if sw is not None:
+            a.statusword[i] = sw
+        rp = c["pdo"].get(roles.torque[name])
+        if rp is not None:
+            last = rp[obj.TARGET_TORQUE]
+        a.permille[i] = last
+    return a
+
+
+def _rated(msgs: list, node: int, name: str, model, dictionary: od.ObjectDictionary | None,
+           source: str) -> tuple[int, str]:
+    """0x6076 [mN m] and where it came from: the log's SDO answer, the EDS, the model."""
+    rated, where = _sdo_rated(msgs, node), "the drive's SDO answer in the log"
+    if rated is None and dictionary is not None:
+        rated, where = rated_torque(dictionary, node), dictionary.source
+    if rated is None:
+        rated, where = scaling.object_6076(model.axis(name).rated_torque), model.source
+    if rated <= 0:
+        raise ImportFailed(f"{source}: axis {name}: rated torque 0x6076 = {rated} mN m "
+                           f"(from {where})")
+    return rated, where
+
+
+def from_frames(msgs: list, pdos: list[Pdo], nodes: dict[str, int], model,
+                source: str, dictionary: od.ObjectDictionary | None = None) -> Imported:
+    """The control cycles of a frame log (see the module's docstring)."""
+    roles = _roles(pdos, nodes, source)
+    counts: dict = {"frames": len(msgs), "syncs": 0, "pdo_short": 0, "pdo_duplicate": 0,
+                    "pdo_before_first_sync": 0}
+    cycles = _sync_cycles(msgs, pdos, counts, source)
+    ctl = [i for i, c in enumerate(cycles) if _is_control(c, roles)]
+    if len(ctl) < 2:
+        raise ImportFailed(f"{source}: {len(cycles)} SYNCs but {len(ctl)} control cycles "
+                           "(every drive in Operation Enabled with an RPDO after the SYNC): "
+                           "not a torque-mode run, or the PDO mapping does not match the log")
+    span = cycles[ctl[0]:ctl[-1] + 1]
+    t = np.array([c["t"] for c in span])
     axes, quantum = {}, {}
     for name, node in nodes.items():
-        a = AxisCycles(np.zeros(n, np.int64), np.zeros(n, bool), np.zeros(n, np.int64),
-                       np.zeros(n, np.int64))
-        last = 0
-        for i, c in enumerate(span):
-            pos = c["pdo"].get(pos_pdo[name])
-            if pos is not None:
-                a.counts[i] = pos[obj.POSITION_ACTUAL]
-                a.measured[i] = True
-            sw = c["pdo"].get(sw_pdo.get(name, -1), {}).get(obj.STATUSWORD)
-            if sw is not None:
-                a.statusword[i] = sw
-            rp = c["pdo"].get(torque_pdo[name])
-            if rp is not None:
-                last = rp[obj.TARGET_TORQUE]
-            a.permille[i] = last
-        axes[name] = a
-        rated = _sdo_rated(msgs, node)
-        where = "the drive's SDO answer in the log"
-        if rated is None and dictionary is not None:
-            rated, where = rated_torque(dictionary, node), dictionary.source
-        if rated is None:
-            rated, where = scaling.object_6076(model.axis(name).rated_torque), model.source
-        if rated <= 0:
-            raise ImportFailed(f"{source}: axis {name}: rated torque 0x6076 = {rated} mN m "
-                               f"(from {where})")
+        axes[name] = a = _axis_cycles(span, name, roles)
+        rated, where = _rated(msgs, node, name, model, dictionary, source)
         quantum[name] = scaling.quantum_nm(scaling.rated_torque_nm(rated))
         counts[f"rated_torque_mnm_{name}"] = rated
         counts[f"rated_torque_from_{name}"] = where
         counts[f"not_measured_{name}"] = int((~a.measured).sum())
-        counts[f"rpdo_missing_{name}"] = sum(torque_pdo[name] not in c["pdo"] for c in span)
-    counts.update(cycles=n, first_sync=int(span[0]["index"]), last_sync=int(span[-1]["index"]))
-    return Imported(axes, np.array([c["index"] for c in span]), t, period, quantum, counts,
-                    list(msgs))
+        counts[f"rpdo_missing_{name}"] = sum(roles.torque[name] not in c["pdo"] for c in span)
+    counts.update(cycles=len(span), first_sync=int(span[0]["index"]),
+                  last_sync=int(span[-1]["index"]))
+    return Imported(axes, np.array([c["index"] for c in span]), t, _period(t, source), quantum,
+                    counts, list(msgs))
 
 
 def _cobs(pdos: list[Pdo], tpdo: bool) -> str:
