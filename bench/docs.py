@@ -31,12 +31,16 @@ BENCHES: dict[str, list[str]] = {
     "recording": [],
     "host_tick": [],
     "stop_time": [],
+    "crash_loss": [],
     "diagnose": [],
     "battery": [],
     "calibration": [],
-    "soak": ["--max-missing", "100", "--timeout-periods", "200"],
+    "soak": ["--duration", "180", "--max-missing", "100", "--timeout-periods", "200"],
 }
 """Each bench and the arguments its section is measured with, in the document's order."""
+PLAIN = {"host_tick": "Host tick", "crash_loss": "Crash-safe recording under load",
+         "soak": "Soak"}
+"""Benches that print text only: their section is their output as printed, titled."""
 
 HEADER = """# Benchmarks
 
@@ -77,12 +81,17 @@ def sections(text: str) -> dict[str, str]:
 
 def run(name: str, extra: list[str]) -> str:
     header = stamp()
-    cmd = [sys.executable, str(BENCH / f"{name}.py"), "--markdown", *BENCHES[name], *extra]
+    flag = [] if name in PLAIN else ["--markdown"]
+    cmd = [sys.executable, str(BENCH / f"{name}.py"), *flag, *BENCHES[name], *extra]
     r = subprocess.run(cmd, capture_output=True, text=True)
     if r.returncode != 0:
         tail = (r.stderr.strip().splitlines() or ["no output"])[-1]
         raise SystemExit(f"bench/docs.py: {name}.py failed (exit {r.returncode}): {tail}")
     body = r.stdout.strip()
+    if name in PLAIN:
+        text = "\n".join(line for line in body.splitlines() if not line.startswith("{"))
+        return (f"## {PLAIN[name]}\n\n{header}\n`bench/{name}.py {' '.join(BENCHES[name])}`"
+                f" printed:\n\n```\n{text}\n```\n")
     first, _, rest = body.partition("\n")
     return f"{first}\n\n{header}\n{rest}\n"
 
@@ -95,7 +104,8 @@ def main() -> int:
     args = ap.parse_args()
     if args.list:
         for name, a in BENCHES.items():
-            print(f"{name}: bench/{name}.py --markdown {' '.join(a)}")
+            flag = "" if name in PLAIN else "--markdown "
+            print(f"{name}: bench/{name}.py {flag}{' '.join(a)}")
         return 0
     old = sections(DOC.read_text()) if DOC.exists() else {}
     chosen = args.only or [n for n in BENCHES if (BENCH / f"{n}.py").exists()]
