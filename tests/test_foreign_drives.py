@@ -48,13 +48,18 @@ def _cia301_order(writes, comm: int, cob: int, entries: list[int], valid: bool) 
                                          ((comm, 1), cob)]
 
 
-def test_configure_only_sets_up_a_drive_with_invalid_pdos_and_types_255(glue_bus, capsys):
+def _configured(glue_bus, capsys, eds) -> tuple[list[CanopenDrive], dict]:
+    """Nodes 1 and 2 of ``eds`` after `control --configure-only`, and its JSON report."""
     network, channel = glue_bus
-    drives = [CanopenDrive(network, n, PDO1_INVALID) for n in (1, 2)]
+    drives = [CanopenDrive(network, n, eds) for n in (1, 2)]
     rc = control.main(control_args(channel, "--configure-only"))
     out = capsys.readouterr()
     assert rc == 0, out.err
-    report = json.loads(out.out)
+    return drives, json.loads(out.out)
+
+
+def test_configure_only_sets_up_a_drive_with_invalid_pdos_and_types_255(glue_bus, capsys):
+    drives, report = _configured(glue_bus, capsys, PDO1_INVALID)
     assert report["configure_only"] is True
     for d, found in zip(drives, report["drives"], strict=True):
         n = d.id
@@ -81,12 +86,7 @@ def test_configure_only_sets_up_a_drive_with_invalid_pdos_and_types_255(glue_bus
 
 
 def test_configure_only_maps_what_a_geared_inverted_drive_can(glue_bus, capsys):
-    network, channel = glue_bus
-    drives = [CanopenDrive(network, n, GEAR_POLARITY) for n in (1, 2)]
-    rc = control.main(control_args(channel, "--configure-only"))
-    out = capsys.readouterr()
-    assert rc == 0, out.err
-    report = json.loads(out.out)
+    drives, report = _configured(glue_bus, capsys, GEAR_POLARITY)
     for d, found in zip(drives, report["drives"], strict=True):
         # 0x6077 cannot be mapped on this drive: left out, the rest mapped
         assert [d.get(0x1A00, s) for s in range(3)] == [2, 0x6041_0010, 0x6064_0020]
@@ -111,12 +111,7 @@ def test_configure_only_remaps_a_drive_that_takes_its_mode_by_rpdo(glue_bus, cap
     """RPDO1 and TPDO1 valid at type 255 (RPDO1 carrying 0x6060), TPDO2 valid at 254, a
     2.39 N m motor, no 0x60C2, one 0x1016 entry: both PDO1 disabled first, then CiA 301's
     order; the mode by SDO; TPDO2 disabled; 0x6072 in per mille of this motor."""
-    network, channel = glue_bus
-    drives = [CanopenDrive(network, n, MODE_IN_RPDO) for n in (1, 2)]
-    rc = control.main(control_args(channel, "--configure-only"))
-    out = capsys.readouterr()
-    assert rc == 0, out.err
-    report = json.loads(out.out)
+    drives, report = _configured(glue_bus, capsys, MODE_IN_RPDO)
     for d, found in zip(drives, report["drives"], strict=True):
         n = d.id
         assert [d.get(0x1600, s) for s in range(3)] == [2, 0x6040_0010, 0x6071_0010]
