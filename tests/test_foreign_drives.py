@@ -33,9 +33,10 @@ def _pdo_writes(d: CanopenDrive, comm: int) -> list[tuple[tuple[int, int], int]]
     return out
 
 
-def _cia301_order(writes, comm: int, cob: int, entries: list[int], valid: bool) -> None:
+def _cia301_order(writes, comm: int, cob: int, entries: list[int], valid: bool,
+                  timers: tuple[int, ...] = ()) -> None:
     """disable (bit 31: for a PDO found valid), count 0, the entries in order, the count,
-    transmission type, enable."""
+    transmission type, the ``timers`` (sub-indices) zeroed, enable."""
     mapping = comm + 0x200
     if valid:
         assert writes[0][0] == (comm, 1) and writes[0][1] >> 31 == 1, writes
@@ -45,6 +46,7 @@ def _cia301_order(writes, comm: int, cob: int, entries: list[int], valid: bool) 
     assert [v for k, v in writes[1:1 + len(entries)]] == entries
     assert keys[1:1 + len(entries)] == [(mapping, s) for s in range(1, len(entries) + 1)]
     assert writes[1 + len(entries):] == [((mapping, 0), len(entries)), ((comm, 2), 1),
+                                         *[((comm, sub), 0) for sub in timers],
                                          ((comm, 1), cob)]
 
 
@@ -108,9 +110,10 @@ def test_configure_only_maps_what_a_geared_inverted_drive_can(glue_bus, capsys):
 
 
 def test_configure_only_remaps_a_drive_that_takes_its_mode_by_rpdo(glue_bus, capsys):
-    """RPDO1 and TPDO1 valid at type 255 (RPDO1 carrying 0x6060), TPDO2 valid at 254, a
-    2.39 N m motor, no 0x60C2, one 0x1016 entry: both PDO1 disabled first, then CiA 301's
-    order; the mode by SDO; TPDO2 disabled; 0x6072 in per mille of this motor."""
+    """RPDO1 and TPDO1 valid at type 255 (RPDO1 carrying 0x6060, TPDO1 with an inhibit
+    time), TPDO2 valid at 254, a 2.39 N m motor, no 0x60C2, one 0x1016 entry: both PDO1
+    disabled first, then CiA 301's order, the inhibit time zeroed while TPDO1 is invalid;
+    the mode by SDO; TPDO2 disabled; 0x6072 in per mille of this motor."""
     drives, report = _configured(glue_bus, capsys, MODE_IN_RPDO)
     for d, found in zip(drives, report["drives"], strict=True):
         n = d.id
@@ -125,7 +128,8 @@ def test_configure_only_remaps_a_drive_that_takes_its_mode_by_rpdo(glue_bus, cap
         _cia301_order(_pdo_writes(d, 0x1400), 0x1400, 0x200 + n, [0x6040_0010, 0x6071_0010],
                       valid=True)
         _cia301_order(_pdo_writes(d, 0x1800), 0x1800, 0x180 + n,
-                      [0x6041_0010, 0x6064_0020, 0x6077_0010], valid=True)
+                      [0x6041_0010, 0x6064_0020, 0x6077_0010], valid=True, timers=(3,))
+        assert d.get(0x1800, 3) == 0  # its 1 ms inhibit time, on a synchronous TPDO
         assert d.controlwords == [] and d.written(0x1016, 1) == [] and 0x01 not in d.nmt
         assert found["counts_per_rev"] == 10_000 and found["rated_torque_mNm"] == 2390
         assert found["identity"][3] == "0x00012345"

@@ -2,10 +2,11 @@
 
 `plan` turns what `inspection` found into the writes, in CiA 301's order for each PDO
 (disable by COB-ID bit 31, mapping count 0, the entries, the count, the transmission
-type, enable), then the other TPDOs that would load the bus disabled, 0x60C2 = 1 ms,
-0x6060 = 10 (checked in 0x6061), 0x6071 = 0, 0x6072/0x60E0/0x60E1 = our torque limit,
-0x607E = 0, 0x607D, 0x6007; the watchdogs (0x1006, 0x1016) are armed only when the run
-starts.  Only what differs from what was found is written (a PDO is remapped whole).
+type, a TPDO's inhibit time and event timer 0, enable), then the other TPDOs that would
+load the bus disabled, 0x60C2 = 1 ms, 0x6060 = 10 (checked in 0x6061), 0x6071 = 0,
+0x6072/0x60E0/0x60E1 = our torque limit, 0x607E = 0, 0x607D, 0x6007; the watchdogs
+(0x1006, 0x1016) are armed only when the run starts.  Only what differs from what was
+found is written (a PDO is remapped whole).
 `apply` writes, reads each entry back and takes the PDO layouts the drive then holds; an
 abort is one line naming node, object and the abort's text, and nothing is enabled.
 """
@@ -19,6 +20,7 @@ from servohil.controller.busio import MASTER_NODE_ID, MasterPort, SdoError
 from servohil.controller.inspection import (
     RPDO_ENTRIES,
     TPDO_ENTRIES,
+    TPDO_TIMERS,
     Drive,
     found_layout,
     read_entry,
@@ -114,7 +116,8 @@ def position_limits(d: Drive, safety: Safety) -> tuple[int, int]:
 
 def _pdo_steps(d: Drive, channel: PdoChannel, base: int,
                entries: tuple[tuple[int, int], ...]) -> list[Step]:
-    """CiA 301 7.5.2.36: disable, count 0, entries, count, transmission type, enable."""
+    """CiA 301 7.5.2.36: disable, count 0, entries, count, transmission type (a TPDO's
+    inhibit time and event timer 0 where set), enable."""
     comm, mapping = channel.communication_index, channel.mapping_index
     cob = d.found[(comm, 1)]
     want = [MappedObject(i, s, 8 * obj.standard_type(i, s).size)  # type: ignore[union-attr]
@@ -122,8 +125,10 @@ def _pdo_steps(d: Drive, channel: PdoChannel, base: int,
     count = d.found[(mapping, 0)]
     found = [d.found.get((mapping, s)) for s in range(1, count + 1)]
     enabled = (cob & COB_ID_NO_RTR) | (base + d.node_id)
+    timers = [(sub, what) for sub, what in TPDO_TIMERS.items()
+              if channel.direction is Direction.TRANSMIT and d.found.get((comm, sub))]
     if (found == [m.to_u32() for m in want] and cob == enabled
-            and d.found.get((comm, 2)) == SYNCHRONOUS):
+            and d.found.get((comm, 2)) == SYNCHRONOUS and not timers):
         return []  # already what we need
     name = channel.name
     steps = []
@@ -137,6 +142,9 @@ def _pdo_steps(d: Drive, channel: PdoChannel, base: int,
     steps.append(Step(mapping, 0, len(want), count, f"{name}: mapping count", count=True))
     steps.append(Step(comm, 2, SYNCHRONOUS, d.found.get((comm, 2)),
                       f"{name}: transmission type (synchronous)"))
+    for sub, what in timers:  # the inhibit time is written only while the TPDO is invalid
+        steps.append(Step(comm, sub, 0, d.found[(comm, sub)],
+                          f"{name}: {what} 0 (on every SYNC, nothing between)"))
     steps.append(Step(comm, 1, enabled, cob, f"{name}: enable"))
     return steps
 

@@ -38,6 +38,8 @@ UNAVAILABLE = frozenset({AbortCode.OBJECT_DOES_NOT_EXIST, AbortCode.SUBINDEX_DOE
                          AbortCode.RESOURCE_NOT_AVAILABLE, AbortCode.NO_DATA_AVAILABLE,
                          AbortCode.READ_OF_WRITE_ONLY, AbortCode.UNSUPPORTED_ACCESS})
 """Aborts after which an optional entry counts as not there (noted, never fatal)."""
+TPDO_TIMERS = {3: "inhibit time", 5: "event timer"}
+"""The TPDO communication sub-indices that would send or hold back a TPDO between SYNCs."""
 
 
 @dataclass
@@ -251,6 +253,9 @@ def _read_pdos(port: MasterPort, d: Drive) -> None:
     for channel, want in ((RPDO1, len(RPDO_ENTRIES)), (TPDO1, len(TPDO_ENTRIES))):
         read_entry(port, d, (channel.communication_index, 1))
         _optional(port, d, (channel.communication_index, 2))
+        if channel is TPDO1:  # inhibit time, event timer: a synchronous TPDO needs neither
+            for sub in TPDO_TIMERS:
+                _optional(port, d, (channel.communication_index, sub))
         _entries(port, d, channel.mapping_index, want)
     d.rpdo = found_layout(d, RPDO1)
     d.tpdo = found_layout(d, TPDO1)
