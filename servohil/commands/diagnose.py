@@ -294,6 +294,8 @@ def compare_lines(axes: dict[str, dict], floors: dict[str, float]) -> list[str]:
 
 
 def text(out: dict) -> str:
+    from servohil.analysis.report import main_label, main_value
+
     s = out["settings"]
     cut = (f" (analysed on {len(s['segments_s'])} segments, {s['analysed_s']:.0f} s)"
            if s.get("segments_s") else "")
@@ -311,13 +313,11 @@ def text(out: dict) -> str:
             shown += 1
             if shown > MAX_NOT_CLAIMED:
                 continue
-        m = f["main"]
         mark = "CLAIMED" if f["claimed"] else "-"
-        iv = m.get("interval_95")
-        iv = f" [{iv[0]:.4g}, {iv[1]:.4g}]" if isinstance(iv, list) and len(iv) == 2 else ""
-        lines.append(f"  {mark:<7} {f['axis']}: {f['effect']:<21} {m['name']} = {m['value']:.4g}"
-                     f" ± {_fmt(m['sigma'])}{iv}  held-out reduction {f['reduction']:6.1%}"
-                     f"{'  (' + f['note'] + ')' if f['note'] else ''}")
+        val, iv = main_value(f)  # in the units a reader uses (mN·m, mm, ms)
+        lines.append(f"  {mark:<7} {f['axis']}: {f['effect']:<21} {main_label(f)} = {val}"
+                     f"{', 95 % ' + iv if iv else ''}  held-out reduction "
+                     f"{f['reduction']:6.1%}{'  (' + f['note'] + ')' if f['note'] else ''}")
     if shown > MAX_NOT_CLAIMED:
         lines.append(f"  ... {shown - MAX_NOT_CLAIMED} more candidates not claimed (--json)")
     for c in out["confounded"]:
@@ -349,7 +349,3 @@ def text(out: dict) -> str:
     if out.get("report"):
         lines.append(f"report written to {out['report']}")
     return "\n".join(lines)
-
-
-def _fmt(x):
-    return "?" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{x:.2g}"
