@@ -215,3 +215,69 @@ def test_spin_recv_polls_for_a_frame_without_blocking_and_gives_up():
         got = spin_recv(a, RECV_TIMEOUT)  # arrives while it polls
         later.join()
         assert got is not None and got.arbitration_id == 0x182
+
+
+class _Quiet:
+    """A bus that answers only what is queued, and tells whether each receive polled."""
+
+    def __init__(self) -> None:
+        self.queued: list[can.Message] = []
+        self.polls = self.blocks = 0
+
+    def recv(self, timeout=None):
+        if timeout == 0.0:
+            self.polls += 1
+        else:
+            self.blocks += 1
+        return self.queued.pop(0) if self.queued else None
+
+
+def _polled(poller, bus, spin=1e-4, timeout=1.0) -> bool:
+    before = bus.polls
+    poller.recv(bus, timeout, spin)
+    return bus.polls > before
+
+
+def test_poller_stops_polling_while_polls_go_unanswered_and_polls_again_once_answered():
+    from servohil.protocol.bus import MAX_POLL_BACKOFF, Poller
+
+    bus, poller = _Quiet(), Poller()
+    pattern = [_polled(poller, bus) for _ in range(1 + 1 + 1 + 2 + 1 + 4)]
+    assert pattern == [True, False, True, False, False, True, False, False, False, False]
+    for _ in range(400):
+        poller.recv(bus, 1.0, 1e-4)
+    assert poller.backoff == MAX_POLL_BACKOFF
+    while poller.skip:
+        poller.recv(bus, 1.0, 1e-4)
+    bus.queued.append(frame(0x181, b"\x01"))
+    assert poller.recv(bus, 1.0, 1e-4).arbitration_id == 0x181  # a poll answered
+    assert poller.backoff == 0 and _polled(poller, bus)  # and the next one polls again
+
+
+def test_poller_counts_neither_a_short_timeout_nor_a_receive_without_spin():
+    from servohil.protocol.bus import Poller
+
+    bus, poller = _Quiet(), Poller()
+    assert _polled(poller, bus, spin=1e-3, timeout=1e-4)  # the timeout ends the poll
+    assert poller.skip == 0 and poller.backoff == 0
+    assert not _polled(poller, bus, spin=0.0)  # spin 0: blocks at once
+    assert poller.skip == 0 and poller.backoff == 0
+    bus.queued.append(frame(0x181, b"\x01"))
+    assert poller.recv(bus, 1.0, 0.0).arbitration_id == 0x181
+
+
+def test_poller_does_not_poll_while_the_scheduler_keeps_preempting_it(monkeypatch):
+    from servohil.protocol import bus as busmod
+
+    switches = iter(range(0, 10**6, busmod.CONTENDED_SWITCHES + 1))  # a busy machine
+    monkeypatch.setattr(busmod, "_involuntary_switches", lambda: next(switches))
+    bus, poller = _Quiet(), busmod.Poller()
+    bus.queued = [frame(0x181, b"\x01")] * (busmod.CONTENTION_WINDOW - 1)
+    assert all(_polled(poller, bus) for _ in range(busmod.CONTENTION_WINDOW - 1))
+    assert not _polled(poller, bus) and poller.contended  # the window's end: it blocks
+    quiet = poller._switches  # no switch from here on
+    monkeypatch.setattr(busmod, "_involuntary_switches", lambda: quiet)
+    for _ in range(busmod.CONTENTION_WINDOW - 1):
+        poller.recv(bus, 1.0, 1e-4)
+    bus.queued = [frame(0x181, b"\x01")]
+    assert _polled(poller, bus) and not poller.contended  # a quiet window: it polls again

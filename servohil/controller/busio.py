@@ -22,7 +22,7 @@ import can
 
 from servohil.errors import ServohilError
 from servohil.protocol import echo_filter, frames
-from servohil.protocol.bus import recv_polling
+from servohil.protocol.bus import Poller
 from servohil.protocol.emcy import decode_emcy
 from servohil.protocol.objects import describe
 from servohil.protocol.od import DataType, Value
@@ -74,6 +74,7 @@ class MasterPort:
 
     def __init__(self, bus: can.BusABC, node_ids: Iterable[int]) -> None:
         self.bus = bus
+        self._poller = Poller()
         self.nodes = frozenset(node_ids)
         self.sent: Counter[str] = Counter()
         self.received: Counter[str] = Counter()
@@ -159,7 +160,7 @@ class MasterPort:
 
     def _recv(self, timeout: float, spin: float) -> can.Message | None:
         try:
-            return recv_polling(self.bus, timeout, spin)
+            return self._poller.recv(self.bus, timeout, spin)
         except (can.CanError, OSError) as exc:
             self._bus_error("receive", exc)
             time.sleep(min(RECV_ERROR_PAUSE_S, max(timeout, 0.0)))

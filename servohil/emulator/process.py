@@ -56,7 +56,7 @@ import numpy as np
 
 from servohil.plant.machine import Axis, Machine
 from servohil.protocol import echo_filter
-from servohil.protocol.bus import LOCKSTEP_SPIN_S, recv_polling
+from servohil.protocol.bus import LOCKSTEP_SPIN_S, Poller
 from servohil.protocol.emcy import EmcyCode
 from servohil.protocol.frames import (
     NMT_COB_ID,
@@ -410,6 +410,7 @@ class Emulator:
         failures = 0
         now = start
         spin = 0.0 if self.clock.realtime else LOCKSTEP_SPIN_S  # the master answers at once
+        poller = Poller()
         while not self._stop.is_set():
             now = time.monotonic()
             if now >= stop_at or (idle_exit is not None and now - self._last_rx >= idle_exit):
@@ -424,7 +425,7 @@ class Emulator:
             try:
                 wait = min(MAX_WAIT_S, deadline - now, stop_at - now)
                 polls = self.recorder is None or not self.recorder.lags
-                msg = recv_polling(self.bus, wait, spin if polls else 0.0)
+                msg = poller.recv(self.bus, wait, spin if polls else 0.0)
                 failures = 0
             except Exception:  # an undecodable datagram, a bus hiccup
                 self.bad["undecodable"] += 1

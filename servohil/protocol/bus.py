@@ -34,6 +34,11 @@ import time
 from collections.abc import Iterable
 from pathlib import Path
 
+try:
+    import resource
+except ImportError:  # not on Windows
+    resource = None  # type: ignore[assignment]
+
 import can
 
 from servohil.errors import ServohilError
@@ -308,8 +313,13 @@ def _free_udp_port() -> int:
 LOCKSTEP_SPIN_S = 2e-4
 """How long a lockstep loop polls for the other side's answer before it blocks: longer
 than a turnaround (~0.1 ms), short enough to let go of a core soon when the other side
-is away.  Measured (10 s lockstep runs, no recording): 0 gave 3.9x real time, 0.2 ms
-4.8x, 0.5 ms 4.9x."""
+is away (`Poller` stops polling while it goes unanswered)."""
+MAX_POLL_BACKOFF = 64
+"""At most this many receives block without polling after a poll that went unanswered."""
+CONTENTION_WINDOW = 256
+"""Receives between two looks at this process's involuntary context switches (`Poller`)."""
+CONTENDED_SWITCHES = 4
+"""More than this many in a window: the core is shared, the next window does not poll."""
 
 
 def spin_recv(bus: can.BusABC, spin: float) -> can.Message | None:
@@ -324,7 +334,50 @@ def spin_recv(bus: can.BusABC, spin: float) -> can.Message | None:
             return msg
 
 
-def recv_polling(bus: can.BusABC, timeout: float, spin: float) -> can.Message | None:
-    """``bus.recv(timeout)``, polled for first for up to ``spin`` (`spin_recv`; 0: not)."""
-    msg = spin_recv(bus, min(spin, timeout)) if spin > 0.0 else None
-    return msg if msg is not None else bus.recv(timeout)
+class Poller:
+    """``bus.recv(timeout)``, polled for first for up to ``spin`` (`spin_recv`; 0: not),
+    while polling pays.  It does not while the core is shared: a poller the scheduler
+    keeps preempting (more than `CONTENDED_SWITCHES` involuntary context switches of
+    this process in `CONTENTION_WINDOW` receives: a loaded machine) only spends the CPU
+    time the other side waits for, and a blocked receiver is woken ahead of busy tasks.
+    Nor while the other side is not running: after a poll of the whole ``spin`` that no
+    frame answered, the next receives block at once, twice as many after each further
+    such poll, up to `MAX_POLL_BACKOFF`; a poll that a frame answers ends the back-off."""
+
+    def __init__(self) -> None:
+        self.skip = 0
+        """Receives left that block without polling."""
+        self.backoff = 0
+        """How many the next unanswered poll makes block."""
+        self.contended = False
+        """The last window found the core shared."""
+        self._count = 0
+        self._switches = _involuntary_switches()
+
+    def recv(self, bus: can.BusABC, timeout: float, spin: float) -> can.Message | None:
+        if spin <= 0.0:
+            return bus.recv(timeout)
+        self._count += 1
+        if self._count >= CONTENTION_WINDOW:
+            switches = _involuntary_switches()
+            self.contended = switches - self._switches > CONTENDED_SWITCHES
+            self._count, self._switches = 0, switches
+        if self.contended:
+            return bus.recv(timeout)
+        if self.skip:
+            self.skip -= 1
+            return bus.recv(timeout)
+        window = min(spin, timeout)
+        msg = spin_recv(bus, window)
+        if msg is not None:
+            self.backoff = 0
+            return msg
+        if window >= spin:  # polled the whole spin, unanswered (not a timeout's end)
+            self.backoff = min(max(1, 2 * self.backoff), MAX_POLL_BACKOFF)
+            self.skip = self.backoff
+        return bus.recv(timeout)
+
+
+def _involuntary_switches() -> int:
+    """This process's involuntary context switches so far (0 where not counted)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_nivcsw if resource else 0
