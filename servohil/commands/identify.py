@@ -25,16 +25,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="model updates at most: rounds 0 (the model as given) to N; the loop "
                         "ends earlier at the first round that claims nothing")
     p.add_argument("--out", required=True, metavar="DIR",
-                   help="round<k>/ (model.toml, the recordings), model.toml (the final model), "
-                        "report/")
+                   help="round<k>/ (model.toml, the recordings, report/ of that round), "
+                        "model.toml (the final model), report/ (the last round's)")
     p.add_argument("--bus", default=None,
                    help="run only the controller, on this bus spec, against a real machine "
                         "(realtime)")
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
                    help="the two-process runs' clock (default lockstep; --bus: realtime)")
     p.add_argument("--in-process", action="store_true",
-                   help="run the rounds in this process (the offline loop, which equals a "
-                        "lockstep run over the bus to the last digit); nothing is recorded")
+                   help="run the rounds in this process (the offline loop: a lockstep run's "
+                        "counts for its first seconds, a torque quantum apart now and then "
+                        "after); nothing is recorded")
     p.add_argument("--torque-limit", type=positive_float, default=None, metavar="NM",
                    help="with --bus: cap the torque commands [N m] (see servohil control)")
     p.add_argument("--iterate", type=positive_int, default=None,
