@@ -135,6 +135,30 @@ def test_configure_only_remaps_a_drive_that_takes_its_mode_by_rpdo(glue_bus, cap
         assert found["identity"][3] == "0x00012345"
 
 
+def test_configure_only_makes_a_sync_producer_with_a_counter_a_consumer_of_ours(glue_bus,
+                                                                             capsys):
+    """0x1005 = 0x40000081 (the drive produces SYNC, at 0x081), 0x1019 = 4 (a counter in
+    the SYNC), 0x1006 = 1000 µs: bit 30 cleared first (CiA 301: the COB-ID changes only
+    then), the COB-ID 0x080; 0x1006 0 before 0x1019 = 0; all before any PDO is touched."""
+    import canopen
+
+    network, channel = glue_bus
+    drives = [CanopenDrive(network, n, MODE_IN_RPDO) for n in (1, 2)]
+    for d in drives:  # the defaults: an NMT reset communication restores them
+        counter = canopen.objectdictionary.ODVariable("Synchronous counter overflow value",
+                                                      0x1019)
+        counter.data_type = canopen.objectdictionary.UNSIGNED8
+        counter.access_type, counter.default = "rw", 4
+        d.od.add_object(counter)
+        d.od[0x1005].default, d.od[0x1006].default = 0x4000_0081, 1000
+    rc = control.main(control_args(channel, "--configure-only"))
+    assert rc == 0, capsys.readouterr().err
+    for d in drives:
+        assert (d.get(0x1005), d.get(0x1019), d.get(0x1006)) == (0x80, 0, 0)
+        first = [(i, s, int.from_bytes(v, "little")) for i, s, v in d.writes[:4]]
+        assert first == [(0x1005, 0, 0x81), (0x1005, 0, 0x80), (0x1006, 0, 0), (0x1019, 0, 0)]
+
+
 def test_a_run_on_drives_that_take_their_mode_by_rpdo(glue_bus, capsys):
     network, channel = glue_bus
     drives = [CanopenDrive(network, n, MODE_IN_RPDO) for n in (1, 2)]

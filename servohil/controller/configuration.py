@@ -149,12 +149,38 @@ def _pdo_steps(d: Drive, channel: PdoChannel, base: int,
     return steps
 
 
+def _sync_steps(d: Drive) -> list[Step]:
+    """The drive a consumer of our SYNC (CiA 301 7.5.2.6, 7.5.2.22): 0x1005 bit 30 cleared
+    first where it produces one itself (its COB-ID may change only then), the COB-ID
+    0x080; no SYNC counter (0x1019 = 0: ours carries no data), with 0x1006 at 0 while it
+    changes (the SYNC watchdog is armed at the start)."""
+    steps = []
+    cob = d.found.get(obj.COB_ID_SYNC)
+    if isinstance(cob, int):
+        if cob & obj.SYNC_PRODUCER:
+            steps.append(Step(*obj.COB_ID_SYNC, cob & ~obj.SYNC_PRODUCER, cob,
+                              "SYNC: the drive does not produce it (bit 30 clear)"))
+        if cob & 0x3FFF_FFFF != frames.SYNC_COB_ID:  # bits 0-29: the COB-ID, 29-bit frame
+            steps.append(Step(*obj.COB_ID_SYNC, frames.SYNC_COB_ID, cob,
+                              f"SYNC: consumed at 0x{frames.SYNC_COB_ID:03X}, ours"))
+    counter = d.found.get(obj.SYNC_COUNTER_OVERFLOW)
+    if counter:
+        period = d.found.get(obj.COMMUNICATION_CYCLE_PERIOD)
+        if period:
+            steps.append(Step(*obj.COMMUNICATION_CYCLE_PERIOD, 0, period,
+                              "SYNC watchdog off while the SYNC counter changes"))
+        steps.append(Step(*obj.SYNC_COUNTER_OVERFLOW, 0, counter,
+                          "SYNC without a counter (ours carries no data)"))
+    return steps
+
+
 def plan(d: Drive, cycle_us: int, heartbeat_ms: int, torque_limit_nm: float | None,
          safety: Safety | None = None) -> list[Step]:
     """The configuration writes in order (see the module docstring); only what differs
     from what was found is written, except a PDO, which is remapped whole.  Without
     ``torque_limit_nm`` the drive's torque limits are left as they are."""
-    steps = _pdo_steps(d, RPDO1, frames.RPDO1_BASE, RPDO_ENTRIES)
+    steps = _sync_steps(d)
+    steps += _pdo_steps(d, RPDO1, frames.RPDO1_BASE, RPDO_ENTRIES)
     steps += _pdo_steps(d, TPDO1, frames.TPDO1_BASE, TPDO_ENTRIES)
     for index, cob in sorted(d.tpdos.items()):
         if not cob & COB_ID_NOT_VALID:

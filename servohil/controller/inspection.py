@@ -191,7 +191,8 @@ def inspect(port: MasterPort, node: int, axis: str, polarity: int = 1) -> Drive:
     for key in ((0x60C2, 1), (0x60C2, 2), obj.ABORT_CONNECTION_OPTION, obj.POLARITY,
                 obj.POSITIVE_TORQUE_LIMIT, obj.NEGATIVE_TORQUE_LIMIT,
                 obj.SOFTWARE_POSITION_LIMIT_MIN, obj.SOFTWARE_POSITION_LIMIT_MAX,
-                obj.COMMUNICATION_CYCLE_PERIOD, obj.PRODUCER_HEARTBEAT_TIME):
+                obj.COMMUNICATION_CYCLE_PERIOD, obj.PRODUCER_HEARTBEAT_TIME,
+                obj.COB_ID_SYNC, obj.SYNC_COUNTER_OVERFLOW):
         if key not in d.found:
             _optional(port, d, key)
     d.quick_stop_option = _optional_int(port, d, obj.QUICK_STOP_OPTION)

@@ -11,11 +11,15 @@ ERROR_REGISTER = (0x1001, 0)
 PRE_DEFINED_ERROR_FIELD = 0x1003
 """sub 0: number of errors recorded, subs 1..: the errors, newest first (CiA 301 7.5.2.5)."""
 COB_ID_SYNC = (0x1005, 0)
+SYNC_PRODUCER = 1 << 30
+"""0x1005 bit 30: the device produces the SYNC (bits 0-29 change only while it is clear)."""
 COMMUNICATION_CYCLE_PERIOD = (0x1006, 0)
 DEVICE_NAME = (0x1008, 0)
 COB_ID_EMCY = (0x1014, 0)
 CONSUMER_HEARTBEAT_TIME = (0x1016, 1)
 PRODUCER_HEARTBEAT_TIME = (0x1017, 0)
+SYNC_COUNTER_OVERFLOW = (0x1019, 0)
+"""Nonzero: the SYNC carries a counter byte (writable only while 0x1006 is 0)."""
 IDENTITY = 0x1018
 """subs 1-4: vendor-ID, product code, revision number, serial number."""
 RPDO1_COMMUNICATION = 0x1400
@@ -134,6 +138,7 @@ _NAMES: dict[int, str] = {
     0x1000: "device type", 0x1001: "error register", 0x1003: "pre-defined error field",
     0x1005: "COB-ID SYNC", 0x1006: "communication cycle period", 0x1008: "device name",
     0x1014: "COB-ID EMCY", 0x1016: "consumer heartbeat time", 0x1017: "producer heartbeat time",
+    0x1019: "synchronous counter overflow value",
     0x1018: "identity", 0x6007: "abort connection option code", 0x603F: "error code",
     0x6040: "controlword", 0x6041: "statusword", 0x605A: "quick stop option code",
     0x6060: "modes of operation", 0x6061: "modes of operation display",
