@@ -372,6 +372,7 @@ def _wrap(label: str, width: int = 22) -> str:
     return "\n".join([*lines, cur])
 
 
+SYMLOG_RATIO = 20  # the errors of the two models this far apart: a symlog error axis
 WINDOWS = 50  # windowed simulations drawn per axis and model
 WINDOW_STEP = 5  # cycles between the points drawn along a window
 
@@ -442,8 +443,10 @@ def _axis_figures(w: _Writer, d) -> None:
         axs[0].set_title(f"axis {name}: the motion analysed")
         axs[0].legend(fontsize=8)
         models = [("model as given", ctx0)] + ([("with the claims", ctx1)] if claimed else [])
+        sizes = []
         for j, (lab, ctx) in enumerate(models):
             starts, steps, err = window_paths(ctx)
+            sizes.append(float(np.nanmax(np.abs(err), initial=0.0)) * cpr)
             for i, k in enumerate(starts):
                 axs[1].plot(t[k + steps], err[i] * cpr, color=f"C{j}", lw=0.7,
                             label=lab if i == 0 else None)
@@ -461,6 +464,14 @@ def _axis_figures(w: _Writer, d) -> None:
         axs[2].set_xlabel("time [s]")
         axs[2].set_title(f"axis {name}: {d.options.horizon}-step prediction error", fontsize=10)
         axs[2].legend(fontsize=8)
+        if claimed:  # errors of the two models far apart: both readable on a symlog scale
+            p1_size = float(np.nanmax(np.abs(sig.theta[e1] - p1), initial=0.0)) * cpr
+            p0_size = float(np.nanmax(np.abs(sig.theta[ends] - pred), initial=0.0)) * cpr
+            for ax, (a, b) in ((axs[1], sizes), (axs[2], (p0_size, p1_size))):
+                if max(a, b) > SYMLOG_RATIO * max(min(a, b), 1.0):  # linear to a decade
+                    ax.set_yscale("symlog", linthresh=10.0 ** math.ceil(math.log10(max(
+                        min(a, b), 1.0))))
+                    ax.set_ylabel("error [counts], symlog")
         for ax in axs:
             ax.grid(alpha=0.3)
         w.save(fig, f"trajectory_{name}.png", f"axis {name}: the motion, and the model "
