@@ -171,7 +171,7 @@ class MasterPort:
         """Next consumed frame of a class in ``want``, or None when ``timeout`` passes.
 
         SDO responses, EMCY and heartbeats are always book-kept as they pass.  ``spin``:
-        poll the bus without blocking for up to this long first (`spin_recv`).
+        poll the bus without blocking for up to this long first, while that pays (`Poller`).
         """
         deadline = time.monotonic() + timeout
         while True:

@@ -13,7 +13,8 @@ off the kernel tick's grid, `realtime.off_tick`); ``lockstep`` sends
 the next SYNC as soon as every TPDO of the cycle is in and the RPDOs are out, so runs
 go faster than real time and the emulator's plant advances exactly one period per SYNC.
 Lockstep polls for the TPDOs for up to `LOCKSTEP_SPIN_S` before it blocks (a woken
-process is slow here), except while the recording's writer lags (`Recorder.lags`).
+process is slow here), except while the recording's writer lags (`Recorder.lags`) or
+polling does not pay (`protocol.bus.Poller`).
 
 Before the control cycles, the same SYNC schedule walks every drive to Operation
 Enabled through the controlword in RPDO1 (CiA 402 6.3: fault reset on a rising bit 7,

@@ -8,7 +8,8 @@ bad by reason and dropped: no frame stops the loop.
 
 The loop blocks in `bus.recv(timeout)` until the next timer (heartbeat, watchdog) or at
 most MAX_WAIT_S; lockstep first polls for up to `LOCKSTEP_SPIN_S` (the master answers at
-once, and a woken process is slow here), except while the recording's writer lags.  On
+once, and a woken process is slow here), except while the recording's writer lags and
+while polling does not pay (`Poller`: a loaded machine, a master that is away).  On
 SYNC it samples every node and sends the TPDOs first (lockstep: each as soon as its node
 has latched), then applies the RPDOs, so the SYNC -> TPDO turnaround stays short;
 lockstep then integrates the next period ahead (`DriveNode.integrate_ahead`).
