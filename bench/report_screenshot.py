@@ -1,6 +1,8 @@
 """The diagnosis report as a person sees it: headless Chromium's screenshot of index.html.
 
-Run: ``.venv/bin/python bench/report_screenshot.py [--log DIR --model M] [--out DIR]``.
+Run: ``.venv/bin/python bench/report_screenshot.py [--log DIR --model M] [--out DIR]``, or
+``--index DIR`` for a report already written (e.g. ``servohil identify``'s
+``OUT/round0/report``).
 Without ``--log`` the report is of the seed's story on a ±3 rad sweep (the offline loop of
 `plant` under `model_sym`, 6 s, with a load torque added on x), so it has claims on
 both axes, a waterfall of several rounds and the residual before and after each claim.
@@ -62,7 +64,14 @@ def main() -> None:
     p.add_argument("--out", default="report-screenshot", help="the report's directory")
     p.add_argument("--width", type=int, default=1400)
     p.add_argument("--height", type=int, default=3000)
+    p.add_argument("--index", default=None, metavar="DIR",
+                   help="screenshot this report directory as it is (nothing diagnosed)")
     args = p.parse_args()
+    if args.index:
+        png = os.path.join(args.index, "screenshot.png")
+        screenshot(os.path.join(args.index, "index.html"), png, args.width, args.height)
+        print(f"screenshot: {png} ({args.width}x{args.height})")
+        return
     if args.log:
         meas = measurement_from_log(args.log, machine.load(args.model) if args.model else None)
     else:
