@@ -8,8 +8,9 @@ its own, waits until both drives have answered 500 SYNCs in Operation Enabled, k
 emulator (SIGKILL: both drives fall silent at once) and measures, on this process's
 monotonic clock, how long the controller takes to detect the loss (`--max-missing`
 cycles without a TPDO), run its stop sequence against drives that no longer answer
-(bounded SDO tries, NMT pre-operational), finish its recording and exit.  It prints
-each repetition, then the median and the maximum.  In lockstep the detection itself
+(bounded SDO tries, NMT pre-operational), finish its recording and exit; and, from the
+first quick-stop RPDO it hears (the detection), how long the rest takes.  It prints
+each repetition, then the medians and the maxima.  In lockstep the detection itself
 takes about a second (the first unanswered SYNC is waited for 0.5 s, the next ones
 0.1 s each: `cyclic.SUSPECT_WAIT_S`).
 """
@@ -58,10 +59,13 @@ def once(clock: str, record: bool, index: int) -> dict:
             if msg is not None and msg.arbitration_id in answered and \
                     msg.data[0] & 0x6F == 0x27:
                 answered[msg.arbitration_id] += 1
+        while listener.recv(timeout=0.0) is not None:
+            pass  # from here on the listener holds only what follows the kill (it fits)
         killed = time.monotonic()
         emulator.send_signal(signal.SIGKILL)
         out, err = controller.communicate(timeout=60)
-        exited = time.monotonic()
+        exited, exited_wall = time.monotonic(), time.time()
+        detected = _first_quick_stop(listener)
         emulator.wait()
     finally:
         for p in (controller, emulator):
@@ -71,7 +75,21 @@ def once(clock: str, record: bool, index: int) -> dict:
         listener.shutdown()
     summary = json.loads(out) if out.strip() else {}
     return {"seconds": exited - killed, "exit": controller.returncode,
+            "after_quick_stop_s": None if detected is None else exited_wall - detected,
             "stop_reason": summary.get("stop_reason"), "stderr": err.strip()}
+
+
+def _first_quick_stop(listener) -> float | None:
+    """The receive time (the kernel's, wall clock) of the first quick-stop RPDO in what
+    the listener holds (controlword 0x0002 first: the controller has detected the loss)."""
+    while (msg := listener.recv(timeout=0.0)) is not None:
+        if msg.arbitration_id & 0x780 == 0x200 and bytes(msg.data[:2]) == b"\x02\x00":
+            return msg.timestamp
+    return None
+
+
+def _s(seconds: float | None) -> str:
+    return "-" if seconds is None else f"{seconds:.3f}"
 
 
 def main() -> int:
@@ -88,19 +106,26 @@ def main() -> int:
         if not args.markdown:
             print(f"run {i + 1}: {r['seconds']:.3f} s", file=sys.stderr, flush=True)
     times = [r["seconds"] for r in runs]
+    after = [r["after_quick_stop_s"] for r in runs if r["after_quick_stop_s"] is not None]
     result = {"clock": args.clock, "record": not args.no_record, "runs": runs,
-              "median_s": statistics.median(times), "max_s": max(times), "target_s": 0.5}
+              "median_s": statistics.median(times), "max_s": max(times), "target_s": 0.5,
+              "after_quick_stop_median_s": statistics.median(after) if after else None,
+              "after_quick_stop_max_s": max(after) if after else None}
     section = benchdoc.Section(
         "Stop time: SIGKILL of the emulator to the controller's exit",
         f"`bench/stop_time.py --repeat {args.repeat}`: {args.clock} runs of two drives, the "
         f"controller {'recording' if not args.no_record else 'not recording'}; the emulator "
         "killed once both drives answered 500 SYNCs in Operation Enabled; the time to the "
-        "controller's exit on the bench's monotonic clock (target ≤ 0.5 s).")
-    section.table(["run", "seconds", "exit", "stop reason"],
-                  [[i + 1, f"{r['seconds']:.3f}", r["exit"], r["stop_reason"]]
-                   for i, r in enumerate(runs)])
+        "controller's exit on the bench's monotonic clock (target ≤ 0.5 s); and from the "
+        "first quick-stop RPDO the bench heard (the controller has detected the loss) to "
+        "the exit.")
+    section.table(["run", "seconds", "after the quick stop", "exit", "stop reason"],
+                  [[i + 1, f"{r['seconds']:.3f}", _s(r["after_quick_stop_s"]), r["exit"],
+                    r["stop_reason"]] for i, r in enumerate(runs)])
     section.line(f"median {result['median_s']:.3f} s, max {result['max_s']:.3f} s over "
-                 f"{len(times)} runs")
+                 f"{len(times)} runs; after the quick stop: median "
+                 f"{_s(result['after_quick_stop_median_s'])} s, max "
+                 f"{_s(result['after_quick_stop_max_s'])} s")
     section.emit(args, result)
     return 0
 
