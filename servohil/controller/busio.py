@@ -260,7 +260,7 @@ class MasterPort:
         index, sub = transfer.index, transfer.subindex
         if self.sdo_log is not None:
             self.sdo_log.append((what, node, index, sub))
-        request = transfer.request()
+        request: bytes | None = transfer.request()
         while request is not None:
             response = self._exchange(node, request, index, sub,
                                       self.sdo_timeout if timeout is None else timeout,

@@ -99,6 +99,8 @@ def _shown(v: Value | None, hexa: bool = False) -> str | None:
     """COB-IDs, mapping entries and other communication words in hex, the rest decimal."""
     if v is None or isinstance(v, str):
         return v
+    if isinstance(v, bytes):  # an octet string where a number was expected: as it reads
+        return repr(v)
     return f"0x{v:08X}" if hexa else str(v)
 
 
@@ -114,14 +116,20 @@ def position_limits(d: Drive, safety: Safety) -> tuple[int, int]:
     return low, max(high, low + 1)
 
 
+def _bits(index: int, subindex: int) -> int:
+    """The size of a standard entry of fixed size (the ones our PDOs map) [bit]."""
+    t = obj.standard_type(index, subindex)
+    assert t is not None and t.size is not None, (index, subindex)
+    return 8 * t.size
+
+
 def _pdo_steps(d: Drive, channel: PdoChannel, base: int,
                entries: tuple[tuple[int, int], ...]) -> list[Step]:
     """CiA 301 7.5.2.36: disable, count 0, entries, count, transmission type (a TPDO's
     inhibit time and event timer 0 where set), enable."""
     comm, mapping = channel.communication_index, channel.mapping_index
     cob = d.found[(comm, 1)]
-    want = [MappedObject(i, s, 8 * obj.standard_type(i, s).size)  # type: ignore[union-attr]
-            for i, s in entries]
+    want = [MappedObject(i, s, _bits(i, s)) for i, s in entries]
     count = d.found[(mapping, 0)]
     found = [d.found.get((mapping, s)) for s in range(1, count + 1)]
     enabled = (cob & COB_ID_NO_RTR) | (base + d.node_id)
@@ -209,7 +217,7 @@ def plan(d: Drive, cycle_us: int, heartbeat_ms: int, torque_limit_nm: float | No
         if found is None:  # the drive has no such entry: optional
             continue
         if found != value:
-            steps.append(Step(*key, value, found, why))  # type: ignore[arg-type]
+            steps.append(Step(*key, value, found, why))
     if d.found.get(obj.COMMUNICATION_CYCLE_PERIOD) is not None and (
             cycle_us or d.found[obj.COMMUNICATION_CYCLE_PERIOD]):
         steps.append(Step(*obj.COMMUNICATION_CYCLE_PERIOD, cycle_us,
@@ -275,7 +283,7 @@ def _check_mode(port: MasterPort, d: Drive) -> None:
         if mode == obj.MODE_CYCLIC_SYNCHRONOUS_TORQUE:
             return
         if time.monotonic() >= end:
-            raise refusal(d, f"modes of operation display 0x6061 = {mode} after writing 10 to "
+            raise refusal(d, f"modes of operation display 0x6061 = {mode!r} after writing 10 to "
                              "0x6060; nothing was enabled")
         time.sleep(0.01)
 

@@ -17,13 +17,13 @@ LEAF = 8  # vertices per leaf of the k-d tree
 
 
 @njit(cache=True, inline="always")
-def _before(key, a, b) -> bool:
+def _before(key: np.ndarray, a: int, b: int) -> bool:
     """Vertex a sorts before b: by ``key``, then by index (so no two are equal)."""
     return key[a] < key[b] or (key[a] == key[b] and a < b)
 
 
 @njit(cache=True)
-def _select(order, lo, hi, kth, key) -> None:
+def _select(order: np.ndarray, lo: int, hi: int, kth: int, key: np.ndarray) -> None:
     """Quickselect: ``order[lo:hi]`` reordered so that position kth holds the vertex of that
     rank (by `_before`), those before it at smaller positions, those after at larger."""
     while hi - lo > 2:
@@ -55,7 +55,7 @@ def _select(order, lo, hi, kth, key) -> None:
 
 
 @njit(cache=True, inline="always")
-def _box_distance2(box, node, x, y) -> float:
+def _box_distance2(box: np.ndarray, node: int, x: float, y: float) -> float:
     """Squared distance from (x, y) to a node's bounding box: no vertex in it is nearer."""
     dx = max(box[node, 0] - x, 0.0, x - box[node, 1])
     dy = max(box[node, 2] - y, 0.0, y - box[node, 3])

@@ -26,6 +26,7 @@ import tempfile
 import zipfile
 from collections.abc import Callable, Iterable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -119,7 +120,8 @@ def _write(path: Path, key: str, arrays: dict[str, np.ndarray]) -> None:
         return  # an unwritable cache only costs the next run the design again
     try:
         with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays, **{_KEY: np.array(key)})
+            entries: dict[str, Any] = {**arrays, _KEY: np.array(key)}
+            np.savez(f, **entries)
         os.replace(tmp, path)
     except OSError:
         Path(tmp).unlink(missing_ok=True)

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numba import njit
@@ -74,7 +75,7 @@ class DobDesign:
             return exact_discretisation(omega, self.fric, self.ts)[0]
         return a_ld_matrix(omega, self.fric, self.amd, self.bmgd1, self.bmgd2, self.ts)
 
-    def arrays(self) -> tuple:
+    def arrays(self) -> tuple[Any, ...]:
         """The arguments of `observer_update` after (xhat, u, innovation)."""
         return (self.mode, self.gain_kind, self.disc_kind, self.fric, self.amd, self.bmd,
                 self.bmgd1, self.bmgd2, self.ts, self.poly, self.grid, self.table,
@@ -131,7 +132,8 @@ def exact_discretisations(omegas: np.ndarray, fric: np.ndarray,
     return a, b[..., 0]
 
 
-def a_ld_matrix(omega, fric, amd, bmgd1, bmgd2, ts) -> np.ndarray:
+def a_ld_matrix(omega: float, fric: np.ndarray, amd: np.ndarray, bmgd1: np.ndarray,
+                bmgd2: np.ndarray, ts: float) -> np.ndarray:
     bf, neg_af, cz = bristle_coefficients(omega, fric, ts)
     a = np.zeros((3, 3))
     a[:2, :2] = amd
@@ -238,7 +240,7 @@ def _gain(omega, j, gain_kind, poly, grid, table):
 
 
 @njit(cache=True, inline="always")
-def friction_estimate(xhat, mode, fric) -> float:
+def friction_estimate(xhat: np.ndarray, mode: int, fric: np.ndarray) -> float:
     """F̂ = σ1·R·ω̂ + (σ0 − σ0σ1α̂)·ẑ (the seed's estimate; the σ2 part is in the nominal model)."""
     if mode == MODE_NONE:
         return 0.0
@@ -258,8 +260,11 @@ def _interpolated_row(ad, bd, i, row, s, t, th, om, z, u, correction):
 
 
 @njit(cache=True)
-def observer_update(xhat, u, innovation, mode, gain_kind, disc_kind, fric, amd, bmd, bmgd1,
-                    bmgd2, ts, poly, grid, table, ad_table, bd_table) -> None:
+def observer_update(xhat: np.ndarray, u: float, innovation: float, mode: int, gain_kind: int,
+                    disc_kind: int, fric: np.ndarray, amd: np.ndarray, bmd: np.ndarray,
+                    bmgd1: np.ndarray, bmgd2: np.ndarray, ts: float, poly: np.ndarray,
+                    grid: np.ndarray, table: np.ndarray, ad_table: np.ndarray,
+                    bd_table: np.ndarray) -> None:
     """x̂ ← A_Ld(ω̂) x̂ + B_Ld u + K_Ld(ω̂) (θ − θ̂), eq. (13), in place."""
     th, om, z = xhat[0], xhat[1], xhat[2]
     k0 = _gain(om, 0, gain_kind, poly, grid, table)

@@ -274,9 +274,10 @@ def found_layout(d: Drive, channel: PdoChannel) -> PdoLayout | None:
     cob = d.found[(channel.communication_index, 1)]
     count = d.found[(channel.mapping_index, 0)]
     raw = [d.found.get((channel.mapping_index, s)) for s in range(1, count + 1)]
-    if None in raw:
+    words = [w for w in raw if w is not None]
+    if len(words) != len(raw):
         return None
-    objects = tuple(MappedObject.from_u32(r) for r in raw)
+    objects = tuple(MappedObject.from_u32(w) for w in words)
     types = tuple(obj.standard_type(o.index, o.subindex) for o in objects)
     if None in types or any(t.size is None or 8 * t.size != o.bits  # type: ignore[union-attr]
                             for o, t in zip(objects, types, strict=True)):

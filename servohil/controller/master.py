@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Iterable
 
 from servohil.controller.busio import MasterPort, SdoError
 from servohil.controller.inspection import Drive
@@ -72,7 +73,7 @@ def read_state(port: MasterPort, node: int) -> str:
     return cia402.state_from_statusword(sw).value
 
 
-def start(port: MasterPort, nodes) -> None:
+def start(port: MasterPort, nodes: Iterable[int]) -> None:
     for node in nodes:
         port.nmt(frames.NmtCommand.START, node)
 
@@ -118,6 +119,6 @@ def stop(port: MasterPort, drives: list[Drive], cycled: set[int] | None = None,
     return problems
 
 
-def nodes_silent(port: MasterPort, nodes, since: float) -> set[int]:
+def nodes_silent(port: MasterPort, nodes: Iterable[int], since: float) -> set[int]:
     """The nodes not heard from after ``since`` (monotonic)."""
     return {n for n in nodes if port.heard.get(n, -math.inf) < since}

@@ -78,7 +78,7 @@ def load_csv(path: str) -> Table:
         text = p.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise ServohilError(f"{path}: cannot read reference: {exc}") from None
-    rows = []
+    rows: list[list[float]] = []
     for n, row in enumerate(csv.reader(text.splitlines()), start=1):
         if not row or all(not c.strip() for c in row) or row[0].lstrip().startswith("#"):
             continue

@@ -65,7 +65,7 @@ class Run:
             if name in self.um_per_count:
                 out["axes"][name]["rms_error_um"] = rms * self.um_per_count[name]
                 out["axes"][name]["max_error_um"] = peak * self.um_per_count[name]
-        if self.contour_um is not None:
+        if self.contour_um is not None and self.contour_counts is not None:
             um, counts = _measured(self.contour_um), _measured(self.contour_counts)
             out["contour"] = {"rms_um": float(np.sqrt(np.mean(um**2))),
                               "max_um": float(np.max(um)),
