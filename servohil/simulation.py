@@ -11,6 +11,7 @@ threads.  Deterministic: same inputs, same arrays.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -22,6 +23,9 @@ from servohil.controller.law import TS, AxisLaw, Settings, law_step
 from servohil.controller.tracking import AxisRun, Run
 from servohil.plant import dynamics
 from servohil.plant.machine import AXIS_NAMES, Axis, Machine
+
+RefOf = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
+"""times -> (positions, velocities) of both axes' reference, shape (len(times), 2) each."""
 
 SUBSTEPS = dynamics.SUBSTEPS
 
@@ -87,7 +91,7 @@ class _AxisJob:
                        data={c: rec[:, i].copy() for i, c in enumerate(COLUMNS)})
 
 
-def prepare_axis(plant: Axis, model: Axis, settings: Settings, t: np.ndarray, ref_of,
+def prepare_axis(plant: Axis, model: Axis, settings: Settings, t: np.ndarray, ref_of: RefOf,
                  column: int, nsub: int = SUBSTEPS) -> _AxisJob:
     """Design and plan one axis; ``ref_of(times) -> (pos, vel)`` gives both axes' reference.
 
@@ -105,7 +109,7 @@ def prepare_axis(plant: Axis, model: Axis, settings: Settings, t: np.ndarray, re
                     plant.encoder_counts)
 
 
-def run_axis(plant: Axis, model: Axis, settings: Settings, t: np.ndarray, ref_of,
+def run_axis(plant: Axis, model: Axis, settings: Settings, t: np.ndarray, ref_of: RefOf,
              column: int, nsub: int = SUBSTEPS) -> AxisRun:
     """Closed loop of one axis."""
     return prepare_axis(plant, model, settings, t, ref_of, column, nsub).run()

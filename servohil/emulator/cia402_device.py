@@ -198,7 +198,7 @@ class Cia402Device:
         self.events.record(now, "mode", mode if isinstance(mode, int) else str(mode))
         if mode not in (0, CST):
             self.events.record(now, "mode_not_emulated",
-                               f"mode {mode}: the emulator drives the plant in cst (10) only")
+                               f"mode {mode!r}: the emulator drives the plant in cst (10) only")
         self.apply(now)
 
     def apply_fields(self, fields: dict, now: float) -> None:
@@ -228,7 +228,7 @@ class Cia402Device:
             return self.ramp.value(self.time)
         if self.following():
             low, high = self.limits
-            return max(low, min(high, self.values.get(*obj.TARGET_TORQUE)))  # type: ignore[type-var]
+            return max(low, min(high, self.values.get_int(*obj.TARGET_TORQUE)))
         return 0
 
     def apply(self, now: float) -> None:

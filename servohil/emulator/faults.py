@@ -136,11 +136,11 @@ def parse(specs: list[str] | None) -> FaultPlan:
             elif key == "burst":
                 start, _, count = value.partition(":")
                 v = (int(start), int(count))
-                if v[0] < 1 or v[1] < 1:  # type: ignore[index]
+                if v[0] < 1 or v[1] < 1:
                     raise ValueError
             else:
                 v = int(value)
-                if v < (0 if key == "seed" else 1):  # type: ignore[operator]
+                if v < (0 if key == "seed" else 1):
                     raise ValueError
         except ValueError:
             want = {"burst": "SYNC:COUNT, both >= 1", "seed": "an integer",

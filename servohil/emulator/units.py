@@ -100,7 +100,7 @@ class DriveUnits:
 
     def velocity(self, omega: float) -> int:
         """Velocity units (position units per second) of a shaft speed [rad/s]."""
-        return round(omega * self._velocity / math.tau)
+        return round(omega * self._velocity / math.tau)  # type: ignore[attr-defined]
 
     @property
     def torque_sign(self) -> int:

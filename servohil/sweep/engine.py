@@ -56,7 +56,7 @@ def guarded(fn: Callable[[Any], Any], task: Any, cache: bool = True) -> tuple[An
         design_cache.set_enabled(was)
 
 
-def _worker(conn) -> None:
+def _worker(conn: connection.Connection) -> None:
     """A local worker: run each (fn, task, cache) it is sent, send back (value, error)."""
     threadlimit.limit_environment()
     while True:
@@ -77,7 +77,8 @@ def run_all(fn: Callable[[Any], Any], tasks: Sequence[Any], *, workers: int | No
     return [results[i] for i in range(len(tasks))]
 
 
-def _local(fn, tasks, workers: int, cache: bool, progress) -> dict[int, Outcome]:
+def _local(fn: Callable[[Any], Any], tasks: Sequence[Any], workers: int, cache: bool,
+           progress: Callable[[int, int], None] | None) -> dict[int, Outcome]:
     """A pool of our own: each worker is handed one task at a time, so a worker that dies
     is known to have died of that task (concurrent.futures breaks the whole pool)."""
     ctx = get_context("spawn")
@@ -142,7 +143,8 @@ def _local(fn, tasks, workers: int, cache: bool, progress) -> dict[int, Outcome]
     return done
 
 
-def _dask(fn, tasks, scheduler: str, cache: bool, progress) -> dict[int, Outcome]:
+def _dask(fn: Callable[[Any], Any], tasks: Sequence[Any], scheduler: str, cache: bool,
+          progress: Callable[[int, int], None] | None) -> dict[int, Outcome]:
     try:
         from distributed import Client, as_completed
     except ImportError:

@@ -32,6 +32,7 @@ from __future__ import annotations
 import itertools
 import math
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -110,7 +111,7 @@ class Spec:
         return float(values.pop())
 
 
-def _draw(rng: np.random.Generator, dist: dict[str, Any], nominal) -> Any:
+def _draw(rng: np.random.Generator, dist: dict[str, Any], nominal: Callable[..., float]) -> Any:
     (kind, arg), = dist.items()
     if kind == "uniform":
         return float(rng.uniform(arg[0], arg[1]))
@@ -202,7 +203,8 @@ def _finite(v: Any) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
 
 
-def parse(text: str, source: str = "<spec>", machine_docs=None) -> Spec:
+def parse(text: str, source: str = "<spec>",
+          machine_docs: Callable[[str], dict[str, Any]] | None = None) -> Spec:
     """A specification from TOML text; ``machine_docs(name) -> doc`` loads plant/model files."""
     try:
         doc = tomllib.loads(text)

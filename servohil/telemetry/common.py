@@ -14,11 +14,17 @@ import platform
 import secrets
 import sys
 import time
+from collections.abc import Callable
 from importlib import metadata as importlib_metadata
+from typing import TYPE_CHECKING, Any
 
 import can
 
 from servohil.telemetry import schemas
+
+if TYPE_CHECKING:
+    from servohil.plant.machine import Machine
+    from servohil.telemetry.writer import Recorder, Translate
 
 LOG_ROOT_ENV = "SERVOHIL_LOG_ROOT"
 """Where `logs/` is (default: ./logs); tests point it at a temporary directory."""
@@ -42,7 +48,7 @@ class TimeBase:
     """Turns (monotonic time, SYNCs seen) into a log_time in ns since the Unix epoch."""
 
     def __init__(self, lockstep: bool, period_s: float, start_ns: int | None = None,
-                 clock=time.perf_counter) -> None:
+                 clock: Callable[[], float] = time.perf_counter) -> None:
         self.lockstep = lockstep
         self.period_ns = round(period_s * 1e9)
         self.start_ns = time.time_ns() if start_ns is None else start_ns
@@ -91,7 +97,8 @@ def versions() -> dict[str, str]:
     return out
 
 
-def run_metadata(process: str, run_id: str, args, time_base: TimeBase) -> dict:
+def run_metadata(process: str, run_id: str, args: argparse.Namespace,
+                 time_base: TimeBase) -> dict[str, Any]:
     """The "run" metadata record: who wrote this file, how it was started, its clock."""
     settings = {k: v for k, v in vars(args).items() if k != "func"}
     return {"run_id": run_id, "process": process, "command_line": sys.argv,
@@ -100,7 +107,7 @@ def run_metadata(process: str, run_id: str, args, time_base: TimeBase) -> dict:
             "versions": versions(), "pid": os.getpid()}
 
 
-def machine_metadata(machine) -> dict:
+def machine_metadata(machine: Machine) -> dict[str, Any]:
     """The machine description used, as its source and its TOML text."""
     return {"source": machine.source, "toml": machine.text,
             "axes": {n: {"node_id": a.node_id, "encoder_counts": a.encoder_counts,
@@ -109,8 +116,9 @@ def machine_metadata(machine) -> dict:
                      for n, a in machine.axes.items()}}
 
 
-def open_recorder(path: str, process: str, translate, run_id: str, args, machine,
-                  time_base: TimeBase, counts=None):
+def open_recorder(path: str, process: str, translate: Translate, run_id: str,
+                  args: argparse.Namespace, machine: Machine, time_base: TimeBase,
+                  counts: Callable[[], dict[str, Any]] | None = None) -> tuple[Recorder, int, int]:
     """A Recorder with the run and machine metadata and the two frame channels
     registered; returns (recorder, tx channel id, rx channel id)."""
     from servohil.telemetry.writer import Recorder

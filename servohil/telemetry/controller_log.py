@@ -21,14 +21,21 @@ after it started goes there by `Recorder.update`.
 
 from __future__ import annotations
 
+import argparse
 import math
 import time
+from collections.abc import Iterable, Sequence
+from typing import Any
 
+import can
 import numpy as np
 
 from servohil.controller.contour import ContourPath
+from servohil.controller.inspection import Drive
+from servohil.plant.machine import Machine
 from servohil.protocol import cia402, frames
 from servohil.protocol import objects as obj
+from servohil.protocol.pdo import PdoLayout
 from servohil.telemetry import schemas
 from servohil.telemetry.common import (
     TimeBase,
@@ -38,6 +45,7 @@ from servohil.telemetry.common import (
     frame_record,
     open_recorder,
 )
+from servohil.telemetry.writer import Message
 
 CONTOUR_BATCH = 100
 
@@ -46,7 +54,8 @@ class ControllerLog:
     """The recorder of `servohil control` (a `controller.recorder.SessionRecorder`);
     hooks: `frame`, `cycle`, `event`."""
 
-    def __init__(self, path: str, run_id: str, args, model, names: list[str],
+    def __init__(self, path: str, run_id: str, args: argparse.Namespace, model: Machine,
+                 names: list[str],
                  reference_rad: np.ndarray, time_base: TimeBase) -> None:
         self.tb = time_base
         self.names = names
@@ -69,7 +78,7 @@ class ControllerLog:
         self._pending: list[tuple[int, int, float, float]] = []
         self.cpr = [model.axis(n).encoder_counts for n in names]
         self.quantum = [0.0] * len(names)
-        self.tpdo: dict[int, tuple[int, object]] = {}  # cob -> (node, layout)
+        self.tpdo: dict[int, tuple[int, PdoLayout]] = {}  # cob -> (node, layout)
         self.echo_ids: frozenset[int] = frozenset()
         self.echoes = 0
         self._sw: dict[int, cia402.State] = {}
@@ -86,7 +95,7 @@ class ControllerLog:
 
     # --- set-up from the main thread ----------------------------------------------------
 
-    def drives(self, drives, node_ids) -> None:
+    def drives(self, drives: list[Drive], node_ids: Iterable[int]) -> None:
         """After inspection: scaling and PDO layouts (for derived events and torque)."""
         self.rec.update(  # signed by the axis' polarity: counts and per mille are the drive's
             quantum=[d.polarity * d.torque_quantum for d in drives],
@@ -96,7 +105,7 @@ class ControllerLog:
         for d in drives:
             self.event(d.node_id, "drive", d.as_dict())
 
-    def echoes_of(self, cob_ids) -> None:
+    def echoes_of(self, cob_ids: Iterable[int]) -> None:
         """COB-IDs this master produces (`MasterPort.own`): on a multicast bus whatever of
         them passes the kernel's echo filter is an echo, counted, not logged."""
         self.rec.update(echo_ids=frozenset(cob_ids))
@@ -105,7 +114,7 @@ class ControllerLog:
         """The bus port's hook: (direction, t, syncs, can.Message) → the recorder."""
         self.put((item[0], item[1], item[2], frame_record(item[3])))
 
-    def event(self, node: int, name: str, detail="", syncs: int = 0) -> None:
+    def event(self, node: int, name: str, detail: object = "", syncs: int = 0) -> None:
         self.put(("event", time.perf_counter(), syncs, node, name, str(detail)))
 
     def close(self, summary: dict | None) -> dict:
@@ -115,7 +124,7 @@ class ControllerLog:
 
     # --- the writer process --------------------------------------------------------------
 
-    def _translate(self, item: tuple):
+    def _translate(self, item: tuple[Any, ...]) -> Sequence[Message]:
         kind = item[0]
         if kind == "tx" or kind == "rx":
             return self._frame(item)
@@ -129,7 +138,7 @@ class ControllerLog:
             return self._contour_batch()
         return ()
 
-    def _frame(self, item: tuple):
+    def _frame(self, item: tuple[Any, ...]) -> Sequence[Message]:
         direction, t, syncs, r = item
         lt = self.tb.at(t, syncs)
         if direction == "rx" and r[0] in self.echo_ids:
@@ -144,7 +153,7 @@ class ControllerLog:
             out.append((self.c_event, lt, lt, schemas.EVENT.encode(*ev)))
         return out
 
-    def _frame_event(self, direction: str, msg):
+    def _frame_event(self, direction: str, msg: can.Message) -> tuple[int, str, str] | None:
         """An event derived from a frame: NMT command, NMT state, CiA 402 state, EMCY."""
         cob = msg.arbitration_id
         if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
@@ -157,19 +166,19 @@ class ControllerLog:
                 return None
             if cob in self.tpdo:
                 node, layout = self.tpdo[cob]
-                state = cia402.state_from_statusword(layout.decode(msg)[obj.STATUSWORD])
+                state = cia402.state_from_statusword(int(layout.decode(msg)[obj.STATUSWORD]))
                 if self._sw.get(node) != state:
                     old = self._sw.get(node)
                     self._sw[node] = state
                     return (node, "cia402", f"{old.value if old else '?'} -> {state.value}")
             elif cob & 0x780 == frames.HEARTBEAT_BASE and cob != frames.HEARTBEAT_BASE:
                 hb = frames.decode_heartbeat(msg)
-                state = int(hb.state)
-                if self._nmt.get(hb.node_id) != state:
-                    old = self._nmt.get(hb.node_id)
-                    self._nmt[hb.node_id] = state
-                    return (hb.node_id, "nmt", f"{_nmt_label(old)} -> "
-                            f"{_nmt_label(state)}")
+                nmt_state = int(hb.state)
+                if self._nmt.get(hb.node_id) != nmt_state:
+                    old_nmt = self._nmt.get(hb.node_id)
+                    self._nmt[hb.node_id] = nmt_state
+                    return (hb.node_id, "nmt", f"{_nmt_label(old_nmt)} -> "
+                            f"{_nmt_label(nmt_state)}")
             elif cob & 0x780 == 0x080 and cob != frames.SYNC_COB_ID:
                 code = int.from_bytes(bytes(msg.data[:2]), "little")
                 return (cob & 0x7F, "emcy", f"0x{code:04X}")
@@ -177,7 +186,7 @@ class ControllerLog:
             return None
         return None
 
-    def _cycle(self, item: tuple):
+    def _cycle(self, item: tuple[Any, ...]) -> list[Message]:
         _, k, syncs, t_sync, scheduled, compute_s, axes = item
         lt = self.tb.at(t_sync, syncs)
         out = []
@@ -209,8 +218,8 @@ class ControllerLog:
                 out += self._contour_batch()
         return out
 
-    def _contour_batch(self):
-        if not self._pending or self.contour is None:
+    def _contour_batch(self) -> list[Message]:
+        if not self._pending or self.contour is None or self.c_contour is None:
             return []
         rows, self._pending = self._pending, []
         to_m = [self.model.axis(n).screw_constant * math.tau / self.cpr[i]

@@ -19,14 +19,18 @@ friction and effect torques are computed in the writer process.
 
 from __future__ import annotations
 
+import argparse
 import math
 import struct
 import time
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from servohil.plant import dynamics
 from servohil.plant.effects.base import Terms
+from servohil.plant.machine import Axis, Machine
 from servohil.protocol import frames
 from servohil.telemetry import schemas
 from servohil.telemetry.common import (
@@ -36,11 +40,18 @@ from servohil.telemetry.common import (
     frame_record,
     open_recorder,
 )
+from servohil.telemetry.writer import Message
+
+if TYPE_CHECKING:
+    from servohil.emulator.process import Emulator
+
+TorqueOf = Callable[[np.ndarray, float, np.ndarray], float]
+"""An effect's torque on the shaft [N m] at (plant state, applied torque, parameters)."""
 
 
-def _torque_effects(axis) -> list[tuple[str, object]]:
+def _torque_effects(axis: Axis) -> list[tuple[str, TorqueOf]]:
     """(name, torque(state, applied torque)) for each effect that is a torque on the shaft."""
-    out = []
+    out: list[tuple[str, TorqueOf]] = []
     seen: dict[str, int] = {}
     for effect in axis.effects:
         t = Terms()
@@ -56,7 +67,9 @@ def _torque_effects(axis) -> list[tuple[str, object]]:
         seen[effect.type] = n + 1
         name = effect.type if n == 0 else f"{effect.type}_{n + 1}"
 
-        def torque(state, applied, p, load=load, gain=gain, cog=cog, coupled=coupled):
+        def torque(state: np.ndarray, applied: float, p: np.ndarray, load: float = load,
+                   gain: float = gain, cog: list[tuple[float, float, float]] = cog,
+                   coupled: bool = coupled) -> float:
             th = state[0]
             tq = load + (gain - 1.0) * applied
             for a, h, ph in cog:
@@ -70,7 +83,7 @@ def _torque_effects(axis) -> list[tuple[str, object]]:
     return out
 
 
-def _load_kernels(plant) -> None:
+def _load_kernels(plant: Machine) -> None:
     """Load the numba kernel the writer process calls (`_truth`) before it is forked: it
     inherits the kernel loaded instead of starting numba itself at idle priority, behind
     the loops, which left a backlog for the emulator's exit to wait for."""
@@ -82,7 +95,8 @@ def _load_kernels(plant) -> None:
 class EmulatorLog:
     """The recorder of `servohil emulate`; attach with `attach(emulator)`."""
 
-    def __init__(self, path: str, run_id: str, args, plant, time_base: TimeBase) -> None:
+    def __init__(self, path: str, run_id: str, args: argparse.Namespace, plant: Machine,
+                 time_base: TimeBase) -> None:
         self.tb = time_base
         self.rec, self.c_tx, self.c_rx = open_recorder(path, "emulator", self._translate,
                                                        run_id, args, plant, time_base)
@@ -98,13 +112,13 @@ class EmulatorLog:
                                        c_eff, effects, axis.screw_constant)
         self.syncs = 0
         self.echoes = 0
-        self.emulator = None
+        self.emulator: Emulator | None = None
         self.params: dict[int, tuple] = {}  # node id -> (plant parameters, tables)
         self.put = self.rec.put
         _load_kernels(plant)
         self.rec.start()
 
-    def attach(self, emulator) -> None:
+    def attach(self, emulator: Emulator) -> None:
         """Hook into the emulator's frames, SYNCs and node events."""
         self.emulator = emulator
         self.rec.update(params={n.node_id: (n.p, n.cog) for n in emulator.node_list})
@@ -137,7 +151,7 @@ class EmulatorLog:
 
     # --- the writer process --------------------------------------------------------------
 
-    def _translate(self, item: tuple):
+    def _translate(self, item: tuple[Any, ...]) -> Sequence[Message]:
         kind = item[0]
         if kind == "rx" or kind == "tx":
             _, now, r = item
@@ -154,7 +168,7 @@ class EmulatorLog:
             return [(self.c_event, lt, lt, schemas.EVENT.encode(node, name, detail))]
         return ()
 
-    def _truth(self, item: tuple):
+    def _truth(self, item: tuple[Any, ...]) -> list[Message]:
         _, now, nodes = item
         lt = self.tb.at(now, self.syncs)
         out = []

@@ -55,9 +55,9 @@ def signal_table(log: Log) -> tuple[list[str], list[np.ndarray]]:
     cols = [first.log_time, (first.log_time - first.log_time[0]) * 1e-9]
     for c in chans:
         short = c.topic.strip("/").split("/", 1)[-1].replace("/", ".")
-        for f in c.data.dtype.names:
+        for f in (field.name for field in c.schema.fields):
             names.append(f"{short}.{f}")
-            cols.append(c.data[f])
+            cols.append(c[f])
     return names, cols
 
 

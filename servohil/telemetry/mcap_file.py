@@ -27,6 +27,7 @@ from mcap.records import (
     DataEnd,
     Footer,
     Header,
+    McapRecord,
     Metadata,
     MetadataIndex,
     Schema,
@@ -61,12 +62,12 @@ class McapFile:
         self._cctx = zstandard.ZstdCompressor(level=3)
 
     @staticmethod
-    def _bytes(record) -> bytes:
+    def _bytes(record: McapRecord) -> bytes:
         b = RecordBuilder()
         record.write(b)
         return b.end()
 
-    def _record(self, record) -> tuple[int, int]:
+    def _record(self, record: McapRecord) -> tuple[int, int]:
         data = self._bytes(record)
         offset = self.f.tell()
         self.f.write(data)

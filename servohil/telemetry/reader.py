@@ -25,6 +25,7 @@ import os
 import struct
 import zlib
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import zstandard
@@ -120,7 +121,7 @@ class Log:
                            "number of ns")
         return ts
 
-    def meta(self, name: str, key: str, default=None):
+    def meta(self, name: str, key: str, default: Any = None) -> Any:
         """A metadata value, JSON-decoded when it is JSON."""
         value = self.metadata.get(name, {}).get(key)
         if value is None:
@@ -188,7 +189,7 @@ class _Collector:
         ch = self.channels.get(cid)
         sch = self.schemas.get(ch.schema_id) if ch is not None else None
         result = None
-        if sch is not None and sch.encoding == "ros1msg":
+        if ch is not None and sch is not None and sch.encoding == "ros1msg":
             try:
                 result = parse(sch.name, sch.data.decode())
                 _ = result.dtype  # duplicate names, absurd array sizes: numpy says no
@@ -247,6 +248,7 @@ class _Collector:
             if schema is None:
                 continue
             o, ln = offs[sel] + 22, lens[sel] - 22
+            data: np.ndarray | list[dict[str, Any]]
             if schema.dtype is not None:
                 data, keep = _fixed(schema.dtype, buf, o, ln)
             else:
@@ -258,6 +260,7 @@ class _Collector:
         schema = self._msg_schema(msg.channel_id)
         if schema is None:
             return
+        data: np.ndarray | list[dict[str, Any]]
         if schema.dtype is not None:
             buf = np.frombuffer(msg.data, np.uint8)
             data, keep = _fixed(schema.dtype, buf, np.zeros(1, np.int64),
@@ -369,7 +372,7 @@ def read(path: str | os.PathLike) -> Log:
             for rec in StreamReader(f, emit_chunks=True, record_size_limit=size).records:
                 if isinstance(rec, Chunk):
                     buf = _decompress(dctx, rec)
-                    if rec.uncompressed_crc and zlib.crc32(buf) != rec.uncompressed_crc:
+                    if rec.uncompressed_crc and zlib.crc32(buf.data) != rec.uncompressed_crc:
                         col.problems.append(f"a chunk before byte {f.tell()}: its CRC does "
                                             "not match (damaged); left out")
                     else:

@@ -72,13 +72,12 @@ class View:
             if s.start == s.stop:
                 continue
             t = ch.log_time[s].astype("datetime64[ns]")
-            d = ch.data[s]
-            pos = np.where(d["measured"], d["position_counts"], np.nan)
-            self._scalars(f"axes/{a}/position/reference", t, d["reference_counts"])
+            pos = np.where(ch["measured"][s], ch["position_counts"][s], np.nan)
+            self._scalars(f"axes/{a}/position/reference", t, ch["reference_counts"][s])
             self._scalars(f"axes/{a}/position/measured", t, pos)
-            self._scalars(f"axes/{a}/error_counts", t, d["error_counts"])
-            self._scalars(f"axes/{a}/torque_nm", t, d["command_torque_nm"])
-            self._scalars(f"axes/{a}/friction/estimate_n", t, d["friction_hat_n"])
+            self._scalars(f"axes/{a}/error_counts", t, ch["error_counts"][s])
+            self._scalars(f"axes/{a}/torque_nm", t, ch["command_torque_nm"][s])
+            self._scalars(f"axes/{a}/friction/estimate_n", t, ch["friction_hat_n"][s])
             if emu is not None and f"/emulator/truth/{a}" in emu:
                 tr = emu[f"/emulator/truth/{a}"]
                 st = self._new(tr.topic, len(tr))

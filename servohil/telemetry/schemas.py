@@ -15,6 +15,7 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass, field
 from functools import cached_property
+from typing import Any
 
 import numpy as np
 
@@ -83,7 +84,7 @@ class MsgSchema:
                          else (f.name, _PRIMITIVES[f.type][1], (f.length,))
                          for f in self.fields])
 
-    def encode(self, *values) -> bytes:
+    def encode(self, *values: Any) -> bytes:
         if self.fixed:
             return self.struct.pack(*values)
         out = bytearray()
@@ -99,7 +100,7 @@ class MsgSchema:
         return out
 
 
-def _encode_field(f: Field, v) -> bytes:
+def _encode_field(f: Field, v: Any) -> bytes:
     if f.type == "string":
         if f.length is not None:
             raise TypeError("arrays of strings are not supported")
@@ -113,7 +114,7 @@ def _encode_field(f: Field, v) -> bytes:
     return head + struct.pack(f"<{len(items)}{code}", *items)
 
 
-def _decode_field(f: Field, data: bytes, pos: int):
+def _decode_field(f: Field, data: bytes, pos: int) -> tuple[Any, int]:
     if f.type == "string":
         (n,) = struct.unpack_from("<I", data, pos)
         return data[pos + 4:pos + 4 + n].decode(errors="replace"), pos + 4 + n

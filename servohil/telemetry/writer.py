@@ -46,6 +46,7 @@ import termios
 import time
 import weakref
 from collections.abc import Callable, Iterable
+from typing import Any
 
 from servohil.telemetry.mcap_file import McapFile
 from servohil.telemetry.schemas import MESSAGE_ENCODING, SCHEMA_ENCODING, MsgSchema
@@ -74,7 +75,8 @@ Translate = Callable[[tuple], Iterable[Message]]
 _live: weakref.WeakSet[Recorder] = weakref.WeakSet()  # their pipe ends close in a new child
 
 
-def _flat(data: dict, default=None) -> dict[str, str]:
+def _flat(data: dict[str, Any],
+          default: Callable[[Any], Any] | None = None) -> dict[str, str]:
     """A metadata record's values: strings as they are, anything else as JSON."""
     return {k: v if isinstance(v, str) else json.dumps(v, sort_keys=True, default=default)
             for k, v in data.items()}
@@ -178,7 +180,7 @@ class Recorder:
         else:
             self._writer.add_metadata(name, flat)
 
-    def update(self, **attrs) -> None:
+    def update(self, **attrs: Any) -> None:
         """Set attributes of the translator's object (``translate.__self__``) in the
         writer process, in order with the items around it."""
         if self._pid:
@@ -426,7 +428,7 @@ class Recorder:
         self.closed = True
         _live.discard(self)
         result = self._result(CLOSE_TIMEOUT_S)
-        stats = {"path": self.path, "messages": 0, "dropped": self.dropped,
+        stats: dict[str, Any] = {"path": self.path, "messages": 0, "dropped": self.dropped,
                  "errors": list(self.errors)}
         if result is None:
             stats["errors"].append("the writer process did not finish the file")

@@ -25,4 +25,8 @@ CATALOGUE: dict[str, type[Effect]] = {cls.type: cls for cls in (
 EFFECTS: dict[str, type[Effect]] = {k: v for k, v in CATALOGUE.items() if not v.in_friction}
 """The effects written as [[effects]] entries."""
 
-__all__ = ["CATALOGUE", "EFFECTS", "Effect", "FrictionEffect", "Param", "Terms"]
+__all__ = [
+    "CATALOGUE", "EFFECTS", "AsymmetricFriction", "Backlash", "Cogging", "Compliance", "Delay",
+    "Effect", "EncoderCyclicError", "FrictionEffect", "Inertia", "LoadTorque", "Param",
+    "PositionFriction", "Stribeck", "Terms", "TorqueGain", "Viscous",
+]
