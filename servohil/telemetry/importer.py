@@ -43,10 +43,13 @@ import re
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
+import can
 import numpy as np
 
 from servohil.errors import ServohilError
+from servohil.plant.machine import Machine
 from servohil.protocol import cia402, frames, od, pdo, scaling
 from servohil.protocol import objects as obj
 from servohil.protocol.frames import FrameError
@@ -85,7 +88,7 @@ class Pdo:
     def keys(self) -> set[tuple[int, int]]:
         return set(self.layout.keys)
 
-    def decode(self, msg) -> dict | None:
+    def decode(self, msg: can.Message) -> dict[tuple[int, int], int | float] | None:
         """The fields' values; None for a frame that does not fit the mapping."""
         try:
             return self.layout.decode(msg)
@@ -241,7 +244,7 @@ def _sync_cycles(msgs: list, pdos: list[Pdo], counts: dict, source: str) -> list
     """Per SYNC: its time, its index and the PDOs that followed it, decoded by COB-ID."""
     by_cob = {p.cob_id: p for p in pdos}
     cycles: list[dict] = []
-    cur = None
+    cur: dict[str, Any] | None = None
     for m in msgs:
         if m.is_error_frame or m.is_remote_frame or m.is_extended_id:
             continue
@@ -319,7 +322,7 @@ def _axis_cycles(span: list[dict], name: str, roles: _Roles) -> AxisCycles:
     return a
 
 
-def _rated(msgs: list, node: int, name: str, model, dictionary: od.ObjectDictionary | None,
+def _rated(msgs: list, node: int, name: str, model: Machine, dictionary: od.ObjectDictionary | None,
            source: str) -> tuple[int, str]:
     """0x6076 [mN m] and where it came from: the log's SDO answer, the EDS, the model."""
     rated, where = _sdo_rated(msgs, node), "the drive's SDO answer in the log"
@@ -333,7 +336,7 @@ def _rated(msgs: list, node: int, name: str, model, dictionary: od.ObjectDiction
     return rated, where
 
 
-def from_frames(msgs: list, pdos: list[Pdo], nodes: dict[str, int], model,
+def from_frames(msgs: list, pdos: list[Pdo], nodes: dict[str, int], model: Machine,
                 source: str, dictionary: od.ObjectDictionary | None = None) -> Imported:
     """The control cycles of a frame log (see the module's docstring)."""
     roles = _roles(pdos, nodes, source)
@@ -366,7 +369,7 @@ def _cobs(pdos: list[Pdo], tpdo: bool) -> str:
     return ", ".join(f"0x{p.cob_id:03X}" for p in pdos if p.tpdo == tpdo)
 
 
-def from_csv(path: str, model) -> Imported:
+def from_csv(path: str, model: Machine) -> Imported:
     """A CSV of ``t`` and per axis ``A_counts``, ``A_torque_nm`` (module docstring)."""
     try:
         text = Path(path).read_text(encoding="utf-8")
@@ -398,7 +401,9 @@ def from_csv(path: str, model) -> Imported:
         bad = int(np.flatnonzero(np.diff(t) <= 0)[0]) + 3
         raise ImportFailed(f"{path}: line {bad}: t must increase strictly")
     period = round(float(np.median(np.diff(t))) * 1e6) * 1e-6
-    axes, quantum, stats = {}, {}, {"rows": int(t.size)}
+    axes: dict[str, AxisCycles] = {}
+    quantum: dict[str, float] = {}
+    stats: dict[str, Any] = {"rows": int(t.size)}
     for j, name in enumerate(model.axes):
         c, tq = data[:, 1 + 2 * j], data[:, 2 + 2 * j]
         if (c != np.round(c)).any():
@@ -413,7 +418,7 @@ def from_csv(path: str, model) -> Imported:
     return Imported(axes, np.arange(t.size), t, period, quantum, stats)
 
 
-def write(imp: Imported, model, out_dir: str, source: str, settings: dict,
+def write(imp: Imported, model: Machine, out_dir: str, source: str, settings: dict,
           master_ids: frozenset[int] = frozenset()) -> str:
     """DIR/controller.mcap from the imported cycles; its path.  ``master_ids``: the COB-IDs
     of the frames the master sent (its RPDOs) beside NMT, SYNC and SDO requests."""
@@ -496,7 +501,7 @@ def _flat(d: dict) -> dict[str, str]:
     return {k: v if isinstance(v, str) else json.dumps(v, sort_keys=True) for k, v in d.items()}
 
 
-def import_log(path: str, model, out_dir: str, eds: str | None = None,
+def import_log(path: str, model: Machine, out_dir: str, eds: str | None = None,
                tpdo: list[str] | None = None, rpdo: list[str] | None = None) -> dict:
     """Read ``path`` (a CAN log or a CSV), write ``out_dir``/controller.mcap; a summary."""
     if not os.path.isfile(path):
