@@ -127,12 +127,20 @@ class View:
 def viewer() -> str:
     """The rerun viewer to spawn: ``rerun`` on PATH, else the one installed beside this
     Python (a virtual environment's bin directory, which is not on PATH unless the
-    environment is activated); a one-line ServohilError if there is none."""
+    environment is activated); a one-line ServohilError if there is none, or (Linux) no
+    display for its window: it would start, fail to open one, and leave the stream
+    connecting to nobody."""
     found = shutil.which("rerun") or shutil.which("rerun", path=os.path.dirname(sys.executable))
     if found is None:
         raise ServohilError("--rerun: no rerun viewer on PATH nor beside "
                             f"{sys.executable}; write the recording with --rerun-save "
                             "FILE.rrd and open it later with: rerun FILE.rrd")
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY")
+                                                 or os.environ.get("WAYLAND_DISPLAY")):
+        raise ServohilError("--rerun: no display here for the viewer's window (neither "
+                            "DISPLAY nor WAYLAND_DISPLAY is set); write the recording with "
+                            "--rerun-save FILE.rrd and open it where there is one: "
+                            "rerun FILE.rrd")
     return found
 
 
