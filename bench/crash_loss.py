@@ -3,10 +3,10 @@
 Run: ``.venv/bin/python bench/crash_loss.py [--repeat 10] [--hogs N]``.
 Each repetition is the crash-safety test (`tests/test_recording.py`,
 ``test_sigkill_leaves_a_log_readable_to_within_half_a_second``) with ``N`` CPU hogs
-beside it (default: one per core): a lockstep run whose emulator and writer process are
-SIGKILLed together after 4000 SYNCs, the loss being the wall time between the last SYNC
-readable in the unfinished file and the kill.  Prints each repetition's loss and the
-worst (target ≤ 0.5 s).
+beside it (default: one per core, each in a session of its own): a lockstep run whose
+emulator and writer process are SIGKILLed together after 4000 SYNCs, the loss being the
+wall time between the last SYNC readable in the unfinished file and the kill.  Prints
+each repetition's loss and the worst (target ≤ 0.5 s).
 """
 
 from __future__ import annotations
@@ -22,7 +22,8 @@ from pathlib import Path
 TEST = ("tests/test_recording.py::"
         "test_sigkill_leaves_a_log_readable_to_within_half_a_second[{hogs}-hogs]")
 LINE = re.compile(r"SIGKILL with (\d+) CPU hogs: (\d+) cycles and (\d+) SYNCs readable; "
-                  r"the last ([\d.]+) s before the kill lost")
+                  r"the last ([\d.]+) s before the kill lost(?:; the controller's writer "
+                  r"lifted (\d+) times)?")
 
 
 def once(hogs: int) -> dict:
@@ -36,7 +37,7 @@ def once(hogs: int) -> dict:
         tail = (errors or r.stdout.strip().splitlines() or ["no output"])[0]
         return {"passed": False, "lost_s": None, "error": tail[:300]}
     return {"passed": r.returncode == 0, "lost_s": float(m[4]), "cycles": int(m[2]),
-            "syncs": int(m[3])}
+            "syncs": int(m[3]), "controller_writer_lifted": int(m[5]) if m[5] else None}
 
 
 def main() -> None:
@@ -52,7 +53,9 @@ def main() -> None:
         lost = "n/a" if r["lost_s"] is None else f"{r['lost_s']:.3f} s"
         print(f"{i + 1:2d}: lost {lost}, {'passed' if r['passed'] else 'FAILED'}"
               + (f" ({r['error']})" if "error" in r else
-                 f", {r['cycles']} cycles and {r['syncs']} SYNCs readable"), flush=True)
+                 f", {r['cycles']} cycles and {r['syncs']} SYNCs readable, the "
+                 f"controller's writer lifted {r['controller_writer_lifted']} times"),
+              flush=True)
     losses = [r["lost_s"] for r in runs if r["lost_s"] is not None]
     if losses:
         print(f"{args.hogs} CPU hogs, {len(runs)} runs: worst loss {max(losses):.3f} s "

@@ -201,14 +201,15 @@ def _wait_enabled(listener, cycles: int) -> None:
 
 def _pair(tmp_path, clock="realtime", emulator_session=False):
     """Listener, emulator, controller; ``emulator_session``: the emulator (and its writer
-    process) in a process group of their own, to be killed together."""
+    process) in a process group of their own, to be killed together.  The controller waits
+    for the drives' boot-up as long as a loaded machine may take to start the emulator."""
     spec = multicast_spec(f"test-rec-{os.getpid()}-{next(_runs)}")
     listener = open_bus(spec)
     emulator = _start("emulate", "--bus", spec, "--clock", clock, "--log-dir",
                       str(tmp_path), "--json", session=emulator_session)
     time.sleep(0.5)
     controller = _start("control", "--bus", spec, "--clock", clock, "--duration", "60",
-                        "--log-dir", str(tmp_path), "--json")
+                        "--boot-timeout", "60", "--log-dir", str(tmp_path), "--json")
     return listener, emulator, controller
 
 
@@ -222,8 +223,13 @@ def _end(listener, *procs):
 
 @pytest.fixture(params=[0, os.cpu_count() or 2], ids=lambda n: f"{n}-hogs")
 def cpu_hogs(request):
-    """``n`` busy processes at normal priority beside the run: every core loaded."""
-    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    """``n`` busy processes at normal priority beside the run: every core loaded.  Each in
+    a session of its own, as other work on the machine is: where the kernel groups the
+    scheduling by session (autogroup), hogs in the test's own session share the
+    controller's group, which then went without a core for longer than the drives' 200 ms
+    heartbeat watch at times (a fault, not what this test is about)."""
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"],
+                             start_new_session=True)
             for _ in range(request.param)]
     yield request.param
     for h in hogs:
@@ -236,9 +242,10 @@ def test_sigkill_leaves_a_log_readable_to_within_half_a_second(tmp_path, cpu_hog
     """SIGKILL the emulator together with its writer process (its process group), so
     nothing finishes the file; with a CPU hog on every core too, where a writer process
     at SCHED_IDLE would get no core (it is lifted while it falls behind).  Lockstep (a
-    loaded machine cannot stall it into a watchdog fault); a listener notes the wall time
-    of every SYNC, so the loss is measured in wall time all the same.  The controller sees
-    the drives fall silent and stops safely."""
+    loaded machine cannot stall it into the SYNC watchdog's fault; the heartbeat watch is
+    wall time all the same); a listener notes the wall time of every SYNC, so the loss is
+    measured in wall time too.  The controller sees the drives fall silent and stops
+    safely."""
     listener, emulator, controller = _pair(tmp_path, "lockstep", emulator_session=True)
     sync_wall: list[float] = []
     try:
@@ -254,7 +261,7 @@ def test_sigkill_leaves_a_log_readable_to_within_half_a_second(tmp_path, cpu_hog
         os.killpg(emulator.pid, signal.SIGKILL)
         killed_at = time.time()
         emulator.wait()
-        _, err = controller.communicate(timeout=60)
+        out, err = controller.communicate(timeout=60)
         assert controller.returncode not in (0, None), err
     finally:
         _end(listener, controller, emulator)
@@ -270,8 +277,14 @@ def test_sigkill_leaves_a_log_readable_to_within_half_a_second(tmp_path, cpu_hog
     # everything since the first SYNC was lost
     last_kept = sync_wall[syncs_logged - 1] if syncs_logged else sync_wall[0]
     lost_s = killed_at - last_kept
+    try:
+        rec = json.loads(out)["recording"]
+    except (ValueError, KeyError, TypeError):
+        rec = {}
     print(f"SIGKILL with {cpu_hogs} CPU hogs: {len(truth)} cycles and {syncs_logged} SYNCs "
-          f"readable; the last {lost_s:.3f} s before the kill lost")
+          f"readable; the last {lost_s:.3f} s before the kill lost; the controller's writer "
+          f"lifted {rec.get('writer_boosts', '?')} times, at most "
+          f"{rec.get('writer_behind_max_s', '?')} s behind")
     assert syncs_logged >= 1000 and len(truth) >= 1000
     assert lost_s <= 0.5
     r = servohil("recover", str(path), "--json")
