@@ -98,9 +98,12 @@ def main(args: argparse.Namespace) -> int:
     dictionaries(plant, args.eds)  # an EDS that cannot be used: one line before anything
     plan = faults.parse(args.fault)
     clock = make_clock(args.clock, args.period, args.substeps)
-    log = _open_log(args, plant)
+    # listening first: the master's first NMT reset must find the drives' socket open,
+    # not wait behind the recording's start (it loads the plant's kernels)
     bus = open_bus(args.bus)
+    log = None
     try:
+        log = _open_log(args, plant)
         emulator = Emulator(bus, plant, clock, faults=plan, eds=args.eds,
                             setup=Commissioning(timeout_periods=args.timeout_periods))
         if log is not None:
