@@ -80,6 +80,8 @@ from .node import Out, Reply
 
 MAX_WAIT_S = 0.005
 """Longest single wait in recv (the loop re-checks stop requests and timers this often)."""
+WAITING_BEFORE_TIMERS = 8
+"""Frames already waiting the loop takes in a row before it looks at the timers again."""
 TURNAROUND_BINS_US = 10_000
 LATE_ANSWER = 0.7
 """Fraction of the period after which a SYNC's TPDOs are withheld (realtime): the master
@@ -412,10 +414,18 @@ class Emulator:
         now = start
         spin = 0.0 if self.clock.realtime else LOCKSTEP_SPIN_S  # the master answers at once
         poller = Poller()
+        taken = 0  # frames taken in a row without a look at the timers
         while not self._stop.is_set():
             now = time.monotonic()
             if now >= stop_at or (idle_exit is not None and now - self._last_rx >= idle_exit):
                 break
+            if taken < WAITING_BEFORE_TIMERS:
+                # a frame already waiting goes first (as `_drain` takes them first once a
+                # timer is due), and is taken without working out the next timer
+                taken += 1
+                if self._take_waiting():
+                    continue
+            taken = 0
             deadline = self.deadline()
             if deadline <= now:
                 # frames that arrived while this process was not running are older than the
@@ -442,17 +452,24 @@ class Emulator:
         for node in self.node_list:
             self._send(node.shutdown(now), now)
 
+    def _take_waiting(self) -> bool:
+        """Handle a frame already waiting in the socket, if there is one (without blocking);
+        whether one was there (an undecodable one counts)."""
+        try:
+            msg = self.bus.recv(0.0)
+        except Exception:
+            self.bad["undecodable"] += 1
+            return True
+        if msg is None:
+            return False
+        self.handle(msg, time.monotonic())
+        return True
+
     def _drain(self, limit: int = 1000) -> None:
         """Handle what is already waiting in the socket, without blocking."""
         for _ in range(limit):
-            try:
-                msg = self.bus.recv(0.0)
-            except Exception:
-                self.bad["undecodable"] += 1
-                continue
-            if msg is None:
+            if not self._take_waiting():
                 return
-            self.handle(msg, time.monotonic())
 
     def deadline(self) -> float:
         """The next time `poll` has something to do (monotonic seconds; inf: nothing)."""
