@@ -49,7 +49,7 @@ def test_the_loops_record_lives_on_the_board_and_a_reader_tallies_it(tmp_path):
     assert math.isclose(tally.worst_period_error_s, 0.8e-3, rel_tol=1e-6)
     board.set_phase("enabling drives")
     line = progress.status_line(reader, tally, ("x", "y"))
-    assert line.startswith("running   0.0 / 0.1 s · RMS error x 5 counts (0.04 µm), y 11 counts ")
+    assert line.startswith("running   0.0 / 0.1 s · RMS x 5 counts (0.04 µm), y 11 counts ")
     assert "missed 2 (20.00 %)" in line
     board.close(remove=True)
     reader.close()

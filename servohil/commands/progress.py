@@ -293,7 +293,7 @@ def status_line(board: Board, tally: Tally, axes: Sequence[str]) -> str:
     errors = ", ".join(f"{name} {r:.0f} counts ({r * board.um_per_count(i):.2f} µm)"
                        for i, (name, r) in enumerate(zip(axes, rms, strict=False)))
     pct = 100.0 * tally.missed / tally.cycles
-    line = (f"running {tally.cycles * ts:5.1f} / {board.n * ts:g} s · RMS error {errors} · "
+    line = (f"running {tally.cycles * ts:5.1f} / {board.n * ts:g} s · RMS {errors} · "
             f"missed {tally.missed} ({pct:.2f} %)")
     if tally.worst_period_error_s > ts:
         line += f" · a SYNC {tally.worst_period_error_s * 1e3:.1f} ms late"
@@ -343,8 +343,10 @@ class Watch:
             from rich.text import Text
 
             self._text = text
-            line = Text(text)  # one line, never wrapped: cut to the terminal's width
-            line.truncate(max(self._live.console.width - 2, 10), overflow="ellipsis")
+            # one line, never wrapped: cut short of the terminal's last column (the spinner
+            # takes two; a line that fills the row leaves the cursor where clearing it fails)
+            line = Text(text)
+            line.truncate(max(self._live.console.width - 4, 10), overflow="ellipsis")
             self._live.update(Spinner("dots", text=line))
 
     def close(self) -> None:
