@@ -24,6 +24,7 @@ around reversals is left to `unexplained`).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -42,6 +43,7 @@ from servohil.analysis.residual import (
 from servohil.plant.effects import (
     Cogging,
     Delay,
+    Effect,
     EncoderCyclicError,
     Inertia,
     LoadTorque,
@@ -241,11 +243,11 @@ class Candidate:
         return None
 
 
-def _with_effect(axis: Axis, effect) -> Axis:
+def _with_effect(axis: Axis, effect: Effect) -> Axis:
     return replace(axis, effects=(*axis.effects, effect))
 
 
-def _replace_effect(axis: Axis, kind: str, make) -> Axis:
+def _replace_effect(axis: Axis, kind: str, make: Callable[[Effect | None], Effect]) -> Axis:
     """The axis with its effect of type ``kind`` replaced by make(old) (old None: added)."""
     old = next((e for e in axis.effects if e.type == kind), None)
     new = make(old)
@@ -623,6 +625,7 @@ class DelayC(Candidate):
     effect = "delay"
     scale = (1e-3,)
     linear = False
+    _u0: np.ndarray | None = None  # S[u] at the model's own delay, once computed
 
     @property
     def resolution(self):
@@ -649,7 +652,7 @@ class DelayC(Candidate):
         """S[the torque acting with this delay] (the model's own delay's, computed once)."""
         s = self.ctx.sig
         d0 = self.ctx.axis.terms().delay
-        if delay == d0 and getattr(self, "_u0", None) is not None:
+        if delay == d0 and self._u0 is not None:
             return self._u0
         u = s.u_f if delay == 0 else lowpass(delayed_torque(s.applied, delay, s.ts), s.fc,
                                               s.ts)
@@ -706,7 +709,8 @@ class ProfileC(Candidate):
     linear = False
     chord = True
 
-    def __init__(self, inner: Candidate, motion_of, start: float) -> None:
+    def __init__(self, inner: Candidate, motion_of: Callable[[Axis], Motion],
+                 start: float) -> None:
         self.inner, self.motion_of = inner, motion_of
         self.effect, self.scale, self.searched = inner.effect, inner.scale, inner.searched
         self.resolution, self.derived = inner.resolution, inner.derived
@@ -714,7 +718,7 @@ class ProfileC(Candidate):
         self._memo: dict[float, Residual] = {}
         super().__init__(inner.ctx)
 
-    def _res(self, theta) -> Residual:
+    def _res(self, theta: np.ndarray) -> Residual:
         key = float(theta[0])
         if key not in self._memo:
             if len(self._memo) > 8:
@@ -737,10 +741,10 @@ class ProfileC(Candidate):
         up, down = self.new_residual(theta + h), self.new_residual(theta - h)
         return -((up - down) / (2 * h))[:, None]
 
-    def motion(self, theta) -> Motion:
+    def motion(self, theta: np.ndarray) -> Motion:
         return self._res(theta).motion
 
-    def z(self, theta) -> np.ndarray:
+    def z(self, theta: np.ndarray) -> np.ndarray:
         return self._res(theta).z
 
     def rebind(self, ctx):

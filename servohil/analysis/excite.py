@@ -31,12 +31,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from servohil.controller import dob
 from servohil.errors import ServohilError
 from servohil.plant.machine import AXIS_NAMES, Axis, Machine
+
+if TYPE_CHECKING:
+    from servohil.analysis.measurement import Measurement
+    from servohil.controller.references import Reference
 
 VS_MULTIPLE = 5.0
 TORQUE_SHARE = 0.5
@@ -270,7 +275,7 @@ def write_csv(path: str, d: Design) -> None:
         raise ServohilError(f"{path}: cannot write the reference: {exc.strerror}") from None
 
 
-def information(model: Machine, reference, duration: float) -> dict:
+def information(model: Machine, reference: Reference, duration: float) -> dict:
     """Per axis, the condition of the candidates' joint information on ``reference``: the
     offline loop with the model as its own plant (`servohil simulate --delay 1`), its
     counts and commands analysed as a log is (`measurement_information`)."""
@@ -283,50 +288,10 @@ def information(model: Machine, reference, duration: float) -> dict:
     return measurement_information(Measurement.from_run(run, model))
 
 
-def measurement_information(meas) -> dict:
+def measurement_information(meas: Measurement) -> dict:
     """Per axis of a log: the condition of the information matrix XᵀX of every candidate's
     regressors (columns scaled to unit RMS; the most general form of each effect) and the
     pair of regressors least separable (their cosine)."""
-    try:
-        from servohil.analysis.confounding import information_condition
-    except ImportError:
-        information_condition = None
-    if information_condition is not None:
-        return information_condition(meas)
-    from servohil.analysis import candidates as cand
-    from servohil.analysis.residual import DEFAULT_BANDWIDTH_HZ, signals
+    from servohil.analysis.confounding import information_condition
 
-    out = {}
-    for name, a in meas.axes.items():
-        axis = meas.model.axis(name)
-        ctx = cand.context(name, axis, signals(meas.radians(name), a.applied, meas.ts,
-                                               DEFAULT_BANDWIDTH_HZ))
-        chosen: dict[str, object] = {}
-        for c in cand.candidates(ctx):
-            if c.effect not in chosen or c.X.shape[1] > chosen[c.effect].X.shape[1]:
-                chosen[c.effect] = c
-        names, cols = [], []
-        for c in chosen.values():
-            x = c.X[ctx.idx]
-            for j in range(x.shape[1]):  # a regressor that is zero here carries nothing
-                if np.isfinite(x[:, j]).all() and np.any(x[:, j]):
-                    names.append(c.effect if x.shape[1] == 1 else f"{c.effect}[{j}]")
-                    cols.append(x[:, j])
-        out[name] = _condition(np.column_stack(cols), names) if cols else \
-            {"condition": math.inf, "columns": []}
-    return out
-
-
-def _condition(x: np.ndarray, names: list[str]) -> dict:
-    rms = np.sqrt(np.mean(x**2, axis=0))
-    xn = x / np.where(rms > 0, rms, 1.0)
-    sv = np.linalg.svd(xn, compute_uv=False)
-    cond = float((sv[0] / sv[-1]) ** 2) if sv[-1] > 0 else math.inf
-    out = {"condition": cond, "columns": names}
-    if len(names) > 1:  # cosines of the regressors (no intercept: a load is a constant)
-        cor = xn.T @ xn / xn.shape[0]
-        np.fill_diagonal(cor, 0.0)
-        i, j = np.unravel_index(np.argmax(np.abs(cor)), cor.shape)
-        out["least_separable"] = {"columns": [names[i], names[j]],
-                                  "correlation": float(cor[i, j])}
-    return out
+    return information_condition(meas)

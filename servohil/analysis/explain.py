@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -234,14 +235,14 @@ def uncertainty(c: Candidate, theta: np.ndarray, cov: np.ndarray, dof: float
     lo, hi = val - t * sd, val + t * sd
     sig = _unflat(c, theta, sd)
     lo_d, hi_d = _unflat(c, theta, lo), _unflat(c, theta, hi)
-    interval = {k: ([[a, b] for a, b in zip(lo_d[k], hi_d[k], strict=True)]
+    interval: dict[str, list | None] = {k: ([[a, b] for a, b in zip(lo_d[k], hi_d[k], strict=True)]
                     if isinstance(lo_d[k], list) else [lo_d[k], hi_d[k]]) for k in lo_d}
     for k in c.derived:  # moved with the fit, not determined by this run
         sig[k], interval[k] = math.inf, None
     return sig, interval
 
 
-def main_of(d: dict, name: str):
+def main_of(d: dict, name: str) -> Any:
     """The entry of the main parameter ``name`` (``key[i]``: element i; a list
     parameter's main value is its first element)."""
     key, i = (name.rstrip("]").split("[") if "[" in name else (name, "0"))

@@ -20,12 +20,13 @@ would reveal it.
 from __future__ import annotations
 
 import math
+from typing import Any, Protocol
 
 import numpy as np
 
 from servohil.analysis import explain
 from servohil.analysis import motion as motion_mod
-from servohil.analysis.candidates import MAX_ENCODER_ERROR, MAX_ORDER
+from servohil.analysis.candidates import MAX_ENCODER_ERROR, MAX_ORDER, Context
 from servohil.analysis.residual import Signals, derivatives, residual, signals
 from servohil.plant.machine import Axis
 
@@ -46,7 +47,7 @@ def noise_floor(axis: Axis, sig: Signals) -> float:
     return float(np.sqrt(np.mean((r[1] - r[0])[sub.mask] ** 2)))
 
 
-def encoder_threshold(ctx, floor: float, order: float) -> float:
+def encoder_threshold(ctx: Context, floor: float, order: float) -> float:
     """The smallest cyclic reading error [rad] of this order whose torque trace on this
     run would reach the claim threshold."""
     th = ctx.sig.theta_f
@@ -56,21 +57,27 @@ def encoder_threshold(ctx, floor: float, order: float) -> float:
     return explain.FLOOR_FACTOR * floor / rms if rms > 0 else math.inf
 
 
-def ctx_span(ctx) -> float:
+def ctx_span(ctx: Context) -> float:
     """The motor angle the axis covered on the fit samples [rad]."""
     return float(np.ptp(ctx.sig.theta_f[ctx.idx])) if ctx.idx.size else 0.0
 
 
-def lowest_order(ctx) -> int:
+def lowest_order(ctx: Context) -> int:
     """The lowest motor-angle order with two periods over the angle covered (`candidates`
     searches from there: a lower one is a constant or a slope over the span)."""
     span = ctx_span(ctx)
     return max(1, math.ceil(4 * math.pi / span)) if span > 0 else MAX_ORDER + 1
 
 
-def unobservable(rnd, floors: dict[str, float]) -> list[dict]:
+class _Round(Protocol):
+    """What `unobservable` reads of a `diagnose.Round` (which imports this module)."""
+
+    contexts: dict[str, Context]
+
+
+def unobservable(rnd: _Round, floors: dict[str, float]) -> list[dict]:
     """Effects this run cannot see on each axis, with what would reveal them."""
-    out = []
+    out: list[dict[str, Any]] = []
     for name, ctx in rnd.contexts.items():
         if not ctx.usable:
             out.append({"effect": "any", "axis": name, "message": (

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from servohil.analysis.diagnose import Diagnosis, Options, diagnose
 from servohil.analysis.measurement import Measurement
 from servohil.analysis.model_writer import write_text
+from servohil.controller.references import Reference
 from servohil.errors import ServohilError
 from servohil.plant import machine
 
@@ -72,7 +73,7 @@ class Identification:
                 "stopped": self.stopped}
 
 
-def offline_runner(plant: machine.Machine, reference, duration: float) -> Runner:
+def offline_runner(plant: machine.Machine, reference: Reference, duration: float) -> Runner:
     """The offline loop (`simulation.simulate` with the bus's one-cycle delay): no bus, no
     recording, the same counts and commands as a lockstep run over the bus."""
     from servohil import simulation

@@ -37,7 +37,7 @@ def _quantile_edges(x: np.ndarray, k: int) -> np.ndarray:
 
 
 def locate(sig: Signals, r: np.ndarray, screw: float, idx: np.ndarray,
-           orders: tuple | None = None) -> dict:
+           orders: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
     """Explained fractions per conditioning, best first, with the profiles for plots."""
     rr = r[idx]
     sst = float(rr @ rr)
@@ -62,8 +62,8 @@ def locate(sig: Signals, r: np.ndarray, screw: float, idx: np.ndarray,
     edges = np.unique(edges)
     add("velocity", *_bin_fit(rr, om, edges))
     add("direction", *_bin_fit(rr, om, np.array([-np.inf, 0.0, np.inf])))
-    orders, amp = angle_orders(th, rr) if orders is None else orders
-    top = pick_orders(orders, amp, 4)
+    spectrum, amp = angle_orders(th, rr) if orders is None else orders
+    top = pick_orders(spectrum, amp, 4)
     if top:
         cols = [np.ones(rr.size)]
         for h in top:
@@ -73,7 +73,7 @@ def locate(sig: Signals, r: np.ndarray, screw: float, idx: np.ndarray,
         add("motor_angle", x @ beta, x.shape[1],
             {"orders": top, "amplitude_nm": [float(math.hypot(beta[1 + 2 * i], beta[2 + 2 * i]))
                                              for i in range(len(top))],
-             "spectrum_orders": orders.tolist(), "spectrum_nm": amp.tolist()})
+             "spectrum_orders": spectrum.tolist(), "spectrum_nm": amp.tolist()})
     x = screw * th
     if np.ptp(x) > 0:
         add("position", *_bin_fit(rr, x, np.linspace(x.min(), x.max() + 1e-12, BINS + 1)))

@@ -9,6 +9,9 @@ ratio command_torque_nm / command_permille), else the model's rated_torque / 100
 
 from __future__ import annotations
 
+import os
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from servohil.analysis.measurement import AxisMeasurement, Measurement
@@ -16,10 +19,14 @@ from servohil.errors import ServohilError
 from servohil.plant import machine as machine_mod
 from servohil.protocol import scaling
 
+if TYPE_CHECKING:
+    from servohil.telemetry.reader import ChannelData
+
 NEEDED = ("cycle", "position_counts", "measured", "command_permille")
 
 
-def measurement_from_log(path, model: machine_mod.Machine | None = None) -> Measurement:
+def measurement_from_log(path: str | os.PathLike[str],
+                         model: machine_mod.Machine | None = None) -> Measurement:
     from servohil.telemetry import reader
 
     file = reader.run_file(path, "controller")
@@ -37,8 +44,8 @@ def measurement_from_log(path, model: machine_mod.Machine | None = None) -> Meas
     axes = {}
     for name in sorted(topics):
         ch = log[topics[name]]
-        names = ch.data.dtype.names if isinstance(ch.data, np.ndarray) else \
-            (tuple(ch.data[0]) if ch.data else ())
+        names: tuple[str, ...] = (ch.data.dtype.names or ()) if isinstance(ch.data, np.ndarray) \
+            else (tuple(ch.data[0]) if ch.data else ())
         lack = [k for k in NEEDED if k not in names]
         if lack:
             raise ServohilError(f"{file}: {topics[name]} lacks {', '.join(lack)}")
@@ -56,11 +63,12 @@ def measurement_from_log(path, model: machine_mod.Machine | None = None) -> Meas
     if "/controller/timing" in log:
         t = log["/controller/timing"]
         if isinstance(t.data, np.ndarray):
-            timing = {k: np.asarray(t.data[k], dtype=np.float64) for k in t.data.dtype.names}
+            timing = {k: np.asarray(t.data[k], dtype=np.float64)
+                      for k in t.data.dtype.names or ()}
     return Measurement(axes, ts, model, timing, source=file)
 
 
-def _axis(ch, axis, names) -> AxisMeasurement:
+def _axis(ch: ChannelData, axis: machine_mod.Axis, names: tuple[str, ...]) -> AxisMeasurement:
     k = np.asarray(ch["cycle"], dtype=np.int64)
     k0 = int(k.min())
     n = int(k.max()) - k0 + 1

@@ -10,11 +10,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from servohil.errors import ServohilError
 from servohil.plant.machine import Machine
+
+if TYPE_CHECKING:
+    from servohil.analysis.residual import Signals
+    from servohil.controller.tracking import Run
 
 
 @dataclass
@@ -25,7 +30,8 @@ class AxisMeasurement:
     delay: int = 1  # cycles from command to torque (synchronous PDOs: 1)
     first_cycle: int = 0  # the control cycle of sample 0 (the timing channel's numbering)
     restart: np.ndarray | None = None  # True at the first sample of each segment
-    timing: tuple | None = None  # (cycle lengths, lateness) of a segmented measurement
+    timing: tuple[np.ndarray, np.ndarray] | None = None
+    """(cycle lengths, lateness) of a segmented measurement."""
 
     def __post_init__(self) -> None:
         self.counts = np.asarray(self.counts, dtype=np.float64)
@@ -77,8 +83,9 @@ class Measurement:
         """(length of each cycle [s], lateness of its SYNC [s]) for axis ``name``, from a
         realtime log's timing channel (SYNC sent minus its slot); (None, None) when the
         log has none (lockstep, the offline loop: every cycle is Ts)."""
-        if self.axes[name].timing is not None:
-            return self.axes[name].timing
+        own = self.axes[name].timing
+        if own is not None:
+            return own
         t = self.timing
         if not t or "period_error_us" not in t or "cycle" not in t:
             return None, None
@@ -100,7 +107,7 @@ class Measurement:
         dt[:-1] += np.diff(late)
         return dt, late
 
-    def signals(self, name: str, bandwidth: float):
+    def signals(self, name: str, bandwidth: float) -> Signals:
         """The model-independent signals of axis ``name`` (`residual.signals`): the reading
         centred on its count (floor(θ·cpr/2π) reads half a count low on average) and,
         when the log has the SYNCs' timing, moved to the cycle's nominal instant."""
@@ -132,13 +139,14 @@ class Measurement:
             axes[name] = AxisMeasurement(
                 a.counts[pick], a.applied[pick],
                 None if a.reference is None else a.reference[pick], delay=0,
-                restart=restart, timing=None if dt is None else (dt[pick], late[pick]))
+                restart=restart,
+                timing=None if dt is None or late is None else (dt[pick], late[pick]))
         seg = Measurement(axes, self.ts, self.model, {}, self.source)
         seg.segments = [(int(s), int(s) + length) for s in starts]
         return seg
 
     @classmethod
-    def from_run(cls, run, model: Machine, ts: float = 1e-3, delay: int = 1) -> Measurement:
+    def from_run(cls, run: Run, model: Machine, ts: float = 1e-3, delay: int = 1) -> Measurement:
         """From an offline loop (`simulation.simulate`): counts and commands only."""
         axes = {name: AxisMeasurement(a.data["counts"], a.data["command"], a.ref, delay)
                 for name, a in run.axes.items()}

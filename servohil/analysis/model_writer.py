@@ -14,12 +14,13 @@ from __future__ import annotations
 import math
 import re
 from collections.abc import Iterable
+from typing import Any
 
 import tomlkit
-from tomlkit.items import AoT, Table
+from tomlkit.items import AoT, Item, Table
 
 from servohil.plant import machine as machine_mod
-from servohil.plant.effects import CATALOGUE
+from servohil.plant.effects import CATALOGUE, Effect
 from servohil.plant.machine import Axis, Machine
 
 DIGITS = 6  # significant digits of a written value
@@ -87,7 +88,7 @@ def _interval(claim: dict, key: str | None) -> tuple[float, float] | None:
     return None
 
 
-def _with_note(item, note: str, unit: str, width: int) -> None:
+def _with_note(item: Item, note: str, unit: str, width: int) -> None:
     """Append ``note`` to the item's comment (an older servohil note replaced)."""
     old = item.trivia.comment.lstrip("#").strip()
     old = old.split(NOTE)[0].rstrip(" ;") if NOTE in old else old
@@ -97,7 +98,7 @@ def _with_note(item, note: str, unit: str, width: int) -> None:
     item.trivia.comment_ws = " " * max(1, COMMENT_COLUMN - width)
 
 
-def _set(table: Table, key: str, value, note: str, unit: str) -> None:
+def _set(table: Table, key: str, value: Any, note: str, unit: str) -> None:
     value = rounded(value)
     old = table.get(key)
     was = "" if old is None else f", was {_num(float(old)) if not isinstance(old, list) else old}"
@@ -135,7 +136,7 @@ def _friction(doc_axis: Table, name: str, old: Axis, new: Axis, claims: list[dic
             del table[key]
 
 
-def _effect_table(effect, note: str) -> Table:
+def _effect_table(effect: Effect, note: str) -> Table:
     t = tomlkit.table()
     t.add(tomlkit.comment(f"{NOTE} {note}"))
     t.add("type", effect.type)
@@ -153,17 +154,18 @@ def _effect_table(effect, note: str) -> Table:
 def _effects(doc_axis: Table, name: str, old: Axis, new: Axis, claims: list[dict],
              log: str) -> None:
     tables = doc_axis.get("effects")
-    kept = list(old.effects)
+    kept: list[Effect | None] = list(old.effects)
     for e in new.effects:
         claim = _claim_for(claims, name, e.type)
         note = (claim_note(claim, None, log) if claim is not None
                 else f"found by the diagnosis of {log}")
         same = next((i for i, o in enumerate(kept) if o is not None and o.type == e.type), None)
         if same is not None:
-            o, kept[same] = kept[same], None
+            o, kept[same] = old.effects[same], None  # kept[same] is old.effects[same]
             if o.values == e.values:
                 continue
             index = list(old.effects).index(o)
+            assert tables is not None  # the old model has this effect: its file lists it
             t = tables[index]
             for k, v in e.values.items():
                 _set(t, k, v, note, _unit(e.type, k))

@@ -11,16 +11,20 @@ viewer) is the telemetry's `rerun_view.stream`.
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from servohil.analysis.report import waterfall_axes
 from servohil.errors import ServohilError
 
+if TYPE_CHECKING:
+    from servohil.analysis.diagnose import Diagnosis
+
 MAX_POINTS = 50_000
 
 
-def stream(d, spawn: bool = False, save: str | None = None) -> None:
+def stream(d: Diagnosis, spawn: bool = False, save: str | None = None) -> None:
     try:
         import rerun as rr
 

@@ -347,7 +347,7 @@ class Residual:
     z: np.ndarray  # bristle state [m]
     friction_f: np.ndarray  # S[R·F̄]/g  [N m]
     gain: float
-    motion: Motion | None = None
+    motion: Motion  # the motion the friction was computed along
     theta: np.ndarray | None = None  # the true angle the model infers from the reading
     determined: np.ndarray | None = None  # samples where z no longer depends on its start
 

@@ -10,7 +10,7 @@ import argparse
 import importlib
 import json
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 from servohil import threadlimit
 from servohil.argtypes import positive_float, positive_int
@@ -38,7 +38,7 @@ def _simulate_arguments(sim: argparse.ArgumentParser) -> None:
     sim.add_argument("--json", action="store_true", help="print one JSON object")
 
 
-def _module_arguments(name: str):
+def _module_arguments(name: str) -> Callable[[argparse.ArgumentParser], None]:
     """The ``add_arguments`` of the subcommand module ``servohil.commands.<name>``."""
     def add(p: argparse.ArgumentParser) -> None:
         importlib.import_module(f"servohil.commands.{name}").add_arguments(p)

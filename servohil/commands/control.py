@@ -30,9 +30,12 @@ import json
 import os
 import signal
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, replace
+from types import FrameType, TracebackType
+from typing import Any
 
+import can
 import numpy as np
 
 from servohil import threadlimit
@@ -41,7 +44,7 @@ from servohil.commands import options, progress
 from servohil.commands.summary import summary_text
 from servohil.controller import configuration, cyclic, inspection, master, references
 from servohil.controller.busio import MasterPort
-from servohil.controller.law import TS, AxisLaw, settings_for
+from servohil.controller.law import TS, AxisLaw, Settings, settings_for
 from servohil.controller.recorder import SessionRecorder
 from servohil.controller.tracking import AxisRun, Run
 from servohil.errors import ServohilError
@@ -50,6 +53,7 @@ from servohil.plant.machine import AXIS_NAMES
 from servohil.protocol import busload, scaling
 from servohil.protocol import objects as obj
 from servohil.protocol.bus import open_bus, parse_bus_spec
+from servohil.protocol.od import DataType, Value
 from servohil.telemetry.common import add_log_arguments
 
 HEARTBEAT_PERIOD_S = 0.02
@@ -125,12 +129,12 @@ class _Signals:
     def __init__(self) -> None:
         self.first: str | None = None
         self.during: str | None = None  # what the command was doing when it came
-        self.phase = lambda: None  # what the command is doing
+        self.phase: Callable[[], str | None] = lambda: None  # what the command is doing
         self.interrupting = True
         self.deferring = False
         self._old = {s: signal.signal(s, self._on_signal) for s in self.NAMES}
 
-    def _on_signal(self, signum: int, _frame) -> None:
+    def _on_signal(self, signum: int, _frame: FrameType | None) -> None:
         name = signal.Signals(signum).name
         if self.first is None:
             self.first, self.during = name, self.phase()
@@ -166,7 +170,7 @@ class _Port(MasterPort):
     """A MasterPort whose SDO transfers a signal does not cut in two: a reply left in
     flight would answer the stop sequence's first request, which would then fail."""
 
-    def __init__(self, bus, node_ids, signals: _Signals) -> None:
+    def __init__(self, bus: can.BusABC, node_ids: Iterable[int], signals: _Signals) -> None:
         super().__init__(bus, node_ids)
         self.signals = signals
 
@@ -174,7 +178,8 @@ class _Port(MasterPort):
         with self.signals.deferred():
             return super().read(node, index, subindex, data_type, **bounds)
 
-    def write(self, node, index, subindex, data_type, value, **bounds) -> None:
+    def write(self, node: int, index: int, subindex: int, data_type: DataType, value: Value,
+              **bounds: Any) -> None:
         with self.signals.deferred():
             super().write(node, index, subindex, data_type, value, **bounds)
 
@@ -226,7 +231,8 @@ def _main(args: argparse.Namespace, signals: _Signals) -> int:
         shown.close()
 
 
-def _run(args, signals: _Signals, model, reference, names, settings, n: int,
+def _run(args: argparse.Namespace, signals: _Signals, model: machine.Machine,
+         reference: references.Reference, names: list[str], settings: list[Settings], n: int,
          shown: progress.Publisher) -> int:
     # a run designs its laws before it opens the bus (drives booted and configured wait
     # for nothing); the dry run and --configure-only need none
@@ -251,6 +257,7 @@ def _run(args, signals: _Signals, model, reference, names, settings, n: int,
             if ended.refusal is not None:
                 raise ended.refusal
             return 0
+        assert session.port is not None  # open, or the _Stop above was raised on
         summary = _summary(args, model, reference, session.drives,
                            dict(zip(names, settings, strict=True)), ended.rec, session.port)
         summary.update(session.stop_summary())
@@ -314,12 +321,13 @@ class Session:
     carries what the stop met on its one line.
     """
 
-    def __init__(self, args, signals: _Signals, model: machine.Machine, names: list[str],
-                 reference, n: int, shown: progress.Publisher) -> None:
+    def __init__(self, args: argparse.Namespace, signals: _Signals, model: machine.Machine,
+                 names: list[str], reference: references.Reference, n: int,
+                 shown: progress.Publisher) -> None:
         self.args, self.signals, self.model, self.names = args, signals, model, names
         self.reference, self.n, self.shown = reference, n, shown
         self.log: SessionRecorder | None = None
-        self.bus = None
+        self.bus: can.BusABC | None = None
         self.port: _Port | None = None
         self.drives: list[inspection.Drive] = []
         self.load: busload.BusLoad | None = None
@@ -331,7 +339,8 @@ class Session:
     def __enter__(self) -> Session:
         return self
 
-    def __exit__(self, _type, exc, _tb) -> None:
+    def __exit__(self, _type: type[BaseException] | None, exc: BaseException | None,
+                 _tb: TracebackType | None) -> None:
         try:
             problems = self.stop()
             if isinstance(exc, ServohilError) and problems:  # one line: the error, then these
@@ -480,7 +489,8 @@ class Session:
         return self.port
 
 
-def _laws(model, names, settings, reference, n: int) -> list[AxisLaw]:
+def _laws(model: machine.Machine, names: list[str], settings: list[Settings],
+          reference: references.Reference, n: int) -> list[AxisLaw]:
     """Each axis' control law, designed, planned and compiled; then the heap collected and
     frozen, since a full collection can take longer than the drives' heartbeat timeout:
     this runs before the bus is opened."""
@@ -495,7 +505,7 @@ def _laws(model, names, settings, reference, n: int) -> list[AxisLaw]:
     return laws
 
 
-def _refusal(args, drives: list[inspection.Drive], load: busload.BusLoad
+def _refusal(args: argparse.Namespace, drives: list[inspection.Drive], load: busload.BusLoad
              ) -> ServohilError | None:
     """The first reason not to write anything, if any: the drives' own, then the bus
     load."""
@@ -511,7 +521,7 @@ def _refusal(args, drives: list[inspection.Drive], load: busload.BusLoad
     return None
 
 
-def _bitrate(args) -> tuple[int, str]:
+def _bitrate(args: argparse.Namespace) -> tuple[int, str]:
     """The bitrate for the bus-load figure, and where it came from."""
     if args.bitrate:
         return args.bitrate, "--bitrate"
@@ -538,7 +548,7 @@ def _socketcan_bitrate(channel: str) -> int | None:
         return None
 
 
-def _bus_load(args, drives: list[inspection.Drive],
+def _bus_load(args: argparse.Namespace, drives: list[inspection.Drive],
               configured: bool = False) -> busload.BusLoad:
     """The frames of one cycle: SYNC, each drive's RPDO1 and TPDO1 (as planned, every
     entry counted, or once ``configured`` as the drive holds them), the master's
@@ -574,8 +584,9 @@ def _mapped_bytes(step: configuration.Step) -> int:
     return (step.value & 0xFF) // 8
 
 
-def _configuration_report(args, drives: list[inspection.Drive], model: machine.Machine,
-                          load: busload.BusLoad | None, finished: str) -> dict:
+def _configuration_report(args: argparse.Namespace, drives: list[inspection.Drive],
+                          model: machine.Machine, load: busload.BusLoad | None,
+                          finished: str) -> dict:
     """What was read, the configuration (found, written, read back), the bus load."""
     found = []
     for d in drives:
@@ -588,7 +599,7 @@ def _configuration_report(args, drives: list[inspection.Drive], model: machine.M
             "drives": found, "bus_load": load.as_dict() if load is not None else None}
 
 
-def _print_configuration(args, report: dict) -> None:
+def _print_configuration(args: argparse.Namespace, report: dict) -> None:
     if args.json:
         print(json.dumps(report, sort_keys=True))
         return
@@ -661,7 +672,9 @@ def _open_log(args, model, names, reference, n):
                          names, ref, tb)
 
 
-def _summary(args, model, reference, drives, settings: dict, rec, port: MasterPort) -> dict:
+def _summary(args: argparse.Namespace, model: machine.Machine, reference: references.Reference,
+             drives: list[inspection.Drive], settings: dict, rec: cyclic.Record | None,
+             port: MasterPort) -> dict:
     out: dict = {"drives": [d.as_dict() for d in drives]}
     if rec is not None and rec.cycles:
         t = np.arange(rec.cycles) * TS

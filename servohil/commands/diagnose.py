@@ -11,15 +11,23 @@ import argparse
 import contextlib
 import json
 import math
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from servohil.commands import progress
 from servohil.errors import ServohilError
 
+if TYPE_CHECKING:
+    from servohil.analysis.diagnose import Options
+    from servohil.plant.machine import Machine
+    from servohil.sweep.engine import Outcome
 
-def _bounded(kind, lo, hi, what: str):
+
+def _bounded(kind: Callable[[str], float], lo: float, hi: float,
+             what: str) -> Callable[[str], float]:
     """An argparse type: a number of ``kind`` with lo < v < hi (``what`` says the range)."""
-    def parse(text: str):
+    def parse(text: str) -> float:
         try:
             v = kind(text)
         except ValueError:
@@ -64,7 +72,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
-def options(args: argparse.Namespace, long_log: bool):
+def options(args: argparse.Namespace, long_log: bool) -> Options:
     from servohil.analysis.diagnose import Options
 
     o = Options(horizon=args.horizon, progress=long_log and not args.no_progress)
@@ -133,7 +141,7 @@ def _is_directory_of_runs(path: str) -> bool:
     return p.is_dir() and not any(f.suffix == ".mcap" for f in p.iterdir())
 
 
-def _directory(args: argparse.Namespace, model) -> int:
+def _directory(args: argparse.Namespace, model: Machine | None) -> int:
     """Every run directory under ``args.log`` diagnosed; the effects claimed counted."""
     import time
 
@@ -175,7 +183,7 @@ def _directory(args: argparse.Namespace, model) -> int:
     return 0
 
 
-def _log_summary(path: str, outcome) -> dict:
+def _log_summary(path: str, outcome: Outcome) -> dict:
     """One log of a directory: its claims (with their values and intervals), what it could
     not separate or observe, and what is left; or why it could not be diagnosed."""
     if outcome.error is not None:

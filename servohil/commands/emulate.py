@@ -12,6 +12,8 @@ import gc
 import json
 import signal
 import sys
+from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 from servohil import realtime, threadlimit
 from servohil.emulator import faults
@@ -22,8 +24,12 @@ from servohil.errors import ServohilError
 from servohil.plant import machine
 from servohil.protocol.bus import DEFAULT_BUS_SPEC, open_bus
 
+if TYPE_CHECKING:
+    from servohil.plant.machine import Machine
+    from servohil.telemetry.emulator_log import EmulatorLog
 
-def _positive(kind: type) -> object:
+
+def _positive(kind: Callable[[str], float]) -> Callable[[str], float]:
     def parse(text: str) -> float | int:
         try:
             value = kind(text)
@@ -74,7 +80,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_log_arguments(parser)
 
 
-def _open_log(args: argparse.Namespace, plant):
+def _open_log(args: argparse.Namespace, plant: Machine) -> EmulatorLog | None:
     """The emulator's recorder, or None with --no-record."""
     if args.no_record:
         return None

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from typing import Any
 
 from servohil.argtypes import positive_float
 
@@ -50,7 +51,7 @@ def main(args: argparse.Namespace) -> int:
               f"{lim['velocity_rad_s']:.3g}), {a['revolutions']:.0f} motor revolutions, "
               f"feed-forward torque up to {a['max_feedforward_torque_nm'] * 1e3:.3g} mN·m "
               f"(limit {a['torque_limit_nm'] * 1e3:.4g})")
-        kinds = {}
+        kinds: dict[str, list[dict[str, Any]]] = {}
         for s in a["segments"]:
             kinds.setdefault(s["segment"], []).append(s)
         print("     " + "; ".join(f"{k} x{len(v)} ({v[0]['start_s']:.0f}-{v[-1]['end_s']:.0f} s)"

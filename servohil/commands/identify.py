@@ -7,10 +7,14 @@ import json
 import os
 import subprocess
 import sys
+from typing import TYPE_CHECKING
 
 from servohil.argtypes import positive_float, positive_int
 from servohil.commands import progress
 from servohil.errors import ServohilError
+
+if TYPE_CHECKING:
+    from servohil.analysis.identify import RoundResult, Runner
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -54,7 +58,7 @@ def _child(cmd: list[str], what: str) -> dict:
     raise ServohilError(f"{what} failed (exit {r.returncode}): {tail.removeprefix('servohil: ')}")
 
 
-def _bus_runner(args: argparse.Namespace):
+def _bus_runner(args: argparse.Namespace) -> Runner:
     from servohil.analysis.identify import RunResult
     from servohil.analysis.logs import measurement_from_log
     from servohil.plant import machine
@@ -77,7 +81,7 @@ def _bus_runner(args: argparse.Namespace):
     return run
 
 
-def round_text(r) -> str:
+def round_text(r: RoundResult) -> str:
     from servohil.analysis.report import claim_summary, counts
 
     j = r.to_json()
@@ -104,7 +108,7 @@ def main(args: argparse.Namespace) -> int:
     runner = (offline_runner(plant, reference, args.duration) if args.in_process
               else _bus_runner(args))
 
-    def show_round(r) -> None:
+    def show_round(r: RoundResult) -> None:
         if not args.json:
             print(round_text(r), flush=True)
 

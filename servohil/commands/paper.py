@@ -21,12 +21,14 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.axes import Axes
 
 from servohil import simulation
 from servohil.commands import progress
 from servohil.controller import dob as dobmod
 from servohil.controller import references
 from servohil.controller.law import TS, Settings
+from servohil.controller.tracking import Run
 from servohil.errors import ServohilError
 from servohil.plant import machine
 
@@ -38,8 +40,8 @@ DELAYS = (0, 1)
 QUANT = ("none", "shaped")
 
 
-def _run(plant, model, ref: str, dob: str, delay: int, quantize: str, duration: float,
-         discretisation: str = "exact"):
+def _run(plant: machine.Machine, model: machine.Machine, ref: str, dob: str, delay: int,
+         quantize: str, duration: float, discretisation: str = "exact") -> Run:
     s = Settings(dob=dob, delay=delay, quantize=quantize, discretisation=discretisation)
     return simulation.simulate(plant, model, references.get(ref), {"x": s, "y": s}, duration)
 
@@ -85,10 +87,10 @@ def gain_figure(model: machine.Machine, path: Path) -> dict:
     return worst
 
 
-def _um_axis(ax, um_per_count: float) -> None:
+def _um_axis(ax: Axes, um_per_count: float) -> None:
     """A right-hand axis in µm of table travel beside one in encoder counts."""
-    ax.secondary_yaxis("right", functions=(lambda c: c * um_per_count,
-                                            lambda u: u / um_per_count)).set_ylabel(
+    ax.secondary_yaxis("right", functions=(lambda c: np.multiply(c, um_per_count),
+                                            lambda u: np.divide(u, um_per_count))).set_ylabel(
         "error [µm of table travel]")
 
 
@@ -189,7 +191,7 @@ def reproduce(out: str, duration: float = 30.0) -> dict:
         raise ServohilError(f"{out}: cannot create output directory: {exc}") from None
     plant = machine.load("plant")
     model = machine.load("model")
-    runs: dict[tuple, object] = {}
+    runs: dict[tuple, Run] = {}
     cases = _cases(duration)
     with progress.ticker(len(cases) + 4, "simulations and figures") as tick:
         for case in cases:
@@ -229,7 +231,7 @@ def reproduce(out: str, duration: float = 30.0) -> dict:
             tick(note=f"fig. {number}")
         circle_figure({(dob, case): runs[("circle", "circle", dob, *case, "exact")]
                        for dob in ("sym", "asym") for case in (SEED, BUS)},
-                      references.get("circle"), x.screw_constant,
+                      references.Circle(name="circle"), x.screw_constant,
                       out_dir / FIGURES[3])
         tick(note="the circle")
     table = {"duration_s": duration, "plant": "asymmetric truth (shipped plant)",

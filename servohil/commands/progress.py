@@ -37,8 +37,13 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import numpy.typing as npt
+
+if TYPE_CHECKING:
+    from rich.progress import Progress, TaskID
 
 PHASES = ("starting", "designing the observer", "opening the bus", "booting drives",
           "configuring drives", "enabling drives", "running", "stopping drives", "done")
@@ -98,12 +103,12 @@ def phase(text: str) -> Iterator[Callable[[str], None]]:
 class Ticker:
     """Counts the steps of a `ticker`: ``tick()`` one done, ``tick(note=…)`` with a note."""
 
-    def __init__(self, bar, task) -> None:
+    def __init__(self, bar: Progress | None, task: TaskID | None) -> None:
         self._bar, self._task = bar, task
 
     def __call__(self, advance: int = 1, note: str | None = None) -> None:
-        if self._bar is not None:
-            fields = {} if note is None else {"note": note}
+        if self._bar is not None and self._task is not None:
+            fields: dict[str, Any] = {} if note is None else {"note": note}
             self._bar.update(self._task, advance=advance, **fields)
 
 
@@ -148,7 +153,7 @@ class Board:
             offset += -(-size // mmap.PAGESIZE) * mmap.PAGESIZE
 
     @staticmethod
-    def _layout(n: int, axes: int):
+    def _layout(n: int, axes: int) -> tuple[tuple[str, tuple[int, ...], type], ...]:
         return (("counts", (n, axes), np.int64), ("bridged", (n, axes), np.bool_),
                 ("sync_time", (n,), np.float64), ("scheduled", (n,), np.float64),
                 ("ref_counts", (n, axes), np.float64))
@@ -203,7 +208,7 @@ class Board:
         self._ints[_INTS.index("phase_ns")] = time.time_ns()
         self._ints[_INTS.index("phase")] = PHASES.index(name)
 
-    def array(self, name: str, shape: tuple[int, ...], dtype) -> np.ndarray:
+    def array(self, name: str, shape: tuple[int, ...], dtype: npt.DTypeLike) -> np.ndarray:
         """Storage for `cyclic.Record`'s array ``name``: on the board if it is `SHARED`."""
         if name in SHARED:
             a = self._arrays[name]
@@ -337,6 +342,7 @@ class Watch:
                 text = "starting the controller…"
             elif time.monotonic() - self._t >= 1.0:
                 self._t = time.monotonic()
+                assert self.tally is not None  # made with the board
                 text = status_line(self.board, self.tally.update(), self.axes)
         if text is not None and text != self._text:
             from rich.spinner import Spinner
@@ -397,7 +403,7 @@ class Publisher:
                 [sys.executable, "-m", "servohil.commands.progress", path, ",".join(axes),
                  str(os.getpid())], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
 
-    def alloc(self, name: str, shape: tuple[int, ...], dtype) -> np.ndarray:
+    def alloc(self, name: str, shape: tuple[int, ...], dtype: npt.DTypeLike) -> np.ndarray:
         """Storage for `cyclic.Record`'s arrays: on the board where there is one."""
         a = np.zeros(shape, dtype) if self.board is None else self.board.array(name, shape,
                                                                               dtype)

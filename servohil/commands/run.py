@@ -28,7 +28,10 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from types import FrameType
+from typing import TYPE_CHECKING
 
 from servohil.argtypes import positive_int
 from servohil.commands import options, progress
@@ -36,6 +39,9 @@ from servohil.commands.summary import run_text, shown_dir
 from servohil.errors import ServohilError
 from servohil.protocol.bus import multicast_spec, open_bus, resolve
 from servohil.telemetry.common import CONTROLLER_FILE, EMULATOR_FILE, LOG_ROOT_ENV, new_run_id
+
+if TYPE_CHECKING:
+    from servohil.telemetry.rerun_view import View
 
 EMULATOR_STOP_TIMEOUT_S = 10.0
 LIVE_PERIOD_S = 0.5  # the writers flush every 0.5 s: what is new in the files
@@ -163,14 +169,14 @@ class _Signals:
     controller at once (the terminal's SIGINT reaches it too: a second one is harmless,
     the controller's stop sequence is never cut short)."""
 
-    def __init__(self, phase=lambda: None) -> None:
+    def __init__(self, phase: Callable[[], str | None] = lambda: None) -> None:
         self.first: str | None = None
         self.phase: str | None = None  # the controller's, when the first signal came
         self._phase_of = phase
         self.controller: subprocess.Popen | None = None
         self._old = {s: signal.signal(s, self._on) for s in (signal.SIGINT, signal.SIGTERM)}
 
-    def _on(self, signum: int, _frame) -> None:
+    def _on(self, signum: int, _frame: FrameType | None) -> None:
         if self.first is None:
             self.first = signal.Signals(signum).name
             self.phase = self._phase_of()
@@ -193,7 +199,7 @@ class Outcome:
     emulator_died: bool = False  # it exited before we stopped it
 
 
-def _live_feed(args, p: Plan):
+def _live_feed(args: argparse.Namespace, p: Plan) -> View | None:
     if not (args.rerun or args.rerun_connect or args.rerun_save):
         return None
     from servohil.telemetry.rerun_view import View, stream
@@ -202,7 +208,7 @@ def _live_feed(args, p: Plan):
                        connect=args.rerun_connect, spawn=args.rerun))
 
 
-def _feed(live, log_dir: str) -> None:
+def _feed(live: View, log_dir: str) -> None:
     """What is new in the growing recordings, to rerun (in this process: the control loop
     pays nothing); a file not yet there, or without a whole chunk yet, waits."""
     from servohil.telemetry import reader
@@ -212,7 +218,8 @@ def _feed(live, log_dir: str) -> None:
         live.send(reader.read(path), reader.read(emu) if os.path.exists(emu) else None)
 
 
-def supervise(args, p: Plan, signals: _Signals, watch: progress.Watch) -> Outcome:
+def supervise(args: argparse.Namespace, p: Plan, signals: _Signals,
+              watch: progress.Watch) -> Outcome:
     """Start both children, wait for the controller, then stop the emulator."""
     out = Outcome()
     live = _live_feed(args, p)
@@ -249,7 +256,8 @@ def supervise(args, p: Plan, signals: _Signals, watch: progress.Watch) -> Outcom
     return out
 
 
-def _wait(controller, emulator, live, p: Plan, watch: progress.Watch,
+def _wait(controller: subprocess.Popen[str], emulator: subprocess.Popen[str], live: View | None,
+          p: Plan, watch: progress.Watch,
           out: Outcome) -> tuple[int | None, str, str]:
     """The controller's (exit code, stdout, stderr) once it exits; meanwhile the display,
     the live feed, and a look at the emulator: if it dies, the controller is stopped."""
@@ -328,7 +336,7 @@ def _rename(counts: dict, names: dict) -> dict:
     return out
 
 
-def _lost(sender: dict, receiver: dict, classes) -> dict:
+def _lost(sender: dict, receiver: dict, classes: Iterable[str]) -> dict:
     return {c: max(sender.get(c, 0) - receiver.get(c, 0), 0) for c in classes
             if sender.get(c, 0)}
 
@@ -405,7 +413,8 @@ def main(args: argparse.Namespace) -> int:
     return _report(args, p, out, existed, signals, time.monotonic() - t0)
 
 
-def _report(args, p: Plan | None, out: Outcome, existed: bool, signals: _Signals,
+def _report(args: argparse.Namespace, p: Plan | None, out: Outcome, existed: bool,
+            signals: _Signals,
             elapsed: float) -> int:
     """Print the summary and the one line; the exit code."""
     code, c_out, _c_err = out.controller
@@ -414,7 +423,7 @@ def _report(args, p: Plan | None, out: Outcome, existed: bool, signals: _Signals
                                   {130: "SIGINT", 143: "SIGTERM"}.get(code or 0))
     if interrupted:
         log_dir = None if p is None else p.log_dir
-        if s is None:  # nothing reached the bus
+        if s is None or p is None:  # nothing reached the bus
             _forget(log_dir, existed)
         else:
             s = merge(s, _json(out.emulator[1]) or {}, p)
@@ -423,7 +432,7 @@ def _report(args, p: Plan | None, out: Outcome, existed: bool, signals: _Signals
         line = interrupted_line(interrupted, s, signals.phase, elapsed, log_dir, args.duration)
         print(f"servohil run: {line}", file=sys.stderr)
         return 128 + int(signal.Signals[interrupted])
-    if code not in (0, 1) or s is None or out.emulator_died:
+    if code not in (0, 1) or s is None or out.emulator_died or p is None:
         raise ServohilError(failure_line(out))
     s = merge(s, _json(out.emulator[1]) or {}, p)
     _print(args, s)
@@ -433,7 +442,7 @@ def _report(args, p: Plan | None, out: Outcome, existed: bool, signals: _Signals
     return code or 0
 
 
-def _print(args, s: dict) -> None:
+def _print(args: argparse.Namespace, s: dict) -> None:
     if args.json:
         print(json.dumps(s, sort_keys=True))
         return

@@ -12,11 +12,16 @@ import json
 import sys
 import time
 import tomllib
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from servohil.argtypes import positive_int
 from servohil.commands.options import add_cache_option
 from servohil.errors import ServohilError
+
+if TYPE_CHECKING:
+    from servohil.sweep.spec import Spec
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -39,14 +44,14 @@ def _machine_doc(name: str) -> dict:
     return tomllib.loads(machine.load(name).text)
 
 
-def from_text(text: str, source: str = "<spec>"):
+def from_text(text: str, source: str = "<spec>") -> Spec:
     """A specification from TOML text, its plant and model files read."""
     from servohil.sweep import spec as specmod
 
     return specmod.parse(text, source, _machine_doc)
 
 
-def load(path: str):
+def load(path: str) -> Spec:
     """The specification in the file ``path``, its plant and model files read."""
     try:
         text = Path(path).read_text(encoding="utf-8")
@@ -55,8 +60,9 @@ def load(path: str):
     return from_text(text, path)
 
 
-def sweep(spec, *, workers: int | None = None, scheduler: str | None = None,
-          cache: bool = True, progress=None) -> list[dict]:
+def sweep(spec: Spec, *, workers: int | None = None, scheduler: str | None = None,
+          cache: bool = True,
+          progress: Callable[[int, int], None] | None = None) -> list[dict]:
     """Every run of ``spec``: one row each, in run order, whatever ran where."""
     from servohil.sweep import engine, offline
 

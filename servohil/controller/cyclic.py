@@ -46,6 +46,7 @@ import gc
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -54,6 +55,7 @@ from servohil.controller.busio import MasterPort
 from servohil.controller.inspection import Drive
 from servohil.controller.law import AxisLaw
 from servohil.controller.recorder import LoopRecorder
+from servohil.plant.machine import Safety
 from servohil.protocol import cia402, frames
 from servohil.protocol import objects as obj
 from servohil.protocol.bus import LOCKSTEP_SPIN_S
@@ -485,12 +487,12 @@ class Loop:
 
 
 def run(port: MasterPort, drives: list[Drive], laws: list[AxisLaw], n: int, ts: float,
-        realtime: bool, **options) -> Record:
+        realtime: bool, **options: Any) -> Record:
     """`Loop(...).run()`: the enable phase, ``n`` control cycles, the RPDO quick stop."""
     return Loop(port, drives, laws, n, ts, realtime, **options).run()
 
 
-def _safety_breach(safety, theta: float, ref: float | None) -> str | None:
+def _safety_breach(safety: Safety, theta: float, ref: float | None) -> str | None:
     """The model file's safety limits (plant.machine.Safety): which one θ breaks, if any."""
     if not safety.position_min <= theta <= safety.position_max:
         return (f"position {theta:.4f} rad outside the window [{safety.position_min:g}, "

@@ -19,7 +19,7 @@ from servohil.plant.machine import AXIS_NAMES
 class AxisRun:
     t: np.ndarray
     ref: np.ndarray  # rad
-    cpr: int
+    cpr: float  # counts per motor revolution (a drive's may be fractional)
     data: dict[str, np.ndarray] = field(default_factory=dict)
 
     @property
