@@ -232,7 +232,9 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         raise ServohilError("replay: say where to: --rerun, --rerun-save FILE, "
                             "--rerun-connect URL, --bus SPEC or --through-model FILE")
     if args.json:
-        print(json.dumps(out, sort_keys=True))
+        from servohil.commands.diagnose import finite
+
+        print(json.dumps(finite(out), sort_keys=True))
         return 0
     if "through_model" in out:
         from servohil.commands.diagnose import compare_lines

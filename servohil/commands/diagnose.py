@@ -277,7 +277,7 @@ def through_model(log: str, model: str, horizon: int) -> dict:
 
     meas = measurement_from_log(log, machine.load(model))
     figures, floors = compare_figures(meas, Options(horizon=horizon))
-    return {"file": meas.source, "model": meas.model.source, "axes": finite(figures),
+    return {"file": meas.source, "model": meas.model.source, "axes": figures,
             "floor_mnm": floors}
 
 

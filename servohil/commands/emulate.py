@@ -71,6 +71,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="stop after S seconds of wall time")
     parser.add_argument("--idle-exit", type=_positive(float), default=None, metavar="S",
                         help="stop when no frame arrived for S seconds")
+    parser.add_argument("--ready-fd", type=int, default=None, metavar="FD",
+                        help="write a line to this file descriptor once the drives have "
+                             "booted and listen (how `servohil run` knows when to start "
+                             "the controller)")
     parser.add_argument("--timeout-periods", type=_positive(int), default=None, metavar="N",
                         help="SYNC/RPDO loss the drives tolerate for N periods of 0x1006 "
                              "before the 0x6007 reaction (our drive's 0x2100; default 20), "
@@ -97,6 +101,23 @@ def _open_log(args: argparse.Namespace, plant: Machine) -> EmulatorLog | None:
     return EmulatorLog(os.path.join(directory, common.EMULATOR_FILE), run_id, args, plant, tb)
 
 
+def _tell_when_started(emulator: Emulator, fd: int) -> None:
+    """Once the loop has booted the drives, one line on ``fd`` (then closed)."""
+    import os
+    import threading
+
+    def tell() -> None:
+        emulator.started.wait()
+        try:
+            os.write(fd, b"ready\n")
+        except OSError:
+            pass  # the supervisor is gone: nothing to tell
+        finally:
+            os.close(fd)
+
+    threading.Thread(target=tell, name="ready", daemon=True).start()
+
+
 def main(args: argparse.Namespace) -> int:
     if args.clock not in CLOCKS:
         raise ServohilError(f"--clock {args.clock!r}: expected one of {', '.join(CLOCKS)}")
@@ -116,6 +137,8 @@ def main(args: argparse.Namespace) -> int:
             log.attach(emulator)
         previous = {sig: signal.signal(sig, lambda *_: emulator.stop())
                     for sig in (signal.SIGTERM, signal.SIGINT)}
+        if args.ready_fd is not None:
+            _tell_when_started(emulator, args.ready_fd)
         gc.collect()
         gc.freeze()  # start-up objects out of the collector's way: shorter pauses
         # and no collection in the loop at all: it makes no cyclic garbage (a full
