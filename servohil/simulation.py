@@ -36,13 +36,13 @@ def _closed_loop(n, state, pp, cog, nsub, ts, xhat, pend, qerr, out, rec,
                  mode, gain_kind, disc_kind, fric, amd, bmd, bmgd1, bmgd2, dts, poly, grid, table,
                  ad_table, bd_table):
     cpr = pp[dynamics.CPR]
-    q = 2.0 * math.pi / cpr
     applied = np.zeros(delay + 1)
     for k in range(n):
         counts = dynamics.read_encoder(state, pp, cog)
-        cmd = law_step(counts * q, k, xhat, pend, qerr, out, u0, x0, flq, r, tmax, delay,
-                       quantum, shaped, mode, gain_kind, disc_kind, fric, amd, bmd, bmgd1,
-                       bmgd2, dts, poly, grid, table, ad_table, bd_table)
+        # the angle as the master computes it (`protocol.scaling.Scale.rad`), to the last bit
+        cmd = law_step(counts * math.tau / cpr, k, xhat, pend, qerr, out, u0, x0, flq, r,
+                       tmax, delay, quantum, shaped, mode, gain_kind, disc_kind, fric, amd,
+                       bmd, bmgd1, bmgd2, dts, poly, grid, table, ad_table, bd_table)
         if delay == 0:
             torque = cmd
         else:

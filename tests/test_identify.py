@@ -109,3 +109,18 @@ def test_help_names_every_option():
     for opt in ("--plant", "--model", "--reference", "--duration", "--rounds", "--out", "--bus",
                 "--in-process", "--json"):
         assert opt in r.stdout
+
+
+@pytest.mark.subprocess
+@pytest.mark.slow
+def test_the_offline_loop_is_a_lockstep_run_past_the_seeds_first_reversal():
+    """`--in-process` rests on this: `model_sym` against `plant` on paper1 for 11 s, where
+    the table sticks after the 7.5 s reversal and a command one torque quantum off (the
+    angle one ulp off, cycles earlier) would show in the errors (it did at cycle 9 966)."""
+    common = ("--plant", "plant", "--model", "model_sym", "--reference", "paper1",
+              "--duration", "11", "--json")
+    run = servohil("run", "--clock", "lockstep", "--no-record", *common)
+    assert run.returncode == 0, run.stderr
+    sim = servohil("simulate", "--delay", "1", *common)
+    assert sim.returncode == 0, sim.stderr
+    assert json.loads(run.stdout)["axes"] == json.loads(sim.stdout)["axes"]

@@ -9,9 +9,8 @@ that explains the machine leaves a run in which nothing more is claimed.
 
 Each round's run comes from a `Runner`: the two processes over a bus (`servohil run`,
 lockstep or realtime; or `servohil control` alone against a real machine), or the
-offline loop in this process (`servohil simulate --delay 1`: a lockstep run's counts and
-commands bit for bit over its first seconds; on 30 s of paper1 a command one torque
-quantum apart from about 10 s on, with the same claims).
+offline loop in this process (`servohil simulate --delay 1`, which a lockstep run over
+the bus equals to the last digit).
 """
 
 from __future__ import annotations

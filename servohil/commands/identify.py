@@ -37,9 +37,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
                    help="the two-process runs' clock (default lockstep; --bus: realtime)")
     p.add_argument("--in-process", action="store_true",
-                   help="run the rounds in this process (the offline loop: a lockstep run's "
-                        "counts for its first seconds, a torque quantum apart now and then "
-                        "after); nothing is recorded")
+                   help="run the rounds in this process (the offline loop, which equals a "
+                        "lockstep run over the bus to the last digit); nothing is recorded")
     p.add_argument("--torque-limit", type=positive_float, default=None, metavar="NM",
                    help="with --bus: cap the torque commands [N m] (see servohil control)")
     p.add_argument("--iterate", type=positive_int, default=None,
