@@ -40,7 +40,9 @@ def test_the_page(diagnosis, tmp_path):
                                      "y": {"rms_error_counts": 3.25}}}])
     page = (out / "index.html").read_text()
     assert not re.search(r"\d\.\d{9,}", page)  # no raw 17-digit floats
-    assert "torque = 2.0" in page and " mN·m" in page  # parameters in the units one reads
+    # parameters in the units one reads: the 2 mN·m load as mN·m, to the digits σ supports
+    m = re.search(r"torque = (\d\.\d{4}) ± (0\.\d{4}) mN·m", page)
+    assert m and abs(float(m[1]) - 2.0) < 3 * float(m[2]), m
     assert " N m" not in page
     for n in ("x", "y"):  # the waterfall and what is left, per axis
         assert f"torque residual {n} [mN·m RMS]" in page
