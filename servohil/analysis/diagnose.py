@@ -411,6 +411,9 @@ def _claimable(rnd: Round, f: explain.Finding, opts: Options, engine: _Engine,
                 f"({beyond * 1e3:.4f} mN·m RMS beyond it)"])
             return False
     clash = [] if refinement else confounding.rivals(rnd, f, floor_)
+    if not refinement and not clash:  # a rival judged earlier found this one inseparable
+        clash = [{"rival": e} for x in confounded if x["axis"] == f.axis
+                 and f.effect in x["effects"] for e in x["effects"] if e != f.effect]
     if clash:
         f.significant = False
         f.confounded = [c["rival"] for c in clash]
