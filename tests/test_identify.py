@@ -72,6 +72,24 @@ def test_the_seeds_story_on_paper1_falls_tenfold_within_four_rounds(tmp_path, ca
         assert j["fall"][n] == pytest.approx(first / last)
 
 
+@pytest.mark.slow
+def test_the_seeds_story_on_the_circle_claims_nothing_false(tmp_path, capsys):
+    """`model_sym` against `plant` on 30 s of the circle: the negative-direction friction
+    in round 0; after it, what is left on y (the Fc- the circle cannot determine) is
+    named as inseparable candidates, never claimed as one of them (it was once a torque
+    gain of 0.9989 against the plant's 1)."""
+    j = _identify(capsys, "--plant", "plant", "--model", "model_sym", "--reference", "circle",
+                  "--duration", "30", "--rounds", "4", "--out", tmp_path / "id", "--in-process")
+    rounds = j["rounds"]
+    print([(r["claims"], {n: round(a["rms_error_counts"], 1) for n, a in r["axes"].items()})
+           for r in rounds])
+    assert sorted(rounds[0]["claims"]) == ["asymmetric_friction (x)", "asymmetric_friction (y)"]
+    assert all(not r["claims"] for r in rounds[1:])
+    for n in ("x", "y"):
+        assert rounds[0]["axes"][n]["rms_error_counts"] / \
+            rounds[-1]["axes"][n]["rms_error_counts"] >= 10
+
+
 @pytest.mark.subprocess
 @pytest.mark.slow
 def test_lockstep_rounds_over_the_bus_equal_the_in_process_rounds(tmp_path, capsys):
