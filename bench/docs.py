@@ -87,7 +87,7 @@ def run(name: str, extra: list[str]) -> str:
     if r.returncode != 0:
         tail = (r.stderr.strip().splitlines() or ["no output"])[-1]
         raise SystemExit(f"bench/docs.py: {name}.py failed (exit {r.returncode}): {tail}")
-    body = r.stdout.strip()
+    body = r.stdout.strip("\n").rstrip()
     if name in PLAIN:
         text = "\n".join(line for line in body.splitlines() if not line.startswith("{"))
         return (f"## {PLAIN[name]}\n\n{header}\n`bench/{name}.py {' '.join(BENCHES[name])}`"
