@@ -137,3 +137,34 @@ def test_iterate_zero_claims_nothing():
 
     d = diagnose(meas, Options(iterate=0))
     assert not d.added and math.isfinite(d.to_json()["baseline"]["torque_rms_mnm"])
+
+
+def test_a_friction_level_that_depends_on_an_unclaimed_load_is_not_claimed_alone():
+    """The symmetric model against the asymmetric truth with a load torque on x, on a sweep
+    that moves x mostly one way for 6 s: fitted alone, the negative-direction friction
+    absorbs the load (fs_neg 34 N, its interval far from the truth's 27).  It must not be
+    claimed so; the run says the load moves it."""
+    from servohil import simulation
+    from servohil.analysis.diagnose import diagnose
+    from servohil.analysis.measurement import Measurement
+    from servohil.controller import references
+    from servohil.controller.law import settings_for
+    from servohil.plant import machine
+
+    model = machine.load("model_sym")
+    plant = machine.parse(machine.load("plant").text + '\n[[axes.x.effects]]\n'
+                          'type = "load_torque"\ntorque = 0.002\n', "plant + load on x")
+    t = np.arange(0, 7, 0.01)
+    ref = references.Table(name="sweep", t=t, xy=np.column_stack(
+        [3 * np.sin(2 * np.pi * t / 10), 1.5 * np.sin(2 * np.pi * t / 7)]))
+    settings = {n: settings_for(model.axis(n), model.source, None) for n in model.axes}
+    d = diagnose(Measurement.from_run(simulation.simulate(plant, model, ref, settings, 6.0),
+                                      model))
+    for f in d.added:
+        if f.effect == "asymmetric_friction" and f.axis == "x":
+            lo, hi = f.interval["fs_neg"]
+            assert lo <= 27.0 <= hi, f.describe()
+    assert ("asymmetric_friction", "x") not in _claims(d) or any(
+        c["axis"] == "x" and set(c["effects"]) == {"asymmetric_friction", "load_torque"}
+        for c in d.confounded)
+    assert any(c["axis"] == "x" and "load_torque" in c["effects"] for c in d.confounded)

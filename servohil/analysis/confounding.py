@@ -113,6 +113,72 @@ def rivals(rnd, f: explain.Finding, floor: float) -> list[dict]:
     return out
 
 
+DEPENDENT_SHARE = 0.8  # f depends on an effect that, jointly, leaves less than this of f's
+
+
+def dependence(rnd, f: explain.Finding, floor: float) -> list[dict]:
+    """The other effects on f's axis on which f's value depends: each, alone, removes a
+    claimable share of the held-out residual, and fitted together with f (one Gauss-Newton
+    step from f's fit) explains a real part of what f leaves (more than the claim
+    threshold, and at least 1 − `DEPENDENT_SHARE` of it) and moves f's
+    parameters outside f's own 95 % region.  f alone then reports a value that holds only
+    if that effect is absent (e.g. a load torque folded into the negative-direction
+    friction of a run that moves mostly one way), so it is not claimed alone."""
+    from scipy.stats import chi2
+
+    out: list[dict] = []
+    if f.fit is None or f.cov is None or f.candidate is None:
+        return out
+    nf = f.fit.jac.shape[1]
+    if f.cov.shape != (nf, nf):
+        return out
+    threshold = explain.FLOOR_FACTOR * floor
+    for g in rnd.findings:
+        if g is f or g.axis != f.axis or g.effect == f.effect or g.fit is None:
+            continue
+        if not g.validated or g.candidate is None or set(f.params) & set(g.params):
+            continue
+        if g.reduction < explain.MIN_REDUCTION:  # held out, g alone explains too little
+            continue
+        ia, ib = _common(f.candidate.idx, g.candidate.idx)
+        ra = f.fit.r[ia]
+        x = np.hstack([f.fit.jac[ia], g.fit.jac[ib]])
+        coef = np.linalg.lstsq(x, ra, rcond=None)[0]
+        e = ra - x @ coef
+        na, nab = float(ra @ ra), float(e @ e)
+        beyond = math.sqrt(max(na - nab, 0.0) / max(ra.size, 1))
+        if beyond < threshold or nab > DEPENDENT_SHARE * na:
+            continue
+        d = coef[:nf]
+        try:
+            m = float(d @ np.linalg.solve(f.cov, d))
+        except np.linalg.LinAlgError:
+            continue
+        if m > float(chi2.ppf(0.95, nf)):
+            out.append({"rival": g.effect, "beyond_mnm": beyond * 1e3, "shift": d,
+                        "left_jointly": nab / na if na > 0 else 0.0})
+    return out
+
+
+def dependence_statement(axis: str, effect: str, dep: dict) -> dict:
+    """The user-facing sentence for a finding whose value depends on an unclaimed effect."""
+    b = dep["rival"]
+    msg = (f"{effect} {axis} is not claimed alone: {b} {axis} explains a further "
+           f"{dep['beyond_mnm']:.4f} mN·m RMS of what it leaves, and fitted together the two "
+           f"move {effect}'s parameters outside its own 95 % interval; this run cannot give "
+           f"{effect} a value without knowing {b}")
+    return _pair(axis, effect, b, msg, {"rival": b, "beyond_mnm": dep["beyond_mnm"],
+                                        "left_jointly": dep["left_jointly"]})
+
+
+def _pair(axis: str, effect: str, b: str, msg: str, detail: dict) -> dict:
+    """A statement of two effects this run does not tell apart, with the excitation that
+    would."""
+    excite = f"{EXCITE.get(effect, '?')}, and {EXCITE.get(b, '?')}"
+    return {"axis": axis, "effects": [effect, b], "message": msg,
+            "excitation": f"a reference with {excite} would separate them", "detail": detail}
+
+
 def beyond_claims(rnd, f: explain.Finding, claims: list[explain.Finding], floor: float
                   ) -> tuple[float, float]:
     """(RMS [N m], p-value) of what finding f explains beyond the effects already claimed
@@ -145,10 +211,7 @@ def statement(axis: str, effect: str, clash: dict) -> dict:
            f"separate them ({effect} varies with {DEPENDS.get(effect, '?')}, {b} with "
            f"{DEPENDS.get(b, '?')}; held-out residual left {clash['held_out_left']:.1%} and "
            f"{clash['rival_held_out_left']:.1%}, jointly {clash['joint_left']:.1%})")
-    excite = f"{EXCITE.get(effect, '?')}, and {EXCITE.get(b, '?')}"
-    return {"axis": axis, "effects": [effect, b], "message": msg,
-            "excitation": f"a reference with {excite} would separate them",
-            "detail": clash}
+    return _pair(axis, effect, b, msg, clash)
 
 
 def _normalised(x: np.ndarray) -> np.ndarray:

@@ -414,6 +414,13 @@ def _claimable(rnd: Round, f: explain.Finding, opts: Options, engine: _Engine,
     if not refinement and not clash:  # a rival judged earlier found this one inseparable
         clash = [{"rival": e} for x in confounded if x["axis"] == f.axis
                  and f.effect in x["effects"] for e in x["effects"] if e != f.effect]
+    if not refinement and not clash:
+        deps = confounding.dependence(rnd, f, floor_)
+        for d in deps:
+            if not any(set(x["effects"]) == {f.effect, d["rival"]} and x["axis"] == f.axis
+                       for x in confounded):
+                confounded.append(confounding.dependence_statement(f.axis, f.effect, d))
+        clash = [{"rival": d["rival"]} for d in deps]
     if clash:
         f.significant = False
         f.confounded = [c["rival"] for c in clash]
