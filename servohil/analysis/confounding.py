@@ -73,6 +73,20 @@ def canonical_correlation(xa: np.ndarray, xb: np.ndarray) -> float:
     return float(min(s.max(), 1.0))
 
 
+def _joint_step(f: explain.Finding, g: explain.Finding
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """f and g fitted together, one Gauss-Newton step from f's fit, on the samples both
+    use: (their positions in f's and g's samples, f's residual there, the step for f's
+    and g's parameters, the residual left)."""
+    assert f.fit is not None and g.fit is not None and f.candidate is not None \
+        and g.candidate is not None
+    ia, ib = _common(f.candidate.idx, g.candidate.idx)
+    ra = f.fit.r[ia]
+    x = np.hstack([f.fit.jac[ia], g.fit.jac[ib]])
+    coef = np.linalg.lstsq(x, ra, rcond=None)[0]
+    return ia, ib, ra, coef, ra - x @ coef
+
+
 def rivals(rnd, f: explain.Finding, floor: float) -> list[dict]:
     """The rivals of finding f on its axis that this run cannot separate from it.
 
@@ -98,11 +112,8 @@ def rivals(rnd, f: explain.Finding, floor: float) -> list[dict]:
             s_a, s_b = max(1.0 - f.reduction, 0.0), max(1.0 - g.reduction, 0.0)
         if s_b > max(2.0 * s_a, s_a + noise) or g.reduction < 0.5 * f.reduction:
             continue
-        ia, ib = _common(f.candidate.idx, g.candidate.idx)
+        ia, ib, ra, _coef, e = _joint_step(f, g)
         r0 = ctx.r[f.candidate.idx][ia]
-        ra = f.fit.r[ia]
-        x = np.hstack([f.fit.jac[ia], g.fit.jac[ib]])
-        e = ra - x @ np.linalg.lstsq(x, ra, rcond=None)[0]
         n0, na, nab = float(r0 @ r0), float(ra @ ra), float(e @ e)
         if nab < 0.5 * na:
             continue  # the two explain different parts: both may be real
@@ -140,11 +151,7 @@ def dependence(rnd, f: explain.Finding, floor: float) -> list[dict]:
             continue
         if g.reduction < explain.MIN_REDUCTION:  # held out, g alone explains too little
             continue
-        ia, ib = _common(f.candidate.idx, g.candidate.idx)
-        ra = f.fit.r[ia]
-        x = np.hstack([f.fit.jac[ia], g.fit.jac[ib]])
-        coef = np.linalg.lstsq(x, ra, rcond=None)[0]
-        e = ra - x @ coef
+        _ia, _ib, ra, coef, e = _joint_step(f, g)
         na, nab = float(ra @ ra), float(e @ e)
         beyond = math.sqrt(max(na - nab, 0.0) / max(ra.size, 1))
         if beyond < threshold or nab > DEPENDENT_SHARE * na:

@@ -218,15 +218,35 @@ def _motion(axis: Axis, sig: Signals, opts: Options) -> motion_mod.Motion:
                                   opts.substeps, sig.restart)
 
 
+def _analysed(meas: Measurement, opts: Options) -> Measurement:
+    """What is analysed of a measurement: a log longer than ``analysed_s``, on segments."""
+    if meas.n * meas.ts > opts.analysed_s:
+        return meas.segmented(opts.analysed_s, opts.segment_s)
+    return meas
+
+
+def _floors(meas: Measurement, sigs: dict[str, Signals]) -> dict[str, float]:
+    """Each axis' noise floor [N m RMS], the axes on threads of their own."""
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        return dict(zip(sigs, pool.map(
+            lambda n: floor.noise_floor(meas.model.axis(n), sigs[n]), sigs), strict=True))
+
+
+def _compared(name: str, axis: Axis, sig: Signals, opts: Options) -> tuple[Context, dict]:
+    """One axis under one model: its context (the motion rebuilt, the residual) and its
+    compare figures."""
+    ctx = context(name, axis, sig, _motion(axis, sig, opts))
+    return ctx, cmp.compare(axis, sig, ctx.base, axis.encoder_counts / (2 * math.pi),
+                            opts.horizon)
+
+
 class _Engine:
     """Rounds of the forward selection; an axis is recomputed only when its model changed."""
 
     def __init__(self, meas: Measurement, sigs: dict[str, Signals], opts: Options,
                  progress: Progress) -> None:
         self.meas, self.sigs, self.opts, self.progress = meas, sigs, opts, progress
-        with ThreadPoolExecutor(max_workers=2) as pool:
-            self.floors = dict(zip(sigs, pool.map(
-                lambda n: floor.noise_floor(meas.model.axis(n), sigs[n]), sigs), strict=True))
+        self.floors = _floors(meas, sigs)
         self.cache: dict[str, tuple[Axis, _Axis]] = {}
         self.n_tried = 0
 
@@ -238,9 +258,7 @@ class _Engine:
 
     def _axis(self, name: str, axis: Axis) -> _Axis:
         sig, opts = self.sigs[name], self.opts
-        ctx = context(name, axis, sig, _motion(axis, sig, opts))
-        figures = cmp.compare(axis, sig, ctx.base, axis.encoder_counts / (2 * math.pi),
-                              opts.horizon)
+        ctx, figures = _compared(name, axis, sig, opts)
         cands = candidates(ctx) if ctx.usable else []
         if not self.n_tried:
             self.n_tried = max(len(cands), 11) * len(self.sigs)
@@ -410,24 +428,25 @@ def _claimable(rnd: Round, f: explain.Finding, opts: Options, engine: _Engine,
                 f"explains what {', '.join(c.effect for c in claims)} already does "
                 f"({beyond * 1e3:.4f} mN·m RMS beyond it)"])
             return False
-    clash = [] if refinement else confounding.rivals(rnd, f, floor_)
-    if not refinement and not clash:  # a rival judged earlier found this one inseparable
-        clash = [{"rival": e} for x in confounded if x["axis"] == f.axis
-                 and f.effect in x["effects"] for e in x["effects"] if e != f.effect]
-    if not refinement and not clash:
-        deps = confounding.dependence(rnd, f, floor_)
-        for d in deps:
-            if not any(set(x["effects"]) == {f.effect, d["rival"]} and x["axis"] == f.axis
-                       for x in confounded):
-                confounded.append(confounding.dependence_statement(f.axis, f.effect, d))
-        clash = [{"rival": d["rival"]} for d in deps]
-    if clash:
+    # the rivals this run cannot separate from f, each with its statement (None: made)
+    pairs: list[tuple[str, dict | None]] = []
+    if not refinement:
+        pairs = [(c["rival"], confounding.statement(f.axis, f.effect, c))
+                 for c in confounding.rivals(rnd, f, floor_)]
+        if not pairs:  # a rival judged earlier found this one inseparable
+            pairs = [(e, None) for x in confounded if x["axis"] == f.axis
+                     and f.effect in x["effects"] for e in x["effects"] if e != f.effect]
+        if not pairs:  # f's value holds only without an effect it does not claim
+            pairs = [(d["rival"], confounding.dependence_statement(f.axis, f.effect, d))
+                     for d in confounding.dependence(rnd, f, floor_)]
+    if pairs:
         f.significant = False
-        f.confounded = [c["rival"] for c in clash]
-        for c in clash:
-            if not any(set(x["effects"]) == {f.effect, c["rival"]} and x["axis"] == f.axis
-                       for x in confounded):
-                confounded.append(confounding.statement(f.axis, f.effect, c))
+        f.confounded = [rival for rival, _ in pairs]
+        for rival, said in pairs:
+            if said is not None and not any(
+                    set(x["effects"]) == {f.effect, rival} and x["axis"] == f.axis
+                    for x in confounded):
+                confounded.append(said)
         f.note = "; ".join([f.note] * bool(f.note) + [
             f"cannot be separated from {', '.join(f.confounded)} on this run"])
         return False
@@ -503,16 +522,11 @@ def compare_figures(meas: Measurement, opts: Options | None = None
     candidate is tried (`servohil replay --through-model`)."""
     opts = opts or Options()
     with threadlimit.limited():
-        if meas.n * meas.ts > opts.analysed_s:
-            meas = meas.segmented(opts.analysed_s, opts.segment_s)
-        figures, floors = {}, {}
-        for name in meas.axes:
-            axis, sig = meas.model.axis(name), meas.signals(name, opts.bandwidth)
-            ctx = context(name, axis, sig, _motion(axis, sig, opts))
-            figures[name] = _public(cmp.compare(axis, sig, ctx.base,
-                                                axis.encoder_counts / (2 * math.pi),
-                                                opts.horizon))
-            floors[name] = floor.noise_floor(axis, sig) * 1e3
+        meas = _analysed(meas, opts)
+        sigs = {name: meas.signals(name, opts.bandwidth) for name in meas.axes}
+        figures = {name: _public(_compared(name, meas.model.axis(name), sig, opts)[1])
+                   for name, sig in sigs.items()}
+        floors = {name: v * 1e3 for name, v in _floors(meas, sigs).items()}
     return figures, floors
 
 
@@ -527,8 +541,7 @@ def _diagnose(meas: Measurement, opts: Options | None) -> Diagnosis:
     opts = opts or Options()
     t0 = time.monotonic()
     whole = meas
-    if meas.n * meas.ts > opts.analysed_s:
-        meas = meas.segmented(opts.analysed_s, opts.segment_s)
+    meas = _analysed(meas, opts)
     n_axes = len(meas.axes)
     progress = Progress(n_axes * (2 * (min(opts.iterate, 3) + 1) + 1), opts.progress)
     sigs = {}
