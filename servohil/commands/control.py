@@ -82,6 +82,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "%(default)s)")
     p.add_argument("--boot-timeout", type=positive_float, default=10.0, metavar="S",
                    help="seconds to wait for the drives' boot-up (default %(default)s)")
+    p.add_argument("--wait-fd", type=int, default=None, metavar="FD",
+                   help="before booting the drives, wait (at most --boot-timeout) for a "
+                        "line on this file descriptor (how `servohil run` says the "
+                        "emulator's drives listen)")
     p.add_argument("--dry-run", action="store_true",
                    help="find the drives by SDO, read identity, state, faults, units and "
                         "PDOs, print the configuration a run would write and the bus load; "
@@ -114,6 +118,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 class _Stop(BaseException):
     """SIGINT/SIGTERM before the drives were started (BaseException, like
     KeyboardInterrupt, so that no ``except Exception`` on the way swallows it)."""
+
+
+def _wait_for_line(fd: int, timeout: float) -> None:
+    """Until a line (or the end of file: the writer is gone) on ``fd``, at most
+    ``timeout`` s; then ``fd`` is closed.  A signal interrupts it as it does any phase."""
+    import select
+
+    try:
+        if select.select([fd], [], [], timeout)[0]:
+            os.read(fd, 64)
+    finally:
+        os.close(fd)
 
 
 class _Signals:
@@ -372,6 +388,8 @@ class Session:
     def boot(self) -> None:
         """NMT reset communication per node and the boot-ups (the dry run without --boot
         only finds the drives by SDO)."""
+        if self.args.wait_fd is not None:
+            _wait_for_line(self.args.wait_fd, self.args.boot_timeout)
         self.shown.phase("booting drives")
         if self.args.dry_run and not self.args.boot:
             master.find(self._port, self.args.boot_timeout)

@@ -44,7 +44,6 @@ if TYPE_CHECKING:
     from servohil.telemetry.rerun_view import View
 
 EMULATOR_STOP_TIMEOUT_S = 10.0
-EMULATOR_START_TIMEOUT_S = 60.0
 LIVE_PERIOD_S = 0.5  # the writers flush every 0.5 s: what is new in the files
 POLL_S = 0.25  # the supervisor's wait: signals, the children's health, the display
 # frames the controller sends and the emulator consumes, and the other way round
@@ -224,22 +223,31 @@ def supervise(args: argparse.Namespace, p: Plan, signals: _Signals,
     """Start both children, wait for the controller, then stop the emulator."""
     out = Outcome()
     live = _live_feed(args, p)
+    # the emulator writes a line on the pipe once its drives listen; the controller,
+    # started at once (its imports and design overlap the emulator's start), waits for
+    # it before its first NMT reset, so that every run starts alike (lockstep logs repeat)
     ready_r, ready_w = os.pipe()
     try:
         emulator = subprocess.Popen([*p.emulator, "--ready-fd", str(ready_w)],
                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                     stdin=subprocess.DEVNULL, text=True,
                                     start_new_session=True, pass_fds=(ready_w,))
+    except BaseException:
+        os.close(ready_r)
+        raise
     finally:
         os.close(ready_w)
     controller = None
     try:
-        _await_drives(emulator, ready_r, signals)
-        out.emulator_died = emulator.poll() is not None
-        if signals.first is None and emulator.poll() is None:
-            controller = subprocess.Popen(p.controller, stdout=subprocess.PIPE,
-                                          stderr=subprocess.PIPE, stdin=subprocess.DEVNULL,
-                                          text=True)
+        try:
+            if signals.first is None:
+                controller = subprocess.Popen([*p.controller, "--wait-fd", str(ready_r)],
+                                              stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                              stdin=subprocess.DEVNULL, text=True,
+                                              pass_fds=(ready_r,))
+        finally:
+            os.close(ready_r)
+        if controller is not None:
             signals.controller = controller
             out.controller = _wait(controller, emulator, live, p, watch, out)
         watch.poll(None, "stopping the emulator…")
@@ -263,23 +271,6 @@ def supervise(args: argparse.Namespace, p: Plan, signals: _Signals,
                 child.kill()
                 child.wait()
     return out
-
-
-def _await_drives(emulator: subprocess.Popen[str], ready: int, signals: _Signals) -> None:
-    """Until the emulator's drives have booted and listen (its line on ``ready``), it
-    exits, or a signal came: the controller's first NMT reset must find them, so that
-    every run starts alike (lockstep logs repeat).  Closes ``ready``."""
-    import select
-
-    deadline = time.monotonic() + EMULATOR_START_TIMEOUT_S
-    try:
-        while signals.first is None and emulator.poll() is None \
-                and time.monotonic() < deadline:  # then the controller says what it misses
-            if select.select([ready], [], [], 0.05)[0]:
-                os.read(ready, 64)  # the line, or end of file: the emulator exited
-                return
-    finally:
-        os.close(ready)
 
 
 def _wait(controller: subprocess.Popen[str], emulator: subprocess.Popen[str], live: View | None,
