@@ -30,13 +30,18 @@ RefOf = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 SUBSTEPS = dynamics.SUBSTEPS
 
 
-@njit(cache=True, nogil=True)
-def _closed_loop(n, state, pp, cog, nsub, ts, xhat, pend, qerr, out, rec,
+@njit(cache=True, nogil=True, _nrt=False)
+def _closed_loop(n, state, pp, cog, nsub, ts, xhat, pend, qerr, out, applied, rec,
                  u0, x0, flq, r, tmax, delay, quantum, shaped,
                  mode, gain_kind, disc_kind, fric, amd, bmd, bmgd1, bmgd2, dts, poly, grid, table,
                  ad_table, bd_table):
+    """``n`` cycles; ``applied`` (zeros, ``delay`` long or more) holds the commands on their
+    way to the plant, ``rec`` (len(COLUMNS), n) receives each cycle's signals.
+
+    Allocates nothing, so it is compiled without numba's reference counting, which would
+    otherwise cost atomic counter updates per array argument of every call in the loop.
+    """
     cpr = pp[dynamics.CPR]
-    applied = np.zeros(delay + 1)
     for k in range(n):
         counts = dynamics.read_encoder(state, pp, cog)
         # the angle as the master computes it (`protocol.scaling.Scale.rad`), to the last bit
@@ -50,16 +55,16 @@ def _closed_loop(n, state, pp, cog, nsub, ts, xhat, pend, qerr, out, rec,
             for j in range(delay - 1):
                 applied[j] = applied[j + 1]
             applied[delay - 1] = cmd
-        rec[k, 0] = counts
-        rec[k, 1] = torque
-        rec[k, 2] = out[1]
-        rec[k, 3] = out[2]
-        rec[k, 4] = out[3]
-        rec[k, 5] = out[4]
-        rec[k, 6] = state[0]
-        rec[k, 7] = state[1]
-        rec[k, 8] = state[2]
-        rec[k, 9] = cmd
+        rec[0, k] = counts
+        rec[1, k] = torque
+        rec[2, k] = out[1]
+        rec[3, k] = out[2]
+        rec[4, k] = out[3]
+        rec[5, k] = out[4]
+        rec[6, k] = state[0]
+        rec[7, k] = state[1]
+        rec[8, k] = state[2]
+        rec[9, k] = cmd
         dynamics.advance(state, torque, ts, nsub, pp, cog)
 
 
@@ -83,12 +88,12 @@ class _AxisJob:
 
     def run(self) -> AxisRun:
         law = self.law
-        rec = np.zeros((self.t.size, len(COLUMNS)))
+        rec = np.empty((len(COLUMNS), self.t.size))
         _closed_loop(self.t.size, self.state, self.pp, self.cog, self.nsub, self.ts,
-                     law.xhat, law.pend, law.qerr, law.out, rec,
-                     *law.kernel_args())
+                     law.xhat, law.pend, law.qerr, law.out, np.zeros(law.settings.delay + 1),
+                     rec, *law.kernel_args())
         return AxisRun(t=self.t, ref=self.ref, cpr=self.cpr,
-                       data={c: rec[:, i].copy() for i, c in enumerate(COLUMNS)})
+                       data=dict(zip(COLUMNS, rec, strict=True)))
 
 
 def prepare_axis(plant: Axis, model: Axis, settings: Settings, t: np.ndarray, ref_of: RefOf,
@@ -122,14 +127,17 @@ def simulate(plant: Machine, model: Machine, reference: references.Reference,
     (one per axis; a sweep runs many processes of one thread each)."""
     n = round(duration / TS)
     t = np.arange(n) * TS
-    jobs = {name: prepare_axis(plant.axis(name), model.axis(name), settings_by_axis[name], t,
-                               reference.at, column, nsub)
-            for column, name in enumerate(AXIS_NAMES)
-            if name in plant.axes and name in model.axes}
-    if threads <= 1 or len(jobs) <= 1:
-        axes = {name: job.run() for name, job in jobs.items()}
-    else:
-        with ThreadPoolExecutor(max_workers=min(threads, len(jobs))) as pool:
-            futures = {name: pool.submit(job.run) for name, job in jobs.items()}
+    names = [(column, name) for column, name in enumerate(AXIS_NAMES)
+             if name in plant.axes and name in model.axes]
+
+    def prepared(column: int, name: str) -> _AxisJob:
+        return prepare_axis(plant.axis(name), model.axis(name), settings_by_axis[name], t,
+                            reference.at, column, nsub)
+
+    if threads <= 1 or len(names) <= 1:
+        axes = {name: prepared(column, name).run() for column, name in names}
+    else:  # each axis' loop starts as soon as it is planned, while the next one is planned
+        with ThreadPoolExecutor(max_workers=min(threads, len(names))) as pool:
+            futures = {name: pool.submit(prepared(column, name).run) for column, name in names}
             axes = {name: f.result() for name, f in futures.items()}
     return Run.of(axes, {name: plant.axis(name).screw_constant for name in axes})

@@ -259,13 +259,16 @@ def _interpolated_row(ad, bd, i, row, s, t, th, om, z, u, correction):
     return acc
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def observer_update(xhat: np.ndarray, u: float, innovation: float, mode: int, gain_kind: int,
                     disc_kind: int, fric: np.ndarray, amd: np.ndarray, bmd: np.ndarray,
                     bmgd1: np.ndarray, bmgd2: np.ndarray, ts: float, poly: np.ndarray,
                     grid: np.ndarray, table: np.ndarray, ad_table: np.ndarray,
                     bd_table: np.ndarray) -> None:
-    """x̂ ← A_Ld(ω̂) x̂ + B_Ld u + K_Ld(ω̂) (θ − θ̂), eq. (13), in place."""
+    """x̂ ← A_Ld(ω̂) x̂ + B_Ld u + K_Ld(ω̂) (θ − θ̂), eq. (13), in place.
+
+    Allocates nothing: compiled without numba's reference counting, as `law.law_step` is.
+    """
     th, om, z = xhat[0], xhat[1], xhat[2]
     k0 = _gain(om, 0, gain_kind, poly, grid, table)
     k1 = _gain(om, 1, gain_kind, poly, grid, table)

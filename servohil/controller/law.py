@@ -160,7 +160,7 @@ def _quantize(c: float, quantum: float, shaped: bool, qerr: np.ndarray, tmax: fl
     return q
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def law_step(theta: float, k: int, xhat: np.ndarray, pend: np.ndarray, qerr: np.ndarray,
              out: np.ndarray, u0: np.ndarray, x0: np.ndarray, flq: np.ndarray, r: float,
              tmax: float, delay: int, quantum: float, shaped: bool, mode: int, gain_kind: int,
@@ -170,6 +170,8 @@ def law_step(theta: float, k: int, xhat: np.ndarray, pend: np.ndarray, qerr: np.
     """One cycle; returns the torque command to apply at cycle k + delay.
 
     ``out`` receives [command, F̂, θ̂, ω̂, ẑ] of the state the command was computed from.
+    Allocates nothing, so it is compiled without numba's reference counting (whose atomic
+    counter updates, per array argument of every call, would cost more than the step).
     """
     innovation = theta - xhat[0]
     if delay == 0:
@@ -182,8 +184,9 @@ def law_step(theta: float, k: int, xhat: np.ndarray, pend: np.ndarray, qerr: np.
                                amd, bmd, bmgd1, bmgd2, ts, poly, grid, table, ad_table,
                                bd_table)
         xp = xhat
-        if delay > 1:
-            xp = xhat.copy()
+        if delay > 1:  # predicted in out[2:5], where `_command` leaves the state it used
+            xp = out[2:]
+            xp[0], xp[1], xp[2] = xhat[0], xhat[1], xhat[2]
             for j in range(1, delay):
                 dobmod.observer_update(xp, pend[j], 0.0, mode, gain_kind, disc_kind, fric, amd,
                                        bmd, bmgd1, bmgd2, ts, poly, grid, table, ad_table,

@@ -111,9 +111,15 @@ def friction_scale(theta_load: float, p: np.ndarray, tab: np.ndarray) -> float:
 
 @njit(cache=True, inline="always")
 def _friction(omega_load: float, z: float, scale: float, p: np.ndarray) -> tuple[float, float]:
-    """(F, a): LuGre force of eq. (2) with g scaled by s(x), and the decay rate σ0|v|/(s·g)."""
+    """(F, a): LuGre force of eq. (2) with g scaled by s(x), and the decay rate σ0|v|/(s·g).
+
+    Without a position-dependent friction s = 1 exactly, and a/1 is a: the division is
+    skipped (it is on the sub-step's critical path), the result the same to the bit.
+    """
     v = p[R] * omega_load
-    a = bristle_rate_coefficient(v, p) / scale
+    a = bristle_rate_coefficient(v, p)
+    if scale != 1.0:
+        a = a / scale
     return float(p[S0] * z + p[S1] * (v - a * z) + p[S2] * v), a
 
 
