@@ -5,7 +5,9 @@ Each axis runs the control law of `controller.law` against its plant from
 reaching the plant ``delay`` cycles later as on a bus with synchronous PDOs.  The axes
 are mechanically independent, so each axis' loop is one numba call; the contour error
 joins them afterwards.  The loop releases the GIL, so the two axes run on two
-threads.  Deterministic: same inputs, same arrays.
+threads; on one thread (a sweep's worker) two rigid axes run as one loop that advances
+their plants side by side (`dynamics.advance_pair`).  Deterministic: same inputs, same
+arrays, whichever way the axes run.
 """
 
 from __future__ import annotations
@@ -13,7 +15,8 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numba import njit
@@ -30,42 +33,58 @@ RefOf = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 SUBSTEPS = dynamics.SUBSTEPS
 
 
-@njit(cache=True, nogil=True, _nrt=False)
-def _closed_loop(n, state, pp, cog, nsub, ts, xhat, pend, qerr, out, applied, rec,
-                 u0, x0, flq, r, tmax, delay, quantum, shaped,
-                 mode, gain_kind, disc_kind, fric, amd, bmd, bmgd1, bmgd2, dts, poly, grid, table,
-                 ad_table, bd_table):
-    """``n`` cycles; ``applied`` (zeros, ``delay`` long or more) holds the commands on their
-    way to the plant, ``rec`` (len(COLUMNS), n) receives each cycle's signals.
+@njit(cache=True, inline="always")
+def _control(k, ax):
+    """Cycle k of one axis up to its plant: the encoder read, the law's step, the command
+    queued ``delay`` cycles, the cycle's signals into ``rec``; returns the torque acting
+    over the cycle.  ``ax`` is `_AxisJob.kernel_args`."""
+    (state, pp, cog, _nsub, _ts, xhat, pend, qerr, out, applied, rec, u0, x0, flq, r, tmax,
+     delay, quantum, shaped, mode, gain_kind, disc_kind, fric, amd, bmd, bmgd1, bmgd2, dts,
+     poly, grid, table, ad_table, bd_table) = ax
+    counts = dynamics.read_encoder(state, pp, cog)
+    # the angle as the master computes it (`protocol.scaling.Scale.rad`), to the last bit
+    cmd = law_step(counts * math.tau / pp[dynamics.CPR], k, xhat, pend, qerr, out, u0, x0,
+                   flq, r, tmax, delay, quantum, shaped, mode, gain_kind, disc_kind, fric, amd,
+                   bmd, bmgd1, bmgd2, dts, poly, grid, table, ad_table, bd_table)
+    if delay == 0:
+        torque = cmd
+    else:
+        torque = applied[0]
+        for j in range(delay - 1):
+            applied[j] = applied[j + 1]
+        applied[delay - 1] = cmd
+    rec[0, k] = counts
+    rec[1, k] = torque
+    rec[2, k] = out[1]
+    rec[3, k] = out[2]
+    rec[4, k] = out[3]
+    rec[5, k] = out[4]
+    rec[6, k] = state[0]
+    rec[7, k] = state[1]
+    rec[8, k] = state[2]
+    rec[9, k] = cmd
+    return torque
 
-    Allocates nothing, so it is compiled without numba's reference counting, which would
-    otherwise cost atomic counter updates per array argument of every call in the loop.
-    """
-    cpr = pp[dynamics.CPR]
+
+# The loops allocate nothing, so they are compiled without numba's reference counting,
+# which would otherwise cost atomic counter updates per array argument of every call.
+
+@njit(cache=True, nogil=True, _nrt=False)
+def _closed_loop(n, ax):
+    """``n`` cycles of one axis."""
+    state, pp, cog, nsub, ts = ax[0], ax[1], ax[2], ax[3], ax[4]
     for k in range(n):
-        counts = dynamics.read_encoder(state, pp, cog)
-        # the angle as the master computes it (`protocol.scaling.Scale.rad`), to the last bit
-        cmd = law_step(counts * math.tau / cpr, k, xhat, pend, qerr, out, u0, x0, flq, r,
-                       tmax, delay, quantum, shaped, mode, gain_kind, disc_kind, fric, amd,
-                       bmd, bmgd1, bmgd2, dts, poly, grid, table, ad_table, bd_table)
-        if delay == 0:
-            torque = cmd
-        else:
-            torque = applied[0]
-            for j in range(delay - 1):
-                applied[j] = applied[j + 1]
-            applied[delay - 1] = cmd
-        rec[0, k] = counts
-        rec[1, k] = torque
-        rec[2, k] = out[1]
-        rec[3, k] = out[2]
-        rec[4, k] = out[3]
-        rec[5, k] = out[4]
-        rec[6, k] = state[0]
-        rec[7, k] = state[1]
-        rec[8, k] = state[2]
-        rec[9, k] = cmd
-        dynamics.advance(state, torque, ts, nsub, pp, cog)
+        dynamics.advance(state, _control(k, ax), ts, nsub, pp, cog)
+
+
+@njit(cache=True, nogil=True, _nrt=False)
+def _closed_loop_pair(n, ax, ay):
+    """``n`` cycles of two `dynamics.pairable` axes on one thread, their plants advanced
+    together (`dynamics.advance_pair`): the same bits as `_closed_loop` of each."""
+    for k in range(n):
+        tx = _control(k, ax)
+        ty = _control(k, ay)
+        dynamics.advance_pair(ax[0], tx, ax[1], ax[2], ay[0], ty, ay[1], ay[2], ax[4], ax[3])
 
 
 COLUMNS = ("counts", "torque", "fhat", "theta_hat", "omega_hat", "z_hat",
@@ -86,14 +105,38 @@ class _AxisJob:
     t: np.ndarray
     cpr: int
 
-    def run(self) -> AxisRun:
+    rec: np.ndarray = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.rec = np.empty((len(COLUMNS), self.t.size))
+
+    def kernel_args(self) -> tuple[Any, ...]:
+        """The axis as `_closed_loop` takes it: plant, law state and its arguments, and
+        ``rec`` (len(COLUMNS), n) for the signals; a zeroed queue of the commands on their
+        way to the plant."""
         law = self.law
-        rec = np.empty((len(COLUMNS), self.t.size))
-        _closed_loop(self.t.size, self.state, self.pp, self.cog, self.nsub, self.ts,
-                     law.xhat, law.pend, law.qerr, law.out, np.zeros(law.settings.delay + 1),
-                     rec, *law.kernel_args())
+        return (self.state, self.pp, self.cog, self.nsub, self.ts, law.xhat, law.pend,
+                law.qerr, law.out, np.zeros(law.settings.delay + 1), self.rec,
+                *law.kernel_args())
+
+    def result(self) -> AxisRun:
         return AxisRun(t=self.t, ref=self.ref, cpr=self.cpr,
-                       data=dict(zip(COLUMNS, rec, strict=True)))
+                       data=dict(zip(COLUMNS, self.rec, strict=True)))
+
+    def run(self) -> AxisRun:
+        _closed_loop(self.t.size, self.kernel_args())
+        return self.result()
+
+    def pairs_with(self, other: _AxisJob) -> bool:
+        """Whether the two axes' loops can run as one `_closed_loop_pair`."""
+        return (self.t.size == other.t.size and self.ts == other.ts and self.nsub == other.nsub
+                and dynamics.pairable(self.ts, self.nsub, self.pp, other.pp))
+
+
+def run_pair(a: _AxisJob, b: _AxisJob) -> tuple[AxisRun, AxisRun]:
+    """Two axes' loops on this thread at once (``a.pairs_with(b)``)."""
+    _closed_loop_pair(a.t.size, a.kernel_args(), b.kernel_args())
+    return a.result(), b.result()
 
 
 def prepare_axis(plant: Axis, model: Axis, settings: Settings, t: np.ndarray, ref_of: RefOf,
@@ -135,7 +178,11 @@ def simulate(plant: Machine, model: Machine, reference: references.Reference,
                             reference.at, column, nsub)
 
     if threads <= 1 or len(names) <= 1:
-        axes = {name: prepared(column, name).run() for column, name in names}
+        jobs = {name: prepared(column, name) for column, name in names}
+        if len(jobs) == 2 and (pair := list(jobs.values()))[0].pairs_with(pair[1]):
+            axes = dict(zip(jobs, run_pair(*pair), strict=True))
+        else:
+            axes = {name: job.run() for name, job in jobs.items()}
     else:  # each axis' loop starts as soon as it is planned, while the next one is planned
         with ThreadPoolExecutor(max_workers=min(threads, len(names))) as pool:
             futures = {name: pool.submit(prepared(column, name).run) for column, name in names}

@@ -40,6 +40,24 @@ def test_bus_quantisation_with_error_feedback(plant, model):
     assert plain > 5 * shaped
 
 
+@pytest.mark.parametrize("effect", ["", '[[axes.y.effects]]\ntype = "delay"\ndelay = 0.0015\n'])
+def test_one_thread_gives_the_bits_of_two(plant, model, effect):
+    """One thread runs two rigid axes as one loop (their plants side by side); an axis with
+    a transport delay runs alone.  Either way every signal is the two-thread run's."""
+    from servohil.plant import machine
+
+    if effect:
+        plant = machine.parse(machine.dumps(plant) + effect, "delayed.toml")
+    settings = {"x": Settings(delay=2), "y": Settings(dob="sym", delay=0, quantize="round")}
+    ref = references.get("circle")
+    one = simulation.simulate(plant, model, ref, settings, 1.0, threads=1)
+    two = simulation.simulate(plant, model, ref, settings, 1.0, threads=2)
+    for name, a in one.axes.items():
+        for column, values in a.data.items():
+            assert values.tobytes() == two.axes[name].data[column].tobytes(), (name, column)
+    assert one.contour_um.tobytes() == two.contour_um.tobytes()
+
+
 def test_contour_error_is_distance_to_the_path():
     theta = np.linspace(0, 2 * math.pi, 20001)
     path = np.column_stack([np.cos(theta), np.sin(theta)])

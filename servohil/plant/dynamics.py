@@ -187,12 +187,69 @@ def push_command(state: np.ndarray, torque: float) -> None:
 
 
 @njit(cache=True, inline="always")
+def _rigid_midpoint(th: float, om: float, z: float, u: float, h: float, p: np.ndarray,
+                    tab: np.ndarray) -> tuple[float, float, float]:
+    """(θ, ω, z) at the middle of a rigid sub-step of length h: the first half of the rule."""
+    acc0, _f, a0 = _rates(th, om, z, u, p, tab)
+    return th + 0.5 * h * om, om + 0.5 * h * acc0, relax(z, p[R] * om, a0, 0.5 * h)
+
+
+@njit(cache=True, inline="always")
+def _rigid_substep(th: float, om: float, z: float, mid: tuple[float, float, float], u: float,
+                   h: float, p: np.ndarray, tab: np.ndarray) -> tuple[float, float, float]:
+    """(θ, ω, z) after the rigid sub-step from (θ, ω, z), given its midpoint ``mid``."""
+    th_m, om_m, z_m = mid
+    acc_m, _f, a_m = _rates(th_m, om_m, z_m, u, p, tab)
+    return th + h * om_m, om + h * acc_m, relax(z, p[R] * om_m, a_m, h)
+
+
+@njit(cache=True, inline="always")
+def substeps(dt: float, nsub: int, p: np.ndarray) -> int:
+    """The number of sub-steps `advance` makes of a period dt."""
+    return max(nsub, math.ceil(dt * p[SUBSTEP_RATE]))
+
+
+def pairable(dt: float, nsub: int, pa: np.ndarray, pb: np.ndarray) -> bool:
+    """Whether `advance_pair` may advance these two axes: rigid, no transport delay, the
+    same number of sub-steps."""
+    return (all(p[TWO_MASS] == 0.0 and p[DELAY] <= 0.0 for p in (pa, pb))
+            and substeps(dt, nsub, pa) == substeps(dt, nsub, pb))
+
+
+@njit(cache=True, inline="always")
+def advance_pair(sa: np.ndarray, ua: float, pa: np.ndarray, taba: np.ndarray, sb: np.ndarray,
+                 ub: float, pb: np.ndarray, tabb: np.ndarray, dt: float, nsub: int) -> None:
+    """`advance` of two `pairable` axes at once, their sub-steps interleaved.
+
+    Each sub-step is one long chain of dependent operations; the two axes' chains are
+    independent, so with their halves side by side the processor overlaps them.  Each
+    axis' arithmetic is `advance`'s, to the bit.
+    """
+    push_command(sa, ua)
+    push_command(sb, ub)
+    n = substeps(dt, nsub, pa)
+    h = dt / n
+    tha, oma, za = sa[TH], sa[OM], sa[Z]
+    thb, omb, zb = sb[TH], sb[OM], sb[Z]
+    for _i in range(n):
+        mida = _rigid_midpoint(tha, oma, za, ua, h, pa, taba)
+        midb = _rigid_midpoint(thb, omb, zb, ub, h, pb, tabb)
+        tha, oma, za = _rigid_substep(tha, oma, za, mida, ua, h, pa, taba)
+        thb, omb, zb = _rigid_substep(thb, omb, zb, midb, ub, h, pb, tabb)
+    for s, th, om, z in ((sa, tha, oma, za), (sb, thb, omb, zb)):
+        s[TH] = s[TH_L] = th
+        s[OM] = s[OM_L] = om
+        s[Z] = z
+        s[TIME] = s[TIME] + dt
+
+
+@njit(cache=True, inline="always")
 def advance(state: np.ndarray, torque: float, dt: float, nsub: int, p: np.ndarray,
             tab: np.ndarray) -> None:
     """Advance ``state`` in place by dt with a new command held from now on."""
     push_command(state, torque)
     delay = p[DELAY]
-    n = max(nsub, math.ceil(dt * p[SUBSTEP_RATE]))
+    n = substeps(dt, nsub, p)
     h = dt / n
     t0 = state[TIME]
     r = p[R]
@@ -202,14 +259,8 @@ def advance(state: np.ndarray, torque: float, dt: float, nsub: int, p: np.ndarra
         for i in range(n):
             if delay > 0.0:
                 u = _command_at(state, t0 + (i + 0.5) * h - delay)
-            acc0, _f, a0 = _rates(th, om, z, u, p, tab)
-            om_m = om + 0.5 * h * acc0
-            th_m = th + 0.5 * h * om
-            z_m = relax(z, r * om, a0, 0.5 * h)
-            acc_m, _f, a_m = _rates(th_m, om_m, z_m, u, p, tab)
-            th = th + h * om_m
-            om = om + h * acc_m
-            z = relax(z, r * om_m, a_m, h)
+            mid = _rigid_midpoint(th, om, z, u, h, p, tab)
+            th, om, z = _rigid_substep(th, om, z, mid, u, h, p, tab)
         state[TH] = state[TH_L] = th
         state[OM] = state[OM_L] = om
         state[Z] = z
