@@ -377,3 +377,60 @@ def test_a_closing_recorder_finishes_its_file_while_the_machine_is_busy(tmp_path
             h.wait()
     assert stats["errors"] == [] and stats["messages"] == count
     assert reader.read(tmp_path / "busy.mcap").finished
+
+
+class _Translator:
+    """A stateful translation as the loops' logs have: an `update`d scale, a count."""
+
+    def __init__(self) -> None:
+        self.scale = 1
+        self.seen = 0
+
+    def translate(self, item: tuple):
+        from servohil.telemetry import schemas
+
+        if item[1] == "bad":
+            raise ValueError("a bad item")
+        self.seen += 1
+        n = item[1] * self.scale
+        return [(item[0], n, n + 1, schemas.EVENT.encode(1, "e", str(n)))] * (1 + n % 2)
+
+
+@pytest.mark.parametrize("polls", [0, 1, 3])
+def test_a_recording_translated_in_the_loop_is_the_one_its_writer_process_makes(tmp_path,
+                                                                                polls):
+    """``encode_here`` (lockstep: the loop translates while it polls, `idle`): the same
+    messages in the same order with the same sequence numbers, `update`s taking effect
+    where they were made, metadata, a bad item counted, the translator's counts."""
+    from servohil.telemetry import schemas
+    from servohil.telemetry.writer import Recorder
+
+    files = {}
+    for here in (False, True):
+        t = _Translator()
+        path = tmp_path / f"{here}.mcap"
+        rec = Recorder(str(path), "servohil test", t.translate, encode_here=here,
+                       counts=lambda t=t: {"seen": t.seen})
+        cid = rec.channel("/controller/events", schemas.EVENT)
+        rec.start()
+        for i in range(3000):
+            rec.put((cid, "bad") if i == 700 else (cid, i))
+            if i == 1000:
+                rec.update(scale=3)
+                rec.metadata("middle", {"at": i})
+            for _ in range(polls * (i % 3)):
+                rec.idle()
+            if i % 50 == 0:
+                rec.kick()
+        stats = rec.close({"done": True})
+        assert stats["dropped"] == 0 and stats["seen"] == 2999, stats
+        assert stats["errors"] == ["ValueError: a bad item"], stats
+        with open(path, "rb") as f:
+            r = make_reader(f)
+            files[here] = ([(m.channel_id, m.log_time, m.publish_time, m.sequence, m.data)
+                            for _, _, m in r.iter_messages(log_time_order=False)],
+                           {m.name: dict(m.metadata) for m in r.iter_metadata()})
+    assert files[True][0] == files[False][0]
+    assert len(files[True][0]) == stats["messages"]
+    assert files[True][1] == files[False][1]
+    assert json.loads(files[True][1]["recording"]["seen"]) == 2999

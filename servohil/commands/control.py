@@ -383,6 +383,7 @@ class Session:
         if self.log is not None:
             self.log.echoes_of(self.port.own)
             self.port.on_frame = self.log.frame
+            self.port.on_idle = self.log.idle
             self.log.event(0, "start", " ".join(sys.argv[1:]))
 
     def boot(self) -> None:

@@ -96,6 +96,8 @@ class MasterPort:
         """When a list: every SDO transfer done, ("read"|"write", node, index, subindex)."""
         self.on_frame: Callable[[tuple], None] | None = None
         """Raw-frame hook, given ("tx"|"rx", perf_counter, syncs, message) per frame."""
+        self.on_idle: Callable[[], bool] | None = None
+        """Work done between two polls for a frame (the recording's, `Poller.idle`)."""
         self.own: frozenset[int] = frozenset()
         self.echo_filter = False
         self.sends_also(())
@@ -160,6 +162,7 @@ class MasterPort:
 
     def _recv(self, timeout: float, spin: float) -> can.Message | None:
         try:
+            self._poller.idle = self.on_idle
             return self._poller.recv(self.bus, timeout, spin)
         except (can.CanError, OSError) as exc:
             self._bus_error("receive", exc)

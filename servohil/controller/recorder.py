@@ -28,6 +28,11 @@ class LoopRecorder(Protocol):
         """The cycle's RPDOs are out: hand what was put to the writer now."""
         ...
 
+    def idle(self) -> bool:
+        """A short piece of the recording's work, done while the loop waits for a frame;
+        False when there is none left."""
+        ...
+
     def event(self, node: int, name: str, detail: object = "", syncs: int = 0) -> None:
         ...
 

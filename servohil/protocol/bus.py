@@ -31,7 +31,7 @@ import ipaddress
 import secrets
 import socket
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 try:
@@ -344,7 +344,10 @@ class Poller:
     frame answered, the next receives block at once, twice as many after each further
     such poll, up to `MAX_POLL_BACKOFF`; a poll that a frame answers ends the back-off."""
 
-    def __init__(self) -> None:
+    def __init__(self, idle: Callable[[], bool] | None = None) -> None:
+        self.idle = idle
+        """Other work, one short piece a call (False: none left), done while no frame is
+        waiting before the receive waits (the recording's, in lockstep)."""
         self.skip = 0
         """Receives left that block without polling."""
         self.backoff = 0
@@ -355,6 +358,15 @@ class Poller:
         self._switches = _involuntary_switches()
 
     def recv(self, bus: can.BusABC, timeout: float, spin: float) -> can.Message | None:
+        if self.idle is not None:
+            end = time.perf_counter() + timeout
+            while self.idle():
+                msg = bus.recv(0.0)
+                if msg is not None:
+                    return msg
+                if time.perf_counter() >= end:
+                    return None
+            timeout = max(0.0, end - time.perf_counter())
         if spin <= 0.0:
             return bus.recv(timeout)
         self._count += 1

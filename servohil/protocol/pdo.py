@@ -230,6 +230,15 @@ class PdoLayout:
         """Frame length in bytes."""
         return sum(obj.bits for obj in self.objects) // 8
 
+    def span(self, key: Key) -> slice | None:
+        """The bytes of the frame that carry ``key`` (None: not mapped)."""
+        start = 0
+        for o in self.objects:
+            if o.key == key and not o.is_dummy:
+                return slice(start, start + o.bits // 8)
+            start += o.bits // 8
+        return None
+
     @property
     def keys(self) -> tuple[Key, ...]:
         """The mapped objects' keys in frame order (dummies left out)."""

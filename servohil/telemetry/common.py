@@ -123,7 +123,8 @@ def open_recorder(path: str, process: str, translate: Translate, run_id: str,
     registered; returns (recorder, tx channel id, rx channel id)."""
     from servohil.telemetry.writer import Recorder
 
-    rec = Recorder(path, f"servohil {process}", translate, counts=counts)
+    rec = Recorder(path, f"servohil {process}", translate, counts=counts,
+                   encode_here=time_base.lockstep)  # a lockstep loop polls: see writer
     rec.metadata("run", run_metadata(process, run_id, args, time_base))
     rec.metadata("machine", machine_metadata(machine))
     return rec, rec.channel("/can/tx", schemas.CAN_FRAME), rec.channel("/can/rx",

@@ -38,6 +38,7 @@ from servohil.protocol import objects as obj
 from servohil.protocol.pdo import PdoLayout
 from servohil.telemetry import schemas
 from servohil.telemetry.common import (
+    FrameRecord,
     TimeBase,
     bus_time_ns,
     frame_message,
@@ -82,10 +83,13 @@ class ControllerLog:
         self.echo_ids: frozenset[int] = frozenset()
         self.echoes = 0
         self._sw: dict[int, cia402.State] = {}
+        self._sw_last: dict[int, tuple[PdoLayout, slice | None, bytes]] = {}
+        """cob -> its layout, the statusword's bytes in it, those of the last TPDO decoded"""
         self._nmt: dict[int, int] = {}
         self._last_sync: float | None = None
         self.put = self.rec.put
         self.kick = self.rec.kick
+        self.idle = self.rec.idle
         self.rec.start()
 
     @property
@@ -148,10 +152,30 @@ class ControllerLog:
                 bus_time_ns(r, lt) if not self.tb.lockstep else lt, frame_payload(r))]
         if direction == "tx" and r[0] != frames.NMT_COB_ID:
             return out  # of what the master sends, only NMT makes an event
+        if direction == "rx" and self._same_statusword(r):
+            return out
         ev = self._frame_event(direction, frame_message(r))
         if ev is not None:
             out.append((self.c_event, lt, lt, schemas.EVENT.encode(*ev)))
         return out
+
+    def _same_statusword(self, r: FrameRecord) -> bool:
+        """A well-formed TPDO whose statusword bytes are those of the last one taken
+        (which then made its state known): it cannot change the state."""
+        cob, data = r[0], r[5]
+        if cob not in self.tpdo or r[1] or r[2] or r[3]:
+            return False
+        layout = self.tpdo[cob][1]
+        last = self._sw_last.get(cob)
+        if last is None or last[0] is not layout:
+            last = (layout, layout.span(obj.STATUSWORD), b"")
+        span = last[1]
+        if span is None or len(data) != layout.length:
+            return False
+        if last[2] == data[span]:
+            return True
+        self._sw_last[cob] = (layout, span, data[span])
+        return False
 
     def _frame_event(self, direction: str, msg: can.Message) -> tuple[int, str, str] | None:
         """An event derived from a frame: NMT command, NMT state, CiA 402 state, EMCY."""

@@ -8,6 +8,9 @@ schema, channel, chunk, metadata, the summary with statistics, chunk and metadat
 indexes, summary offsets, footer) is written by mcap's own record classes, and the
 files are read back by mcap's `make_reader` in the tests.  No message indexes: readers
 use the chunk index (chunks are at most `FLUSH_PERIOD_S` of data).
+
+Message records can be packed elsewhere (`Messages`, e.g. in the recording process while
+its loop waits) and added to the open chunk whole (`add_records`).
 """
 
 from __future__ import annotations
@@ -39,6 +42,48 @@ MAGIC = b"\x89MCAP0\r\n"
 _MESSAGE = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log, publish
 
 
+class Messages:
+    """Message records packed back to back, with what a chunk's index needs of them: the
+    count per channel and the range of log times."""
+
+    __slots__ = ("counts", "data", "n", "t_end", "t_start")
+
+    def __init__(self) -> None:
+        self.data = bytearray()
+        self.counts: dict[int, int] = {}
+        self.n = 0
+        self.t_start = self.t_end = 0
+
+    def add(self, channel: int, log_time: int, data: bytes, publish_time: int,
+            sequence: int = 0) -> None:
+        self.data += _MESSAGE.pack(Opcode.MESSAGE, 22 + len(data), channel, sequence,
+                                   log_time, publish_time)
+        self.data += data
+        self.counts[channel] = self.counts.get(channel, 0) + 1
+        if self.n == 0:
+            self.t_start = self.t_end = log_time
+        elif log_time < self.t_start:
+            self.t_start = log_time
+        elif log_time > self.t_end:
+            self.t_end = log_time
+        self.n += 1
+
+    def extend(self, other: Messages) -> None:
+        """Append ``other``'s records after these."""
+        if not other.n:
+            self.data += other.data
+            return
+        self.data += other.data
+        for channel, k in other.counts.items():
+            self.counts[channel] = self.counts.get(channel, 0) + k
+        if self.n == 0:
+            self.t_start, self.t_end = other.t_start, other.t_end
+        else:
+            self.t_start = min(self.t_start, other.t_start)
+            self.t_end = max(self.t_end, other.t_end)
+        self.n += other.n
+
+
 class McapFile:
     """Chunked MCAP on ``stream`` (zstd unless ``compress=False``); `finish` writes the summary."""
 
@@ -56,9 +101,7 @@ class McapFile:
         self.message_count = 0
         self.t_first: int | None = None
         self.t_last = 0
-        self._chunk = bytearray()
-        self._chunk_t = [0, 0]  # start, end of the open chunk
-        self._chunk_messages = 0
+        self._chunk = Messages()  # the open chunk's records
         self._cctx = zstandard.ZstdCompressor(level=3)
 
     @staticmethod
@@ -76,29 +119,23 @@ class McapFile:
     def register_schema(self, name: str, encoding: str, data: bytes) -> int:
         s = Schema(id=len(self.schemas) + 1, name=name, encoding=encoding, data=data)
         self.schemas.append(s)
-        self._chunk += self._bytes(s)  # in the chunk too, so an unfinished file has it
+        self._chunk.data += self._bytes(s)  # in the chunk too, so an unfinished file has it
         return s.id
 
     def register_channel(self, topic: str, message_encoding: str, schema_id: int) -> int:
         c = Channel(id=len(self.channels) + 1, topic=topic, message_encoding=message_encoding,
                     metadata={}, schema_id=schema_id)
         self.channels.append(c)
-        self._chunk += self._bytes(c)
+        self._chunk.data += self._bytes(c)
         return c.id
 
     def add_message(self, channel: int, log_time: int, data: bytes, publish_time: int,
                     sequence: int = 0) -> None:
-        self._chunk += _MESSAGE.pack(Opcode.MESSAGE, 22 + len(data), channel, sequence,
-                                     log_time, publish_time)
-        self._chunk += data
-        self.counts[channel] += 1
-        if self._chunk_messages == 0:
-            self._chunk_t[0] = self._chunk_t[1] = log_time
-        elif log_time < self._chunk_t[0]:
-            self._chunk_t[0] = log_time
-        elif log_time > self._chunk_t[1]:
-            self._chunk_t[1] = log_time
-        self._chunk_messages += 1
+        self._chunk.add(channel, log_time, data, publish_time, sequence)
+
+    def add_records(self, messages: Messages) -> None:
+        """Messages packed elsewhere, into the open chunk."""
+        self._chunk.extend(messages)
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         offset, length = self._record(Metadata(name=name, metadata=data))
@@ -106,10 +143,11 @@ class McapFile:
 
     def flush(self) -> None:
         """Close the open chunk (if it holds anything) and hand it to the OS."""
-        if self._chunk:
-            raw = bytes(self._chunk)
-            self._chunk = bytearray()
-            start, end = self._chunk_t
+        if self._chunk.data:
+            chunk_messages = self._chunk
+            raw = bytes(chunk_messages.data)
+            self._chunk = Messages()
+            start, end = chunk_messages.t_start, chunk_messages.t_end
             compressed = self._cctx.compress(raw) if self.compression else raw
             chunk = Chunk(compression=self.compression, data=compressed,
                           message_start_time=start,
@@ -121,11 +159,12 @@ class McapFile:
                 compressed_size=len(compressed), message_end_time=end,
                 message_index_length=0, message_index_offsets={}, message_start_time=start,
                 uncompressed_size=len(raw)))
-            if self._chunk_messages:
-                self.message_count += self._chunk_messages
+            if chunk_messages.n:
+                self.message_count += chunk_messages.n
+                for channel, k in chunk_messages.counts.items():
+                    self.counts[channel] += k
                 self.t_first = start if self.t_first is None else min(self.t_first, start)
                 self.t_last = max(self.t_last, end)
-            self._chunk_messages = 0
         self.f.flush()
 
     def finish(self) -> None:

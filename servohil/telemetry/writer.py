@@ -15,6 +15,12 @@ batches are dropped and counted, never waited for.  The writer process (forked i
 each item into messages, which are encoded into the MCAP.  State of the translator set
 after the fork travels as `update` items.
 
+Where the loop waits by polling (lockstep: each side polls for the other's answer, both
+cores busy), a SCHED_IDLE writer process would get no core, and one boosted ahead of the
+loops stalls them.  There the loop translates itself (``encode_here``): `idle`, called
+while it polls, turns one item at a time into message records (`Messages`), and a batch
+carries records, which the writer process only appends to its chunk and compresses.
+
 Crash safety: chunks reach the disk every `FLUSH_PERIOD_S` (`McapFile.flush`), and a
 writer process whose oldest unread batch is `BOOST_AFTER_S` old runs at the normal
 policy (at `BOOSTED_NICE` where permitted) until it has taken every batch sent
@@ -48,7 +54,7 @@ import weakref
 from collections.abc import Callable, Iterable
 from typing import Any
 
-from servohil.telemetry.mcap_file import McapFile
+from servohil.telemetry.mcap_file import McapFile, Messages
 from servohil.telemetry.schemas import MESSAGE_ENCODING, SCHEMA_ENCODING, MsgSchema
 
 FLUSH_PERIOD_S = 0.25  # with the lag bound below, a killed run loses < 0.5 s
@@ -118,14 +124,16 @@ class Recorder:
 
     def __init__(self, path: str, library: str, translate: Translate | None = None,
                  buffer_cap: int = BUFFER_CAP, compress: bool = True,
-                 counts: Callable[[], dict] | None = None) -> None:
+                 counts: Callable[[], dict] | None = None, encode_here: bool = False) -> None:
         self.path = path
         self._file = open(path, "wb")  # noqa: SIM115 - closed in close()
         self._writer = McapFile(self._file, library, compress=compress)
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self.translate = translate
-        self.counts = counts  # called in the writer process at the end: extra stats
+        self.counts = counts  # called where translate runs, at the end: extra stats
+        self.encode_here = encode_here
+        """Items are translated in this process (`idle`, `send`), not the writer process."""
         self.cap = buffer_cap
         self.dropped = 0  # items
         self.backlog_max = 0  # bytes that waited for the pipe at most
@@ -143,6 +151,10 @@ class Recorder:
         self.written = 0  # messages (known in the parent only after close)
         self.errors: list[str] = []
         self._items: list = []
+        self._encoded = 0  # of _items, how many `idle` has translated into _records
+        self._records = Messages()  # what they made
+        self._batch: list = []  # records and other items, in order, for the next send
+        self._sequence = 0  # messages translated here: each one's sequence number
         self._since = 0.0
         self._waiting: collections.deque[int] = collections.deque()  # stamps (monotonic
         # ns) of the batches sent and not yet known to be taken
@@ -227,6 +239,63 @@ class Recorder:
         if len(items) >= BATCH or (self._pid and time.monotonic() - self._since > BATCH_AGE_S):
             self.send()
 
+    def idle(self) -> bool:
+        """The loop has time (it polls for a frame): translate one item (``encode_here``
+        only); whether there was one."""
+        items = self._items
+        if not self.encode_here or not self._pid or self._encoded >= len(items):
+            return False
+        self._encode(items[self._encoded])
+        self._encoded += 1
+        return True
+
+    def _encode(self, item: tuple) -> None:
+        kind = item[0]
+        if kind == "__set__":
+            self._set(item[1])
+        elif kind in ("__meta__", "__close__"):  # for the writer process, in order
+            self._cut()
+            self._batch.append(item)
+        else:
+            messages = self._messages(item)
+            add, seq = self._records.add, self._sequence
+            for cid, log_time, publish_time, data in messages:
+                add(cid, log_time, data, publish_time, seq & 0xFFFFFFFF)
+                seq += 1
+            self._sequence = seq
+
+    def _cut(self) -> None:
+        """The records so far into the batch."""
+        if self._records.data:
+            self._batch.append(("__records__", self._records))
+            self._records = Messages()
+
+    def _set(self, attrs: dict[str, Any]) -> None:
+        owner = getattr(self.translate, "__self__", None)
+        for k, v in attrs.items():
+            setattr(owner, k, v)
+
+    def _messages(self, item: tuple) -> Iterable[Message]:
+        """The item's messages ([] for a bad item: counted in `errors`, the recording goes on)."""
+        try:
+            return list(self.translate(item)) if self.translate is not None else [item]
+        except Exception as exc:  # a bad item must not end the recording
+            if len(self.errors) < 10:
+                self.errors.append(f"{type(exc).__name__}: {exc}")
+            return []
+
+    def _take_items(self) -> list:
+        """The items to send: as they are, or (``encode_here``) translated."""
+        items, self._items = self._items, []
+        if not self.encode_here:
+            return items
+        for item in items[self._encoded:]:
+            self._encode(item)
+        self._encoded = 0
+        self._cut()
+        batch, self._batch = self._batch, []
+        return batch
+
     def kick(self) -> None:
         """The loop is idle: send the batch if it is `KICK_PERIOD_S` old (never blocks)."""
         if time.monotonic() - self._since >= KICK_PERIOD_S:
@@ -240,11 +309,12 @@ class Recorder:
             return
         if self.closed:  # the writer process is gone (or the file closed): count, forget
             self.dropped += len(self._items)
-            self._items = []
+            self._items, self._encoded, self._batch = [], 0, []
+            self._records = Messages()
             return
         self._since = time.monotonic()
-        if self._items:
-            items, self._items = self._items, []
+        if self._items or self._batch:
+            items = self._take_items()
             blob = pickle.dumps(items, protocol=pickle.HIGHEST_PROTOCOL)
             if len(self._out) + len(blob) > self.cap:
                 self.dropped += len(items)
@@ -320,6 +390,7 @@ class Recorder:
         buf = bytearray()
         summary: dict | None = None
         ended, dropped = "abandoned", 0
+        extra: dict | None = None  # the loop's errors and counts (``encode_here``)
         next_flush = time.monotonic() + FLUSH_PERIOD_S
         try:
             while True:
@@ -345,8 +416,12 @@ class Recorder:
                             elif kind == "__set__":
                                 for k, v in item[1].items():
                                     setattr(owner, k, v)
+                            elif kind == "__records__":
+                                self._writer.add_records(item[1])
+                                self.written += item[1].n
                             elif kind == "__close__":
                                 summary, dropped, ended = item[1], item[2], "closed"
+                                extra = item[3]
                             else:
                                 self._add(item)
                         self._taken[:8] = stamp
@@ -359,7 +434,9 @@ class Recorder:
             ended = "writer failed"
         stats = {"messages": self.written, "dropped": dropped, "errors": self.errors,
                  "ended": ended}
-        if self.counts is not None:
+        if extra is not None:
+            stats.update(extra, errors=extra["errors"] + self.errors)
+        elif self.counts is not None and not self.encode_here:
             try:
                 stats.update(self.counts())
             except Exception as exc:  # the file matters more than a count
@@ -378,14 +455,9 @@ class Recorder:
 
     def _add(self, item: tuple) -> None:
         add = self._writer.add_message
-        try:
-            messages = self.translate(item) if self.translate is not None else (item,)
-            for cid, log_time, publish_time, data in messages:
-                add(cid, log_time, data, publish_time, self.written & 0xFFFFFFFF)
-                self.written += 1
-        except Exception as exc:  # a bad item must not end the recording
-            if len(self.errors) < 10:
-                self.errors.append(f"{type(exc).__name__}: {exc}")
+        for cid, log_time, publish_time, data in self._messages(item):
+            add(cid, log_time, data, publish_time, self.written & 0xFFFFFFFF)
+            self.written += 1
 
     # --- end --------------------------------------------------------------------------------
 
@@ -415,7 +487,18 @@ class Recorder:
         _set_policy(self._pid, os.SCHED_OTHER)
         flat = None if summary is None else _flat(summary, default=str)
         if not self.closed:
-            self._items.append(("__close__", flat, self.dropped))
+            extra = None
+            if self.encode_here:
+                for item in self._items[self._encoded:]:  # the counts below include them
+                    self._encode(item)
+                self._encoded = len(self._items)
+                extra = {"errors": list(self.errors)}
+                if self.counts is not None:
+                    try:
+                        extra.update(self.counts())
+                    except Exception as exc:  # the file matters more than a count
+                        extra["errors"].append(f"counts: {type(exc).__name__}: {exc}")
+            self._items.append(("__close__", flat, self.dropped, extra))
             self.send()
             if self._out and not self.closed:
                 os.set_blocking(self._fd, True)
@@ -435,7 +518,8 @@ class Recorder:
         else:
             stats.update(result)
             stats["dropped"] = self.dropped
-            stats["errors"] = list(self.errors) + list(result.get("errors", []))
+            if not self.encode_here:  # else the writer process' list has ours already
+                stats["errors"] = list(self.errors) + list(result.get("errors", []))
         stats.pop("ended", None)
         stats["backlog_max_bytes"] = self.backlog_max
         stats["writer_boosts"] = self.boosts
