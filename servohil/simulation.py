@@ -163,6 +163,21 @@ def run_axis(plant: Axis, model: Axis, settings: Settings, t: np.ndarray, ref_of
     return prepare_axis(plant, model, settings, t, ref_of, column, nsub).run()
 
 
+def _once_per_times(ref_of: RefOf) -> RefOf:
+    """``ref_of`` evaluated once per distinct time array (each axis takes its column of the
+    same evaluation)."""
+    seen: list[tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]] = []
+
+    def at(times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        for known, value in seen:
+            if known.shape == times.shape and np.array_equal(known, times):
+                return value
+        seen.append((times, ref_of(times)))
+        return seen[-1][1]
+
+    return at
+
+
 def simulate(plant: Machine, model: Machine, reference: references.Reference,
              settings_by_axis: dict[str, Settings], duration: float,
              nsub: int = SUBSTEPS, threads: int = 2) -> Run:
@@ -172,10 +187,11 @@ def simulate(plant: Machine, model: Machine, reference: references.Reference,
     t = np.arange(n) * TS
     names = [(column, name) for column, name in enumerate(AXIS_NAMES)
              if name in plant.axes and name in model.axes]
+    ref_of = _once_per_times(reference.at)
 
     def prepared(column: int, name: str) -> _AxisJob:
         return prepare_axis(plant.axis(name), model.axis(name), settings_by_axis[name], t,
-                            reference.at, column, nsub)
+                            ref_of, column, nsub)
 
     if threads <= 1 or len(names) <= 1:
         jobs = {name: prepared(column, name) for column, name in names}
