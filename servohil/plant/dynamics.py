@@ -23,7 +23,8 @@ motor.  These are our additions; the seed's plant is rigid.
 
 The kernels are inlined into their callers (numba ``inline="always"``: a loop is one
 function, not a call per term); the two-mass rates and the delay's history lookup, off
-the default path, stay calls to keep the first compile short.
+the default path, stay calls to keep the first compile short.  `advance_pair` advances
+two rigid axes with their sub-steps interleaved, each to the bit as `advance` would.
 """
 
 from __future__ import annotations
@@ -189,7 +190,8 @@ def push_command(state: np.ndarray, torque: float) -> None:
 @njit(cache=True, inline="always")
 def _rigid_midpoint(th: float, om: float, z: float, u: float, h: float, p: np.ndarray,
                     tab: np.ndarray) -> tuple[float, float, float]:
-    """(θ, ω, z) at the middle of a rigid sub-step of length h: the first half of the rule."""
+    """(θ, ω, z) at the middle of a rigid sub-step of length h: θ and ω by eq. (1) with
+    the rates at its start, z by eq. (3) solved exactly (`friction.relax`)."""
     acc0, _f, a0 = _rates(th, om, z, u, p, tab)
     return th + 0.5 * h * om, om + 0.5 * h * acc0, relax(z, p[R] * om, a0, 0.5 * h)
 
@@ -197,7 +199,8 @@ def _rigid_midpoint(th: float, om: float, z: float, u: float, h: float, p: np.nd
 @njit(cache=True, inline="always")
 def _rigid_substep(th: float, om: float, z: float, mid: tuple[float, float, float], u: float,
                    h: float, p: np.ndarray, tab: np.ndarray) -> tuple[float, float, float]:
-    """(θ, ω, z) after the rigid sub-step from (θ, ω, z), given its midpoint ``mid``."""
+    """(θ, ω, z) after the rigid sub-step from (θ, ω, z), given its midpoint ``mid``: the
+    rates of eq. (1) and the decay rate of eq. (3) taken there."""
     th_m, om_m, z_m = mid
     acc_m, _f, a_m = _rates(th_m, om_m, z_m, u, p, tab)
     return th + h * om_m, om + h * acc_m, relax(z, p[R] * om_m, a_m, h)
