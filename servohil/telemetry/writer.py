@@ -88,6 +88,11 @@ def _flat(data: dict[str, Any],
             for k, v in data.items()}
 
 
+def _count(batch: list) -> int:
+    """Items in a batch, a translated batch's records counted by their messages."""
+    return sum(item[1].n if item[0] == "__records__" else 1 for item in batch)
+
+
 def _unread(fd: int) -> int:
     """Bytes in the pipe the writer process has not read yet."""
     try:
@@ -308,16 +313,16 @@ class Recorder:
         if not self._pid:
             return
         if self.closed:  # the writer process is gone (or the file closed): count, forget
-            self.dropped += len(self._items)
+            self._cut()
+            self.dropped += _count(self._batch) + len(self._items) - self._encoded
             self._items, self._encoded, self._batch = [], 0, []
-            self._records = Messages()
             return
         self._since = time.monotonic()
         if self._items or self._batch:
             items = self._take_items()
             blob = pickle.dumps(items, protocol=pickle.HIGHEST_PROTOCOL)
             if len(self._out) + len(blob) > self.cap:
-                self.dropped += len(items)
+                self.dropped += _count(items)
             else:
                 stamp = time.monotonic_ns()
                 self._waiting.append(stamp)
