@@ -2,13 +2,13 @@
 
 Run: ``.venv/bin/python bench/simulate.py [--duration S] [--repeat N] [--markdown]``.
 Times `simulation.simulate` in this process (numba kernels loaded and the axes' design
-made beforehand), best and median of ``--repeat``, with the axes on two threads (as
-`servohil simulate` runs them) and on one (as a sweep's worker does); the default case's
-parts apart (planning both axes, their loops on two threads and as one pair on one
-thread, the contour error), each its best of ``--repeat``; and, apart, one
-axis' design made afresh (design cache off): the 801-point observer gain table, its
-exact discretisation and the LQ gain.  Target: ≥ 500× real time for two axes with 10
-plant sub-steps per cycle.
+made beforehand, BLAS and OpenMP pools of one thread as the command line has them), best
+and median of ``--repeat``, with the axes on two threads (as `servohil simulate` runs
+them) and on one (as a sweep's worker does); the default case's parts apart (planning
+both axes, their loops on two threads and as one pair on one thread, the contour error),
+each its best of ``--repeat``; and, apart, one axis' design made afresh (design cache
+off): the 801-point observer gain table, its exact discretisation and the LQ gain.
+Target: ≥ 500× real time for two axes with 10 plant sub-steps per cycle.
 """
 
 from __future__ import annotations
@@ -19,13 +19,17 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 
-import benchdoc
-import numpy as np
+from servohil import threadlimit
 
-from servohil import simulation
-from servohil.controller import design_cache, law, references
-from servohil.controller.law import Settings
-from servohil.plant import machine
+threadlimit.limit_environment()  # the thread pools `servohil simulate` has, before numpy loads
+
+import benchdoc  # noqa: E402
+import numpy as np  # noqa: E402
+
+from servohil import simulation  # noqa: E402
+from servohil.controller import design_cache, law, references  # noqa: E402
+from servohil.controller.law import Settings  # noqa: E402
+from servohil.plant import machine  # noqa: E402
 
 CASES = {
     "asym, delay 1, shaped quantisation (simulate's default)": Settings(),
