@@ -82,8 +82,9 @@ def phases(duration: float, repeat: int, nsub: int) -> dict:
             out["plan_s"].append(timed(plan))
             out["loops_2_threads_s"].append(timed(on_two_threads, pool, plan()))
             jobs = plan()
-            out["loops_pair_s"].append(timed(simulation.run_pair, *jobs))
-            axes = dict(zip("xy", (j.result() for j in jobs), strict=True))
+            t0 = time.perf_counter()
+            axes = dict(zip("xy", simulation.run_pair(*jobs), strict=True))
+            out["loops_pair_s"].append(time.perf_counter() - t0)
             out["contour_s"].append(timed(simulation.Run.of, axes, screw))
     return {k: min(v) for k, v in out.items()}
 

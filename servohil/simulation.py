@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -105,27 +105,25 @@ class _AxisJob:
     t: np.ndarray
     cpr: int
 
-    rec: np.ndarray = field(init=False)
-
-    def __post_init__(self) -> None:
-        self.rec = np.empty((len(COLUMNS), self.t.size))
-
-    def kernel_args(self) -> tuple[Any, ...]:
-        """The axis as `_closed_loop` takes it: plant, law state and its arguments, and
-        ``rec`` (len(COLUMNS), n) for the signals; a zeroed queue of the commands on their
-        way to the plant."""
+    def kernel_args(self, rec: np.ndarray) -> tuple[Any, ...]:
+        """The axis as `_closed_loop` takes it: plant, law state and its arguments, a zeroed
+        queue of the commands on their way to the plant, and ``rec`` for the signals."""
         law = self.law
         return (self.state, self.pp, self.cog, self.nsub, self.ts, law.xhat, law.pend,
-                law.qerr, law.out, np.zeros(law.settings.delay + 1), self.rec,
-                *law.kernel_args())
+                law.qerr, law.out, np.zeros(law.settings.delay + 1), rec, *law.kernel_args())
 
-    def result(self) -> AxisRun:
+    def signals(self) -> np.ndarray:
+        """A fresh ``rec``: one row per column of COLUMNS, one entry per cycle."""
+        return np.empty((len(COLUMNS), self.t.size))
+
+    def result(self, rec: np.ndarray) -> AxisRun:
         return AxisRun(t=self.t, ref=self.ref, cpr=self.cpr,
-                       data=dict(zip(COLUMNS, self.rec, strict=True)))
+                       data=dict(zip(COLUMNS, rec, strict=True)))
 
     def run(self) -> AxisRun:
-        _closed_loop(self.t.size, self.kernel_args())
-        return self.result()
+        rec = self.signals()
+        _closed_loop(self.t.size, self.kernel_args(rec))
+        return self.result(rec)
 
     def pairs_with(self, other: _AxisJob) -> bool:
         """Whether the two axes' loops can run as one `_closed_loop_pair`."""
@@ -135,8 +133,9 @@ class _AxisJob:
 
 def run_pair(a: _AxisJob, b: _AxisJob) -> tuple[AxisRun, AxisRun]:
     """Two axes' loops on this thread at once (``a.pairs_with(b)``)."""
-    _closed_loop_pair(a.t.size, a.kernel_args(), b.kernel_args())
-    return a.result(), b.result()
+    rec_a, rec_b = a.signals(), b.signals()
+    _closed_loop_pair(a.t.size, a.kernel_args(rec_a), b.kernel_args(rec_b))
+    return a.result(rec_a), b.result(rec_b)
 
 
 def prepare_axis(plant: Axis, model: Axis, settings: Settings, t: np.ndarray, ref_of: RefOf,
