@@ -19,11 +19,11 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numba import njit
 
 from servohil.controller import references
 from servohil.controller.law import TS, AxisLaw, Settings, law_step
 from servohil.controller.tracking import AxisRun, Run
+from servohil.numba_start import njit
 from servohil.plant import dynamics
 from servohil.plant.machine import AXIS_NAMES, Axis, Machine
 

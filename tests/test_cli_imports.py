@@ -43,8 +43,29 @@ def test_a_subcommand_loads_only_what_it_needs(args, absent):
     assert not loaded & set(absent), sorted(loaded & set(absent))
 
 
-def test_simulate_loads_no_scipy_beyond_what_numba_does():
-    """numba loads scipy.linalg (for its BLAS); nothing of simulate's needs the rest."""
-    assert not {m for m in _modules("simulate", "--duration", "0.05", "--json")
-                if m.startswith(("scipy.spatial", "scipy.interpolate", "scipy.optimize",
-                                 "scipy.sparse", "scipy.special", "scipy.stats"))}
+def test_simulate_loads_no_scipy_linalg_with_a_cached_design():
+    """numba's BLAS probe finds ``scipy.linalg.cython_blas`` (`servohil.numba_start`) and
+    the design comes from its cache: scipy.linalg and the rest of scipy stay unloaded."""
+    args = ("simulate", "--duration", "0.05", "--json")
+    _modules(*args)  # the design into the cache
+    loaded = _modules(*args)
+    assert "scipy.linalg.cython_blas" in loaded
+    assert not {m for m in loaded
+                if m.startswith(("scipy.linalg.", "scipy.spatial", "scipy.interpolate",
+                                 "scipy.optimize", "scipy.sparse", "scipy.special",
+                                 "scipy.stats")) and m != "scipy.linalg.cython_blas"}
+    assert "scipy.linalg" not in loaded
+
+
+def test_numba_finds_its_blas_and_scipy_linalg_is_the_same_module_after():
+    """The preloaded extension passes numba's probe; a later ``import scipy.linalg`` (a
+    fresh design) works and shares it."""
+    code = ("import sys; import servohil.numba_start as s; import numba.np.arraymath as a; "
+            "assert a._HAVE_BLAS; m = sys.modules['scipy.linalg.cython_blas']; "
+            "from scipy.linalg import cython_blas; assert cython_blas is m; "
+            "from scipy.linalg import solve_discrete_are, expm; import numpy as np; "
+            "print(float(expm(np.eye(2))[0, 0]))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert abs(float(r.stdout) - 2.718281828459045) < 1e-12

@@ -3,8 +3,9 @@
 Layers, bottom to top; a module imports only from its own package and the layers below,
 never from a sibling package of its own layer (controller and emulator meet on the bus):
 
-    errors, argtypes, realtime, threadlimit  <  protocol, plant  <  controller, emulator
-    <  simulation, telemetry  <  analysis  <  sweep  <  commands  <  __main__
+    errors, argtypes, realtime, threadlimit, numba_start  <  protocol, plant
+    <  controller, emulator  <  simulation, telemetry  <  analysis  <  sweep  <  commands
+    <  __main__
 
 Every import counts, the ones inside functions too; a private name (``_x``) of another
 module is neither imported nor reached through the module (``mod._x``).
@@ -19,7 +20,7 @@ from pathlib import Path
 import servohil
 
 LAYERS = (
-    ("errors", "argtypes", "realtime", "threadlimit"),
+    ("errors", "argtypes", "realtime", "threadlimit", "numba_start"),
     ("protocol", "plant"),
     ("controller", "emulator"),
     ("simulation", "telemetry"),

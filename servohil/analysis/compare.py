@@ -18,11 +18,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
 from servohil.analysis import stats
 from servohil.analysis.motion import Motion
 from servohil.analysis.residual import Residual, Signals
+from servohil.numba_start import njit
 from servohil.plant import dynamics
 from servohil.plant import params as P
 from servohil.plant.machine import Axis

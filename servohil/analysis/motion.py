@@ -28,8 +28,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
+from servohil.numba_start import njit
 from servohil.plant import dynamics
 from servohil.plant import params as P
 

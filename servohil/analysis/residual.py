@@ -36,10 +36,10 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 from scipy import signal
 
 from servohil.analysis.motion import SUBSTEPS, Motion, substep_torque
+from servohil.numba_start import njit
 from servohil.plant import params as P
 from servohil.plant.machine import Axis
 

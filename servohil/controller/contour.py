@@ -11,7 +11,8 @@ the distance to any other part of the path.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+
+from servohil.numba_start import njit
 
 LEAF = 8  # vertices per leaf of the k-d tree
 

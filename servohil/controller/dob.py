@@ -28,10 +28,10 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numba import njit
 
 from servohil.controller.lq import NominalModel, zoh
 from servohil.controller.riccati import predictor_gains
+from servohil.numba_start import njit
 from servohil.plant import params as P
 from servohil.plant.friction import bristle_rate_coefficient
 from servohil.plant.machine import Axis, Friction

@@ -27,13 +27,13 @@ from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
-from numba import njit
 
 from servohil import threadlimit
 from servohil.controller import design_cache, lq
 from servohil.controller import dob as dobmod
 from servohil.controller.ptc import N_FRAME, Feedforward
 from servohil.errors import ServohilError
+from servohil.numba_start import njit
 from servohil.plant.machine import Axis
 from servohil.protocol import scaling
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import expm, solve_discrete_are
 
 from servohil.plant.machine import Axis
 
@@ -25,6 +24,8 @@ def zoh(a: np.ndarray, b: np.ndarray, ts: float) -> tuple[np.ndarray, np.ndarray
     ``a`` (..., n, n) and ``b`` (..., n, m) may be stacks; each system's result is the
     same, bit for bit, as discretising it alone.
     """
+    from scipy.linalg import expm  # imported here: a cached design needs no scipy.linalg
+
     n, m = a.shape[-1], b.shape[-1]
     aug = np.zeros((*np.broadcast_shapes(a.shape[:-2], b.shape[:-2]), n + m, n + m))
     aug[..., :n, :n] = a
@@ -61,5 +62,7 @@ class NominalModel:
 def lq_gain(amd: np.ndarray, bmd: np.ndarray, q: np.ndarray = Q_CD,
             r: np.ndarray = R_CD) -> np.ndarray:
     """State feedback F (1×2) of eq. (7)-(8): u = F x minimises Σ xᵀQx + uᵀRu."""
+    from scipy.linalg import solve_discrete_are
+
     p = solve_discrete_are(amd, bmd, q, r)
     return -np.linalg.solve(r + bmd.T @ p @ bmd, bmd.T @ p @ amd)

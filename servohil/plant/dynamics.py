@@ -32,8 +32,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
+from servohil.numba_start import njit
 from servohil.plant.friction import bristle_rate_coefficient, relax
 from servohil.plant.params import (
     BACKLASH,

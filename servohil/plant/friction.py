@@ -12,8 +12,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
+from servohil.numba_start import njit
 from servohil.plant.params import FCN, FCP, FSN, FSP, S0, S1, S2, VS
 
 

@@ -34,9 +34,9 @@ from mcap.records import Chunk, Footer, Message, Metadata
 from mcap.records import Header as McapHeader
 from mcap.records import Schema as McapSchema
 from mcap.stream_reader import StreamReader
-from numba import njit
 
 from servohil.errors import ServohilError
+from servohil.numba_start import njit
 from servohil.telemetry import schemas as our
 from servohil.telemetry.common import CONTROLLER_FILE, EMULATOR_FILE
 from servohil.telemetry.mcap_file import MAGIC
