@@ -181,7 +181,8 @@ def simulate(plant: Machine, model: Machine, reference: references.Reference,
              settings_by_axis: dict[str, Settings], duration: float,
              nsub: int = SUBSTEPS, threads: int = 2) -> Run:
     """The closed loop of every axis the plant and model share, on up to ``threads`` threads
-    (one per axis; a sweep runs many processes of one thread each)."""
+    (one per axis; a sweep runs many processes of one thread each, where two rigid axes
+    run as one pair, `run_pair`)."""
     n = round(duration / TS)
     t = np.arange(n) * TS
     names = [(column, name) for column, name in enumerate(AXIS_NAMES)
@@ -193,11 +194,12 @@ def simulate(plant: Machine, model: Machine, reference: references.Reference,
                             ref_of, column, nsub)
 
     if threads <= 1 or len(names) <= 1:
-        jobs = {name: prepared(column, name) for column, name in names}
-        if len(jobs) == 2 and (pair := list(jobs.values()))[0].pairs_with(pair[1]):
-            axes = dict(zip(jobs, run_pair(*pair), strict=True))
+        jobs = [prepared(column, name) for column, name in names]
+        if len(jobs) == 2 and jobs[0].pairs_with(jobs[1]):
+            runs = run_pair(*jobs)
         else:
-            axes = {name: job.run() for name, job in jobs.items()}
+            runs = tuple(job.run() for job in jobs)
+        axes = {name: run for (_, name), run in zip(names, runs, strict=True)}
     else:  # each axis' loop starts as soon as it is planned, while the next one is planned
         with ThreadPoolExecutor(max_workers=min(threads, len(names))) as pool:
             futures = {name: pool.submit(prepared(column, name).run) for column, name in names}
