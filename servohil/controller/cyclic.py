@@ -319,8 +319,9 @@ def _enable(cyc: _Cycle, timeout: float, enabled: list[bool],
 class Loop:
     """The enable phase, ``n`` control cycles and the RPDO half of the stop.
 
-    ``log`` (`LoopRecorder`) gets one small tuple per cycle and a kick once the cycle's
-    RPDOs are out.  ``stop_requested`` (e.g. a signal came) is
+    ``log`` (`LoopRecorder`) gets one small tuple per cycle and a kick where the loop
+    would wait: realtime once the cycle's RPDOs are out, lockstep once the next SYNC is
+    (its answer takes the drives longer than the kick).  ``stop_requested`` (e.g. a signal came) is
     asked before every cycle, the enable phase's included; when it names a reason the
     loop ends there (`Record.interrupted`).  However the loop ends (a reason, a request,
     an exception), `quick_stop` runs before `run` returns: `disabled` then names the
@@ -452,6 +453,8 @@ class Loop:
         rec, port, log = self.rec, self.port, self.log
         failed = sum(port.send_failures.values())
         scheduled, t_sync = cyc.send_sync()
+        if log is not None and not self.realtime:
+            log.kick()  # lockstep: the last cycle's batch goes while the drives answer
         rec.sync_time[k], rec.scheduled[k] = t_sync, scheduled
         logged: list = [None] * len(self.drives)
         compute = 0.0
@@ -466,7 +469,8 @@ class Loop:
         rec.cycles = k + 1
         if log is not None and None not in logged:
             log.put(("cycle", k, port.syncs, t_sync, scheduled, compute, tuple(logged)))
-            log.kick()
+            if self.realtime:
+                log.kick()  # the loop idles until the next SYNC's time
         return why or self._bus_events(failed)
 
     def _bus_events(self, failed: int) -> str | None:

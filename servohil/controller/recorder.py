@@ -25,7 +25,8 @@ class LoopRecorder(Protocol):
         ...
 
     def kick(self) -> None:
-        """The cycle's RPDOs are out: hand what was put to the writer now."""
+        """The loop is about to wait: hand what was put to the writer (at most every few
+        ms)."""
         ...
 
     def idle(self) -> bool:
