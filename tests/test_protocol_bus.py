@@ -271,6 +271,7 @@ def test_poller_does_not_poll_while_the_scheduler_keeps_preempting_it(monkeypatc
 
     switches = iter(range(0, 10**6, busmod.CONTENDED_SWITCHES + 1))  # a busy machine
     monkeypatch.setattr(busmod, "_involuntary_switches", lambda: next(switches))
+    monkeypatch.setattr(busmod, "_runnable", lambda: busmod._CORES + 1)
     bus, poller = _Quiet(), busmod.Poller()
     bus.queued = [frame(0x181, b"\x01")] * (busmod.CONTENTION_WINDOW - 1)
     assert all(_polled(poller, bus) for _ in range(busmod.CONTENTION_WINDOW - 1))
@@ -281,3 +282,23 @@ def test_poller_does_not_poll_while_the_scheduler_keeps_preempting_it(monkeypatc
         poller.recv(bus, 1.0, 1e-4)
     bus.queued = [frame(0x181, b"\x01")]
     assert _polled(poller, bus) and not poller.contended  # a quiet window: it polls again
+
+
+def test_poller_polls_on_when_its_switches_come_from_its_peer_alone(monkeypatch):
+    """Preempted, but no more tasks runnable than cores: the switches are the peer's
+    wake-ups onto this core (a peer that blocks), not a loaded machine; it polls on."""
+    from servohil.protocol import bus as busmod
+
+    switches = iter(range(0, 10**6, busmod.CONTENDED_SWITCHES + 1))
+    monkeypatch.setattr(busmod, "_involuntary_switches", lambda: next(switches))
+    monkeypatch.setattr(busmod, "_runnable", lambda: busmod._CORES)
+    bus, poller = _Quiet(), busmod.Poller()
+    bus.queued = [frame(0x181, b"\x01")] * (3 * busmod.CONTENTION_WINDOW)
+    assert all(_polled(poller, bus) for _ in range(3 * busmod.CONTENTION_WINDOW))
+    assert not poller.contended
+
+
+def test_the_runnable_tasks_are_read_off_this_machine():
+    from servohil.protocol import bus as busmod
+
+    assert 1 <= busmod._runnable() < 1 << 30  # this process at least; Linux here

@@ -28,6 +28,7 @@ import functools
 import hashlib
 import importlib.util
 import ipaddress
+import os
 import secrets
 import socket
 import time
@@ -319,7 +320,8 @@ MAX_POLL_BACKOFF = 64
 CONTENTION_WINDOW = 256
 """Receives between two looks at this process's involuntary context switches (`Poller`)."""
 CONTENDED_SWITCHES = 4
-"""More than this many in a window: the core is shared, the next window does not poll."""
+"""More than this many in a window, with more tasks runnable than cores: the core is
+shared, the next window does not poll."""
 
 
 def spin_recv(bus: can.BusABC, spin: float) -> can.Message | None:
@@ -338,8 +340,12 @@ class Poller:
     """``bus.recv(timeout)``, polled for first for up to ``spin`` (`spin_recv`; 0: not),
     while polling pays.  It does not while the core is shared: a poller the scheduler
     keeps preempting (more than `CONTENDED_SWITCHES` involuntary context switches of
-    this process in `CONTENTION_WINDOW` receives: a loaded machine) only spends the CPU
-    time the other side waits for, and a blocked receiver is woken ahead of busy tasks.
+    this process in `CONTENTION_WINDOW` receives, and more tasks runnable than cores at
+    its end: a loaded machine) only spends the CPU time the other side waits for, and a
+    blocked receiver is woken ahead of busy tasks.  Switches alone are no proof: a side
+    that blocks is woken by the other's send onto the sender's core, and preempts it
+    there, so that two loops which once blocked would go on finding each other's switches
+    and never poll again.
     Nor while the other side is not running: after a poll of the whole ``spin`` that no
     frame answered, the next receives block at once, twice as many after each further
     such poll, up to `MAX_POLL_BACKOFF`; a poll that a frame answers ends the back-off."""
@@ -372,7 +378,8 @@ class Poller:
         self._count += 1
         if self._count >= CONTENTION_WINDOW:
             switches = _involuntary_switches()
-            self.contended = switches - self._switches > CONTENDED_SWITCHES
+            self.contended = (switches - self._switches > CONTENDED_SWITCHES
+                              and _runnable() > _CORES)
             self._count, self._switches = 0, switches
         if self.contended:
             return bus.recv(timeout)
@@ -388,6 +395,19 @@ class Poller:
             self.backoff = min(max(1, 2 * self.backoff), MAX_POLL_BACKOFF)
             self.skip = self.backoff
         return bus.recv(timeout)
+
+
+_CORES = os.cpu_count() or 1
+
+
+def _runnable() -> int:
+    """Tasks runnable on the machine now, this one included (Linux's /proc/loadavg); more
+    than any machine has where that is not known, so that switches alone decide."""
+    try:
+        with open("/proc/loadavg", "rb") as f:
+            return int(f.read().split()[3].split(b"/")[0])
+    except (OSError, ValueError, IndexError):
+        return 1 << 30
 
 
 def _involuntary_switches() -> int:
