@@ -15,11 +15,23 @@ from __future__ import annotations
 import importlib.machinery
 import importlib.util
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any, TypeVar, cast
 
 from numba import njit
 
-__all__ = ["njit"]
+__all__ = ["njit", "njit_no_refcount"]
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def njit_no_refcount(**options: Any) -> Callable[[F], F]:
+    """`njit` for a kernel that allocates nothing: without numba's reference counting
+    (its ``_nrt`` option, an underscore one), which spares the atomic count updates of
+    every array argument of every call."""
+    options["_nrt"] = False  # not in numba's typed signature: passed as a plain option
+    return cast(Callable[[F], F], njit(**options))
 
 _BLAS = "scipy.linalg.cython_blas"
 

@@ -23,7 +23,7 @@ import numpy as np
 from servohil.controller import references
 from servohil.controller.law import TS, AxisLaw, Settings, law_step
 from servohil.controller.tracking import AxisRun, Run
-from servohil.numba_start import njit
+from servohil.numba_start import njit, njit_no_refcount
 from servohil.plant import dynamics
 from servohil.plant.machine import AXIS_NAMES, Axis, Machine
 
@@ -69,7 +69,7 @@ def _control(k, ax):
 # The loops allocate nothing, so they are compiled without numba's reference counting,
 # which would otherwise cost atomic counter updates per array argument of every call.
 
-@njit(cache=True, nogil=True, _nrt=False)
+@njit_no_refcount(cache=True, nogil=True)
 def _closed_loop(n, ax):
     """``n`` cycles of one axis."""
     state, pp, cog, nsub, ts = ax[0], ax[1], ax[2], ax[3], ax[4]
@@ -77,7 +77,7 @@ def _closed_loop(n, ax):
         dynamics.advance(state, _control(k, ax), ts, nsub, pp, cog)
 
 
-@njit(cache=True, nogil=True, _nrt=False)
+@njit_no_refcount(cache=True, nogil=True)
 def _closed_loop_pair(n, ax, ay):
     """``n`` cycles of two `dynamics.pairable` axes on one thread, their plants advanced
     together (`dynamics.advance_pair`): the same bits as `_closed_loop` of each."""
@@ -195,6 +195,7 @@ def simulate(plant: Machine, model: Machine, reference: references.Reference,
 
     if threads <= 1 or len(names) <= 1:
         jobs = [prepared(column, name) for column, name in names]
+        runs: tuple[AxisRun, ...]
         if len(jobs) == 2 and jobs[0].pairs_with(jobs[1]):
             runs = run_pair(*jobs)
         else:

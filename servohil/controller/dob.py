@@ -31,7 +31,7 @@ import numpy as np
 
 from servohil.controller.lq import NominalModel, zoh
 from servohil.controller.riccati import predictor_gains
-from servohil.numba_start import njit
+from servohil.numba_start import njit, njit_no_refcount
 from servohil.plant import params as P
 from servohil.plant.friction import bristle_rate_coefficient
 from servohil.plant.machine import Axis, Friction
@@ -259,7 +259,7 @@ def _interpolated_row(ad, bd, i, row, s, t, th, om, z, u, correction):
     return acc
 
 
-@njit(cache=True, _nrt=False)
+@njit_no_refcount(cache=True)
 def observer_update(xhat: np.ndarray, u: float, innovation: float, mode: int, gain_kind: int,
                     disc_kind: int, fric: np.ndarray, amd: np.ndarray, bmd: np.ndarray,
                     bmgd1: np.ndarray, bmgd2: np.ndarray, ts: float, poly: np.ndarray,

@@ -33,7 +33,7 @@ from servohil.controller import design_cache, lq
 from servohil.controller import dob as dobmod
 from servohil.controller.ptc import N_FRAME, Feedforward
 from servohil.errors import ServohilError
-from servohil.numba_start import njit
+from servohil.numba_start import njit, njit_no_refcount
 from servohil.plant.machine import Axis
 from servohil.protocol import scaling
 
@@ -160,7 +160,7 @@ def _quantize(c: float, quantum: float, shaped: bool, qerr: np.ndarray, tmax: fl
     return q
 
 
-@njit(cache=True, _nrt=False)
+@njit_no_refcount(cache=True)
 def law_step(theta: float, k: int, xhat: np.ndarray, pend: np.ndarray, qerr: np.ndarray,
              out: np.ndarray, u0: np.ndarray, x0: np.ndarray, flq: np.ndarray, r: float,
              tmax: float, delay: int, quantum: float, shaped: bool, mode: int, gain_kind: int,
@@ -246,5 +246,5 @@ class AxisLaw:
 
     def step(self, theta: float, k: int) -> float:
         """Torque for cycle k + delay from the angle measured at cycle k."""
-        return law_step(theta, k, self.xhat, self.pend, self.qerr, self.out,
-                        *self.kernel_args())
+        return float(law_step(theta, k, self.xhat, self.pend, self.qerr, self.out,
+                              *self.kernel_args()))

@@ -209,7 +209,7 @@ def _rigid_substep(th: float, om: float, z: float, mid: tuple[float, float, floa
 @njit(cache=True, inline="always")
 def substeps(dt: float, nsub: int, p: np.ndarray) -> int:
     """The number of sub-steps `advance` makes of a period dt."""
-    return max(nsub, math.ceil(dt * p[SUBSTEP_RATE]))
+    return max(nsub, math.ceil(float(dt * p[SUBSTEP_RATE])))
 
 
 def pairable(dt: float, nsub: int, pa: np.ndarray, pb: np.ndarray) -> bool:
