@@ -6,7 +6,7 @@ The controller layer sits below telemetry, so it names the recorder it needs by 
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from typing import Protocol, runtime_checkable
 
 
@@ -29,10 +29,9 @@ class LoopRecorder(Protocol):
         ms)."""
         ...
 
-    def idle(self) -> bool:
-        """A short piece of the recording's work, done while the loop waits for a frame;
-        False when there is none left."""
-        ...
+    idle: Callable[[], bool] | None
+    """A short piece of the recording's work, done while the loop waits for a frame
+    (False: none left); None where the recording has no such work."""
 
     def event(self, node: int, name: str, detail: object = "", syncs: int = 0) -> None:
         ...

@@ -101,9 +101,10 @@ class Recorder(Protocol):
         """The recording's writer is behind: the loop then blocks instead of polling."""
         ...
 
-    def idle(self) -> bool:
-        """A short piece of the recording's work, done while the loop waits for a frame;
-        False when there is none left."""
+    @property
+    def idle_work(self) -> Callable[[], bool] | None:
+        """A short piece of the recording's work, done while the loop waits for a frame
+        (False: none left); None where the recording has no such work."""
         ...
 
 
@@ -418,7 +419,7 @@ class Emulator:
         failures = 0
         now = start
         spin = 0.0 if self.clock.realtime else LOCKSTEP_SPIN_S  # the master answers at once
-        poller = Poller(None if self.recorder is None else self.recorder.idle)
+        poller = Poller(None if self.recorder is None else self.recorder.idle_work)
         taken = 0  # frames taken in a row without a look at the timers
         while not self._stop.is_set():
             now = time.monotonic()

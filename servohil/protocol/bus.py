@@ -364,14 +364,16 @@ class Poller:
         self._switches = _involuntary_switches()
 
     def recv(self, bus: can.BusABC, timeout: float, spin: float) -> can.Message | None:
-        if self.idle is not None:
+        if self.idle is not None:  # a frame waiting first, then a piece of work, …
             end = time.perf_counter() + timeout
-            while self.idle():
+            while True:
                 msg = bus.recv(0.0)
                 if msg is not None:
                     return msg
                 if time.perf_counter() >= end:
                     return None
+                if not self.idle():
+                    break
             timeout = max(0.0, end - time.perf_counter())
         if spin <= 0.0:
             return bus.recv(timeout)

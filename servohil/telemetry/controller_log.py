@@ -89,7 +89,7 @@ class ControllerLog:
         self._last_sync: float | None = None
         self.put = self.rec.put
         self.kick = self.rec.kick
-        self.idle = self.rec.idle
+        self.idle = self.rec.idle_work
         self.rec.start()
 
     @property

@@ -244,6 +244,11 @@ class Recorder:
         if len(items) >= BATCH or (self._pid and time.monotonic() - self._since > BATCH_AGE_S):
             self.send()
 
+    @property
+    def idle_work(self) -> Callable[[], bool] | None:
+        """`idle` where there is such work (``encode_here``), else None."""
+        return self.idle if self.encode_here else None
+
     def idle(self) -> bool:
         """The loop has time (it polls for a frame): translate one item (``encode_here``
         only); whether there was one."""
