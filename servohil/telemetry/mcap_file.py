@@ -70,10 +70,9 @@ class Messages:
 
     def extend(self, other: Messages) -> None:
         """Append ``other``'s records after these."""
-        if not other.n:
-            self.data += other.data
-            return
         self.data += other.data
+        if not other.n:
+            return
         for channel, k in other.counts.items():
             self.counts[channel] = self.counts.get(channel, 0) + k
         if self.n == 0:

@@ -203,9 +203,7 @@ class Recorder:
         if self._pid:
             self.put(("__set__", attrs))
         else:
-            owner = getattr(self.translate, "__self__", None)
-            for k, v in attrs.items():
-                setattr(owner, k, v)
+            self._set(attrs)
 
     def start(self) -> Recorder:
         """Fork the writer process; from here on the parent only sends items."""
@@ -274,6 +272,12 @@ class Recorder:
                 seq += 1
             self._sequence = seq
 
+    def _encode_rest(self) -> None:
+        """Translate what `idle` has not reached yet."""
+        for item in self._items[self._encoded:]:
+            self._encode(item)
+        self._encoded = len(self._items)
+
     def _cut(self) -> None:
         """The records so far into the batch."""
         if self._records.data:
@@ -296,12 +300,11 @@ class Recorder:
 
     def _take_items(self) -> list:
         """The items to send: as they are, or (``encode_here``) translated."""
-        items, self._items = self._items, []
         if not self.encode_here:
+            items, self._items = self._items, []
             return items
-        for item in items[self._encoded:]:
-            self._encode(item)
-        self._encoded = 0
+        self._encode_rest()
+        self._items, self._encoded = [], 0
         self._cut()
         batch, self._batch = self._batch, []
         return batch
@@ -396,7 +399,6 @@ class Recorder:
         for sig in (signal.SIGINT, signal.SIGTERM):  # the parent decides when to stop
             signal.signal(sig, signal.SIG_IGN)
         _background()
-        owner = getattr(self.translate, "__self__", None)
         buf = bytearray()
         summary: dict | None = None
         ended, dropped = "abandoned", 0
@@ -424,8 +426,7 @@ class Recorder:
                             if kind == "__meta__":
                                 self._writer.add_metadata(item[1], item[2])
                             elif kind == "__set__":
-                                for k, v in item[1].items():
-                                    setattr(owner, k, v)
+                                self._set(item[1])
                             elif kind == "__records__":
                                 self._writer.add_records(item[1])
                                 self.written += item[1].n
@@ -446,11 +447,8 @@ class Recorder:
                  "ended": ended}
         if extra is not None:
             stats.update(extra, errors=extra["errors"] + self.errors)
-        elif self.counts is not None and not self.encode_here:
-            try:
-                stats.update(self.counts())
-            except Exception as exc:  # the file matters more than a count
-                self.errors.append(f"counts: {type(exc).__name__}: {exc}")
+        elif not self.encode_here:
+            stats.update(self._counts())
         try:
             if summary is not None:
                 self._writer.add_metadata("summary", summary)
@@ -462,6 +460,17 @@ class Recorder:
         with contextlib.suppress(OSError):
             os.write(result_fd, json.dumps(stats).encode())
         return 0
+
+    def _counts(self) -> dict:
+        """The translator's own counts (`counts`), where translate runs; a failure is
+        recorded in `errors`, not raised: the file matters more than a count."""
+        if self.counts is None:
+            return {}
+        try:
+            return self.counts()
+        except Exception as exc:
+            self.errors.append(f"counts: {type(exc).__name__}: {exc}")
+            return {}
 
     def _add(self, item: tuple) -> None:
         add = self._writer.add_message
@@ -499,15 +508,8 @@ class Recorder:
         if not self.closed:
             extra = None
             if self.encode_here:
-                for item in self._items[self._encoded:]:  # the counts below include them
-                    self._encode(item)
-                self._encoded = len(self._items)
-                extra = {"errors": list(self.errors)}
-                if self.counts is not None:
-                    try:
-                        extra.update(self.counts())
-                    except Exception as exc:  # the file matters more than a count
-                        extra["errors"].append(f"counts: {type(exc).__name__}: {exc}")
+                self._encode_rest()  # the counts below include them
+                extra = {**self._counts(), "errors": list(self.errors)}
             self._items.append(("__close__", flat, self.dropped, extra))
             self.send()
             if self._out and not self.closed:
