@@ -15,8 +15,9 @@ Channels (schemas in `schemas`):
 
 The loop hands over tuples (`frame`, `cycle`); the translation into messages, derived
 events and the contour error (batched against the reference path's k-d tree) all run
-in the writer process (`writer`), which holds its own copy of this object: state set
-after it started goes there by `Recorder.update`.
+where the recording translates (`writer`): in the writer process, which holds its own
+copy of this object, or in lockstep in the loop itself while it waits.  State set after
+the writer started goes through `Recorder.update`, in order with the items.
 """
 
 from __future__ import annotations
@@ -126,7 +127,7 @@ class ControllerLog:
         self.rec.put(("end",))
         return self.rec.close(summary)
 
-    # --- the writer process --------------------------------------------------------------
+    # --- the translation (writer process, or the lockstep loop while it waits) ---------
 
     def _translate(self, item: tuple[Any, ...]) -> Sequence[Message]:
         kind = item[0]

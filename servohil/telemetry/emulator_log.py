@@ -13,8 +13,9 @@ Channels:
 - metadata ``run``, ``machine`` (the true plant), ``summary``.
 
 Ground truth is for tests and for checking models; analysis must not read it to
-diagnose.  The bus loop only copies a few floats per node per SYNC;
-friction and effect torques are computed in the writer process.
+diagnose.  The bus loop only copies a few floats per node per SYNC; friction and
+effect torques are computed where the recording translates (the writer process; in
+lockstep the loop itself, while it waits).
 """
 
 from __future__ import annotations
@@ -149,7 +150,7 @@ class EmulatorLog:
         """Finish the file; the recording's own counts (messages, drops, echoes)."""
         return {**self.rec.close(summary), "echoes_not_logged": self.echoes}
 
-    # --- the writer process --------------------------------------------------------------
+    # --- the translation (writer process, or the lockstep loop while it waits) ---------
 
     def _translate(self, item: tuple[Any, ...]) -> Sequence[Message]:
         kind = item[0]
