@@ -33,6 +33,7 @@ def njit_no_refcount(**options: Any) -> Callable[[F], F]:
     options["_nrt"] = False  # not in numba's typed signature: passed as a plain option
     return cast(Callable[[F], F], njit(**options))
 
+
 _BLAS = "scipy.linalg.cython_blas"
 
 
