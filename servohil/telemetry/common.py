@@ -81,10 +81,16 @@ def frame_payload(r: FrameRecord) -> bytes:
     return schemas.CAN_FRAME.struct.pack(r[0], r[1], r[2], r[3], r[4], r[5][:8])
 
 
-def bus_time_ns(r: FrameRecord, fallback: int) -> int:
+def message_payload(msg: can.Message) -> bytes:
+    """`frame_payload` of a can.Message, without making its `FrameRecord`."""
+    return schemas.CAN_FRAME.struct.pack(msg.arbitration_id, msg.is_remote_frame,
+                                         msg.is_extended_id, msg.is_error_frame, msg.dlc,
+                                         bytes(msg.data[:8]))
+
+
+def bus_time_ns(timestamp: float, fallback: int) -> int:
     """The bus's own timestamp of a frame (python-can, seconds since the epoch) in ns."""
-    ts = r[6]
-    return round(ts * 1e9) if ts and ts > 1e9 else fallback
+    return round(timestamp * 1e9) if timestamp and timestamp > 1e9 else fallback
 
 
 def versions() -> dict[str, str]:
@@ -116,15 +122,18 @@ def machine_metadata(machine: Machine) -> dict[str, Any]:
                      for n, a in machine.axes.items()}}
 
 
-def open_recorder(path: str, process: str, translate: Translate, run_id: str,
+def open_recorder(path: str, process: str, translate: Translate | None, run_id: str,
                   args: argparse.Namespace, machine: Machine, time_base: TimeBase,
-                  counts: Callable[[], dict[str, Any]] | None = None) -> tuple[Recorder, int, int]:
+                  counts: Callable[[], dict[str, Any]] | None = None,
+                  encode_here: bool | None = None) -> tuple[Recorder, int, int]:
     """A Recorder with the run and machine metadata and the two frame channels
-    registered; returns (recorder, tx channel id, rx channel id)."""
+    registered; returns (recorder, tx channel id, rx channel id).  Items are translated
+    in the loop's process (``encode_here``) by default in lockstep, where the loop polls
+    (see writer)."""
     from servohil.telemetry.writer import Recorder
 
     rec = Recorder(path, f"servohil {process}", translate, counts=counts,
-                   encode_here=time_base.lockstep)  # a lockstep loop polls: see writer
+                   encode_here=time_base.lockstep if encode_here is None else encode_here)
     rec.metadata("run", run_metadata(process, run_id, args, time_base))
     rec.metadata("machine", machine_metadata(machine))
     return rec, rec.channel("/can/tx", schemas.CAN_FRAME), rec.channel("/can/rx",

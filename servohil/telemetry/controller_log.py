@@ -150,7 +150,7 @@ class ControllerLog:
             self.echoes += 1
             return ()
         out = [(self.c_tx if direction == "tx" else self.c_rx, lt,
-                bus_time_ns(r, lt) if not self.tb.lockstep else lt, frame_payload(r))]
+                bus_time_ns(r[6], lt) if not self.tb.lockstep else lt, frame_payload(r))]
         if direction == "tx" and r[0] != frames.NMT_COB_ID:
             return out  # of what the master sends, only NMT makes an event
         if direction == "rx" and self._same_statusword(r):

@@ -13,9 +13,11 @@ Channels:
 - metadata ``run``, ``machine`` (the true plant), ``summary``.
 
 Ground truth is for tests and for checking models; analysis must not read it to
-diagnose.  The bus loop only copies a few floats per node per SYNC; friction and
-effect torques are computed where the recording translates (the writer process; in
-lockstep the loop itself, while it waits).
+diagnose.  The loop packs every message itself as it happens (`Recorder.add`: one
+struct call and a record, ~2 µs), the SYNC's truth after the TPDOs have gone out; the
+writer process only compresses and writes.  In lockstep the emulator has almost no
+time in which it waits, so a translation left for later would stall it at the
+recording's next send (see writer).
 """
 
 from __future__ import annotations
@@ -24,8 +26,8 @@ import argparse
 import math
 import struct
 import time
-from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING, Any
+from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -37,11 +39,9 @@ from servohil.telemetry import schemas
 from servohil.telemetry.common import (
     TimeBase,
     bus_time_ns,
-    frame_payload,
-    frame_record,
+    message_payload,
     open_recorder,
 )
-from servohil.telemetry.writer import Message
 
 if TYPE_CHECKING:
     from servohil.emulator.process import Emulator
@@ -85,9 +85,7 @@ def _torque_effects(axis: Axis) -> list[tuple[str, TorqueOf]]:
 
 
 def _load_kernels(plant: Machine) -> None:
-    """Load the numba kernel the writer process calls (`_truth`) before it is forked: it
-    inherits the kernel loaded instead of starting numba itself at idle priority, behind
-    the loops, which left a backlog for the emulator's exit to wait for."""
+    """Load the numba kernel the truth calls (`friction_force`) before the first SYNC."""
     for axis in plant.axes.values():
         p, tab = axis.kernel_params()
         dynamics.friction_force(dynamics.initial_state(), p, tab)
@@ -99,8 +97,8 @@ class EmulatorLog:
     def __init__(self, path: str, run_id: str, args: argparse.Namespace, plant: Machine,
                  time_base: TimeBase) -> None:
         self.tb = time_base
-        self.rec, self.c_tx, self.c_rx = open_recorder(path, "emulator", self._translate,
-                                                       run_id, args, plant, time_base)
+        self.rec, self.c_tx, self.c_rx = open_recorder(path, "emulator", None, run_id, args,
+                                                       plant, time_base, encode_here=True)
         ch = self.rec.channel
         self.c_event = ch("/emulator/events", schemas.EVENT)
         self.axes: dict[int, tuple] = {}
@@ -110,84 +108,85 @@ class EmulatorLog:
                         schemas.effect_torques(axis.name, [n for n, _ in effects]))
                      if effects else None)
             self.axes[axis.node_id] = (ch(f"/emulator/truth/{axis.name}", schemas.AXIS_TRUTH),
-                                       c_eff, effects, axis.screw_constant)
+                                       c_eff, [fn for _n, fn in effects])
         self.syncs = 0
         self.echoes = 0
         self.emulator: Emulator | None = None
-        self.params: dict[int, tuple] = {}  # node id -> (plant parameters, tables)
-        self.put = self.rec.put
         _load_kernels(plant)
         self.rec.start()
+
+    @property
+    def lags(self) -> bool:
+        """The writer process has fallen behind (`Recorder.lags`)."""
+        return self.rec.lags
+
+    @property
+    def idle_work(self) -> None:
+        """None: every message is packed as it happens, nothing is left for the waits."""
+        return None
 
     def attach(self, emulator: Emulator) -> None:
         """Hook into the emulator's frames, SYNCs and node events."""
         self.emulator = emulator
-        self.rec.update(params={n.node_id: (n.p, n.cog) for n in emulator.node_list})
+        add, at, lockstep = self.rec.add, self.tb.at, self.tb.lockstep
+        produced, c_rx, c_tx = emulator.produced, self.c_rx, self.c_tx
 
-        def on_frame(direction, msg, now, put=self.put):
-            if direction == "rx" and msg.arbitration_id in emulator.produced:
-                self.echoes += 1  # our own frame, looped back by a multicast bus
+        def on_frame(direction, msg, now):
+            if direction == "rx":
+                cob = msg.arbitration_id
+                if cob in produced:
+                    self.echoes += 1  # our own frame, looped back by a multicast bus
+                    return
+                if cob == frames.SYNC_COB_ID:
+                    self.syncs += 1
+                channel = c_rx
+            else:
+                channel = c_tx
+            lt = at(now, self.syncs)
+            try:
+                data = message_payload(msg)
+            except Exception as exc:  # a frame no schema holds: counted, the loop goes on
+                self.rec.failed(exc)
                 return
-            put((direction, now, frame_record(msg)))
+            add(channel, lt, data, lt if lockstep else bus_time_ns(msg.timestamp, lt))
 
-        def on_sync(now, put=self.put, nodes=emulator.node_list, kick=self.rec.kick):
-            put(("sync", now, tuple((n.node_id, n.syncs, n.plant_time, n.plant.tolist(),
-                                     n.torque_nm, n.torque_permille,
-                                     n.encoder_counts) for n in nodes)))
+        truth = [(n, *self.axes[n.node_id], n.p, n.cog) for n in emulator.node_list]
+        pack = schemas.AXIS_TRUTH.struct.pack
+
+        def on_sync(now, kick=self.rec.kick):
+            lt = at(now, self.syncs)
+            for node, c_truth, c_eff, effects, p, tab in truth:
+                state = node.plant  # read now: integrate_ahead comes after this
+                torque = node.torque_nm
+                try:
+                    friction = float(dynamics.friction_force(state, p, tab))
+                except Exception:
+                    friction = math.nan
+                try:
+                    add(c_truth, lt, pack(node.syncs, node.plant_time, state[0], state[1],
+                                          state[2], friction, node.encoder_counts, torque,
+                                          node.torque_permille), lt)
+                    if c_eff is not None:
+                        add(c_eff, lt, _pack([fn(state, torque, p) for fn in effects]), lt)
+                except Exception as exc:  # a state no schema holds: counted, the loop goes on
+                    self.rec.failed(exc)
             kick()
 
         emulator.on_frame = on_frame
         emulator.on_sync = on_sync
-        emulator.recorder = self.rec
+        emulator.recorder = self
         for node in emulator.node_list:
             node.events.listeners.append(self._on_event)
 
     def _on_event(self, node_id: int, entry: list) -> None:
         t = self.emulator.t0 + entry[0] if self.emulator is not None else time.monotonic()
-        self.put(("event", t, node_id, str(entry[1]), str(entry[2])))
+        lt = self.tb.at(t, self.syncs)
+        self.rec.add(self.c_event, lt, schemas.EVENT.encode(node_id, str(entry[1]),
+                                                            str(entry[2])), lt)
 
     def close(self, summary: dict | None) -> dict:
         """Finish the file; the recording's own counts (messages, drops, echoes)."""
         return {**self.rec.close(summary), "echoes_not_logged": self.echoes}
-
-    # --- the translation (writer process, or the lockstep loop while it waits) ---------
-
-    def _translate(self, item: tuple[Any, ...]) -> Sequence[Message]:
-        kind = item[0]
-        if kind == "rx" or kind == "tx":
-            _, now, r = item
-            if kind == "rx" and r[0] == frames.SYNC_COB_ID:
-                self.syncs += 1
-            lt = self.tb.at(now, self.syncs)
-            pub = lt if self.tb.lockstep else bus_time_ns(r, lt)
-            return [(self.c_rx if kind == "rx" else self.c_tx, lt, pub, frame_payload(r))]
-        if kind == "sync":
-            return self._truth(item)
-        if kind == "event":
-            _, now, node, name, detail = item
-            lt = self.tb.at(now, self.syncs)
-            return [(self.c_event, lt, lt, schemas.EVENT.encode(node, name, detail))]
-        return ()
-
-    def _truth(self, item: tuple[Any, ...]) -> list[Message]:
-        _, now, nodes = item
-        lt = self.tb.at(now, self.syncs)
-        out = []
-        for node_id, syncs, plant_time, values, torque, permille, counts in nodes:
-            state = np.asarray(values, dtype=float)
-            c_truth, c_eff, effects, _r = self.axes[node_id]
-            p, tab = self.params[node_id]
-            try:
-                friction = float(dynamics.friction_force(state, p, tab))
-            except Exception:
-                friction = math.nan
-            out.append((c_truth, lt, lt, schemas.AXIS_TRUTH.struct.pack(
-                syncs, plant_time, state[0], state[1], state[2], friction, counts, torque,
-                permille)))
-            if c_eff is not None:
-                vals = [fn(state, torque, p) for _n, fn in effects]
-                out.append((c_eff, lt, lt, _pack(vals)))
-        return out
 
 
 def _pack(values: list[float]) -> bytes:

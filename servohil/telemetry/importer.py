@@ -56,9 +56,8 @@ from servohil.protocol.frames import FrameError
 from servohil.telemetry import schemas
 from servohil.telemetry.common import (
     CONTROLLER_FILE,
-    frame_payload,
-    frame_record,
     machine_metadata,
+    message_payload,
     versions,
 )
 from servohil.telemetry.mcap_file import McapFile
@@ -489,7 +488,7 @@ def write(imp: Imported, model: Machine, out_dir: str, source: str, settings: di
                 cob = m.arbitration_id
                 tx = cob in tx_ids or frames.SDO_REQUEST_BASE <= cob < frames.HEARTBEAT_BASE
                 ts = round(float(m.timestamp) * 1e9) if m.timestamp > 1e9 else int(log_t[0])
-                mc.add_message(c_tx if tx else c_rx, ts, frame_payload(frame_record(m)), ts,
+                mc.add_message(c_tx if tx else c_rx, ts, message_payload(m), ts,
                                sequence=j)
                 if j % 20000 == 19999:
                     mc.flush()

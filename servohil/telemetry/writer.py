@@ -19,7 +19,9 @@ Where the loop waits by polling (lockstep: each side polls for the other's answe
 cores busy), a SCHED_IDLE writer process would get no core, and one boosted ahead of the
 loops stalls them.  There the loop translates itself (``encode_here``): `idle`, called
 while it polls, turns one item at a time into message records (`Messages`), and a batch
-carries records, which the writer process only appends to its chunk and compresses.
+carries records, which the writer process only appends to its chunk and compresses.  A
+loop can also pack its messages itself as it makes them (`add`: the emulator, which has
+little waiting in which to translate, and whose messages need no derived state).
 
 Crash safety: chunks reach the disk every `FLUSH_PERIOD_S` (`McapFile.flush`), and a
 writer process whose oldest unread batch is `BOOST_AFTER_S` old runs at the normal
@@ -242,6 +244,19 @@ class Recorder:
         if len(items) >= BATCH or (self._pid and time.monotonic() - self._since > BATCH_AGE_S):
             self.send()
 
+    def add(self, channel: int, log_time: int, data: bytes, publish_time: int) -> None:
+        """A message the loop has made itself (``encode_here``): packed at once, after the
+        messages of the items put before it, with the next sequence number."""
+        if not self._pid or not self.encode_here:
+            raise RuntimeError("messages are added to a started recorder that encodes here")
+        if self._encoded < len(self._items):
+            self._encode_rest()
+        records = self._records
+        records.add(channel, log_time, data, publish_time, self._sequence & 0xFFFFFFFF)
+        self._sequence += 1
+        if records.n >= BATCH or time.monotonic() - self._since > BATCH_AGE_S:
+            self.send()
+
     @property
     def idle_work(self) -> Callable[[], bool] | None:
         """`idle` where there is such work (``encode_here``), else None."""
@@ -294,9 +309,13 @@ class Recorder:
         try:
             return list(self.translate(item)) if self.translate is not None else [item]
         except Exception as exc:  # a bad item must not end the recording
-            if len(self.errors) < 10:
-                self.errors.append(f"{type(exc).__name__}: {exc}")
+            self.failed(exc)
             return []
+
+    def failed(self, exc: Exception) -> None:
+        """A message that could not be made: counted in `errors`, the recording goes on."""
+        if len(self.errors) < 10:
+            self.errors.append(f"{type(exc).__name__}: {exc}")
 
     def _take_items(self) -> list:
         """The items to send: as they are, or (``encode_here``) translated."""
@@ -326,7 +345,7 @@ class Recorder:
             self._items, self._encoded, self._batch = [], 0, []
             return
         self._since = time.monotonic()
-        if self._items or self._batch:
+        if self._items or self._batch or self._records.data:
             items = self._take_items()
             blob = pickle.dumps(items, protocol=pickle.HIGHEST_PROTOCOL)
             if len(self._out) + len(blob) > self.cap:
