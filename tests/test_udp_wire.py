@@ -187,3 +187,24 @@ def test_lean_bus_timeouts_and_filters():
         got = _recv(lean)
         assert got is not None and got.arbitration_id == 0x181 and got.data == b"\x02"
         assert lean.recv(0.05) is None
+
+
+def test_ready_tells_a_waiting_frame_without_taking_it():
+    """`ready` (the cheap look a polling loop takes between pieces of other work) is
+    False on an empty socket, True while a datagram waits, and leaves it for `recv`."""
+    from servohil.protocol.bus import spin_recv, waiting_check
+
+    spec = multicast_spec()
+    with open_bus(spec) as lean, _python_can_bus(spec) as plain:
+        ready = waiting_check(lean)
+        assert ready is not None and not ready()
+        plain.send(can.Message(arbitration_id=0x181, data=b"\x05", is_extended_id=False))
+        end = time.monotonic() + 2.0
+        while not ready() and time.monotonic() < end:
+            time.sleep(0.001)
+        assert ready()
+        got = spin_recv(lean, 0.5)
+        assert got is not None and got.arbitration_id == 0x181 and got.data == b"\x05"
+        assert not ready()
+    with can.Bus(interface="virtual", channel="ready-test") as virtual:
+        assert waiting_check(virtual) is None  # no cheap look: a receive tells

@@ -57,7 +57,7 @@ import numpy as np
 
 from servohil.plant.machine import Axis, Machine
 from servohil.protocol import echo_filter
-from servohil.protocol.bus import LOCKSTEP_SPIN_S, Poller
+from servohil.protocol.bus import LOCKSTEP_SPIN_S, Poller, waiting_check
 from servohil.protocol.emcy import EmcyCode
 from servohil.protocol.frames import (
     NMT_COB_ID,
@@ -115,6 +115,8 @@ class Emulator:
                  t0: float | None = None, faults: FaultPlan | None = None,
                  eds: Path | str | None = None, setup: Commissioning = NOT_COMMISSIONED) -> None:
         self.bus = bus
+        self._waiting = waiting_check(bus)
+        """The bus's cheap look for a waiting frame (None: only a receive can tell)."""
         self.faults = faults or FaultPlan()
         self.clock = clock
         self.t0 = time.monotonic() if t0 is None else t0
@@ -461,6 +463,8 @@ class Emulator:
     def _take_waiting(self) -> bool:
         """Handle a frame already waiting in the socket, if there is one (without blocking);
         whether one was there (an undecodable one counts)."""
+        if self._waiting is not None and not self._waiting():
+            return False
         try:
             msg = self.bus.recv(0.0)
         except Exception:

@@ -100,7 +100,8 @@ class DriveUnits:
 
     def velocity(self, omega: float) -> int:
         """Velocity units (position units per second) of a shaft speed [rad/s]."""
-        return round(omega * self._velocity / math.tau)  # type: ignore[attr-defined]
+        # a float first: on a numpy scalar (a plant state's entry) this costs ~6x
+        return round(float(omega) * self._velocity / math.tau)  # type: ignore[attr-defined]
 
     @property
     def torque_sign(self) -> int:

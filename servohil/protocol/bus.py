@@ -330,10 +330,21 @@ def spin_recv(bus: can.BusABC, spin: float) -> can.Message | None:
     process on this VM takes tens of µs to wake (the other side's send pays for the
     wake-up too), a polling one none.  Never for long: a poller holds its core."""
     end = time.perf_counter() + spin
+    ready = waiting_check(bus)
     while True:
-        msg = bus.recv(0.0)
-        if msg is not None or time.perf_counter() >= end:
-            return msg
+        if ready is None or ready():
+            msg = bus.recv(0.0)
+            if msg is not None:
+                return msg
+        if time.perf_counter() >= end:
+            return None
+
+
+def waiting_check(bus: can.BusABC) -> Callable[[], bool] | None:
+    """The bus's cheap look for a waiting frame (`LeanUdpMulticastBus.ready`), if it has
+    one; None: only a `recv(0)` can tell."""
+    ready = getattr(bus, "ready", None)
+    return ready if callable(ready) else None
 
 
 class Poller:
@@ -366,10 +377,12 @@ class Poller:
     def recv(self, bus: can.BusABC, timeout: float, spin: float) -> can.Message | None:
         if self.idle is not None:  # a frame waiting first, then a piece of work, …
             end = time.perf_counter() + timeout
+            ready = waiting_check(bus)
             while True:
-                msg = bus.recv(0.0)
-                if msg is not None:
-                    return msg
+                if ready is None or ready():
+                    msg = bus.recv(0.0)
+                    if msg is not None:
+                        return msg
                 if time.perf_counter() >= end:
                     return None
                 if not self.idle():

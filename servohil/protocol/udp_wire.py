@@ -175,6 +175,14 @@ class LeanUdpMulticastBus(UdpMulticastBus):
         self._socket: socket.socket = multicast._socket
         self._ancillary = multicast.received_ancillary_buffer_size
         self._lean = multicast.timestamp_nanosecond
+        self._waiting = select.poll()
+        self._waiting.register(self._socket, select.POLLIN)
+
+    def ready(self) -> bool:
+        """Whether a datagram waits on the socket: one ``poll`` (~1 µs), where a `recv(0)`
+        that finds none costs ~2.6 µs (the exception of a non-blocking ``recvmsg``), for a
+        loop that has other work while it waits.  A datagram the filters drop counts too."""
+        return bool(self._waiting.poll(0))
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if self._can_protocol is not CanProtocol.CAN_FD and msg.is_fd:

@@ -217,10 +217,11 @@ class ControllerLog:
         out = []
         bridged = False
         meas = []
+        refs = self.ref[k].tolist() if k < len(self.ref) else [math.nan] * len(axes)
         for i, a in enumerate(axes):
             counts, measured, permille, command, fhat, th, om, z, sw = a
             cpr = self.cpr[i]
-            ref = self.ref[k, i] if k < len(self.ref) else math.nan
+            ref = refs[i]  # a float: numpy's scalars cost ~5x in this arithmetic
             ref_counts = ref * cpr / math.tau
             if measured:
                 pos = counts * math.tau / cpr

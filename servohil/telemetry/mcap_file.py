@@ -40,6 +40,7 @@ from mcap.records import (
 
 MAGIC = b"\x89MCAP0\r\n"
 _MESSAGE = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log, publish
+_OP_MESSAGE = int(Opcode.MESSAGE)  # an int: struct packs an IntEnum at twice the cost
 
 
 class Messages:
@@ -56,7 +57,7 @@ class Messages:
 
     def add(self, channel: int, log_time: int, data: bytes, publish_time: int,
             sequence: int = 0) -> None:
-        self.data += _MESSAGE.pack(Opcode.MESSAGE, 22 + len(data), channel, sequence,
+        self.data += _MESSAGE.pack(_OP_MESSAGE, 22 + len(data), channel, sequence,
                                    log_time, publish_time)
         self.data += data
         self.counts[channel] = self.counts.get(channel, 0) + 1
