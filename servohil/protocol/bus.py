@@ -332,12 +332,9 @@ def spin_recv(bus: can.BusABC, spin: float) -> can.Message | None:
     end = time.perf_counter() + spin
     ready = waiting_check(bus)
     while True:
-        if ready is None or ready():
-            msg = bus.recv(0.0)
-            if msg is not None:
-                return msg
-        if time.perf_counter() >= end:
-            return None
+        msg = _waiting_frame(bus, ready)
+        if msg is not None or time.perf_counter() >= end:
+            return msg
 
 
 def waiting_check(bus: can.BusABC) -> Callable[[], bool] | None:
@@ -345,6 +342,11 @@ def waiting_check(bus: can.BusABC) -> Callable[[], bool] | None:
     one; None: only a `recv(0)` can tell."""
     ready = getattr(bus, "ready", None)
     return ready if callable(ready) else None
+
+
+def _waiting_frame(bus: can.BusABC, ready: Callable[[], bool] | None) -> can.Message | None:
+    """A frame already waiting, without blocking (None: none); `ready` looks first."""
+    return bus.recv(0.0) if ready is None or ready() else None
 
 
 class Poller:
@@ -379,10 +381,9 @@ class Poller:
             end = time.perf_counter() + timeout
             ready = waiting_check(bus)
             while True:
-                if ready is None or ready():
-                    msg = bus.recv(0.0)
-                    if msg is not None:
-                        return msg
+                msg = _waiting_frame(bus, ready)
+                if msg is not None:
+                    return msg
                 if time.perf_counter() >= end:
                     return None
                 if not self.idle():
