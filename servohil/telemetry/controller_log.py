@@ -89,6 +89,7 @@ class ControllerLog:
         self._nmt: dict[int, int] = {}
         self._last_sync: float | None = None
         self.put = self.rec.put
+        self._here = self.rec.encode_here
         self.kick = self.rec.kick
         self.idle = self.rec.idle_work
         self.rec.start()
@@ -116,8 +117,14 @@ class ControllerLog:
         self.rec.update(echo_ids=frozenset(cob_ids))
 
     def frame(self, item: tuple) -> None:
-        """The bus port's hook: (direction, t, syncs, can.Message) → the recorder."""
-        self.put((item[0], item[1], item[2], frame_record(item[3])))
+        """The bus port's hook: (direction, t, syncs, can.Message) → the recorder.  Where
+        the loop translates itself (lockstep) the item goes as it is, the frame copied
+        only when translated, off the loop's path (no frame changes once it has passed);
+        to a writer process as a `FrameRecord`, which pickles ~10x faster."""
+        if self._here:
+            self.put(item)
+        else:
+            self.put((item[0], item[1], item[2], frame_record(item[3])))
 
     def event(self, node: int, name: str, detail: object = "", syncs: int = 0) -> None:
         self.put(("event", time.perf_counter(), syncs, node, name, str(detail)))
@@ -145,6 +152,8 @@ class ControllerLog:
 
     def _frame(self, item: tuple[Any, ...]) -> Sequence[Message]:
         direction, t, syncs, r = item
+        if type(r) is not tuple:
+            r = frame_record(r)
         lt = self.tb.at(t, syncs)
         if direction == "rx" and r[0] in self.echo_ids:
             self.echoes += 1

@@ -29,6 +29,7 @@ import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
+import can
 import numpy as np
 
 from servohil.plant import dynamics
@@ -112,6 +113,10 @@ class EmulatorLog:
         self.syncs = 0
         self.echoes = 0
         self.emulator: Emulator | None = None
+        self._held: list[tuple[int, can.Message, float, int]] = []
+        """A SYNC and the frames its turnaround sends (channel, frame, time, SYNCs), held
+        until the TPDOs are out: recording them costs the turnaround ~4 µs each."""
+        self._record: Callable[[int, can.Message, float, int], None] = lambda *a: None
         _load_kernels(plant)
         self.rec.start()
 
@@ -131,18 +136,10 @@ class EmulatorLog:
         add, at, lockstep = self.rec.add, self.tb.at, self.tb.lockstep
         produced, c_rx, c_tx = emulator.produced, self.c_rx, self.c_tx
 
-        def on_frame(direction, msg, now):
-            if direction == "rx":
-                cob = msg.arbitration_id
-                if cob in produced:
-                    self.echoes += 1  # our own frame, looped back by a multicast bus
-                    return
-                if cob == frames.SYNC_COB_ID:
-                    self.syncs += 1
-                channel = c_rx
-            else:
-                channel = c_tx
-            lt = at(now, self.syncs)
+        held = self._held
+
+        def record(channel: int, msg: can.Message, now: float, syncs: int) -> None:
+            lt = at(now, syncs)
             try:
                 data = message_payload(msg)
             except Exception as exc:  # a frame no schema holds: counted, the loop goes on
@@ -150,10 +147,34 @@ class EmulatorLog:
                 return
             add(channel, lt, data, lt if lockstep else bus_time_ns(msg.timestamp, lt))
 
+        self._record = record
+
+        def on_frame(direction, msg, now):
+            if direction == "rx":
+                cob = msg.arbitration_id
+                if cob in produced:
+                    self.echoes += 1  # our own frame, looped back by a multicast bus
+                    return
+                if held:
+                    self.flush()
+                if cob == frames.SYNC_COB_ID:
+                    self.syncs += 1
+                    held.append((c_rx, msg, now, self.syncs))
+                    return
+                record(c_rx, msg, now, self.syncs)
+            elif held and now == held[0][2]:  # a frame of the SYNC's own turnaround
+                held.append((c_tx, msg, now, self.syncs))
+            else:
+                if held:
+                    self.flush()
+                record(c_tx, msg, now, self.syncs)
+
         truth = [(n, *self.axes[n.node_id], n.p, n.cog) for n in emulator.node_list]
         pack = schemas.AXIS_TRUTH.struct.pack
 
         def on_sync(now, kick=self.rec.kick):
+            if held:
+                self.flush()
             lt = at(now, self.syncs)
             for node, c_truth, c_eff, effects, p, tab in truth:
                 state = node.plant  # read now: integrate_ahead comes after this
@@ -178,7 +199,15 @@ class EmulatorLog:
         for node in emulator.node_list:
             node.events.listeners.append(self._on_event)
 
+    def flush(self) -> None:
+        """Record the held frames of a SYNC's turnaround, in the order they passed."""
+        for frame in self._held:
+            self._record(*frame)
+        self._held.clear()
+
     def _on_event(self, node_id: int, entry: list) -> None:
+        if self._held:
+            self.flush()
         t = self.emulator.t0 + entry[0] if self.emulator is not None else time.monotonic()
         lt = self.tb.at(t, self.syncs)
         self.rec.add(self.c_event, lt, schemas.EVENT.encode(node_id, str(entry[1]),
@@ -186,6 +215,8 @@ class EmulatorLog:
 
     def close(self, summary: dict | None) -> dict:
         """Finish the file; the recording's own counts (messages, drops, echoes)."""
+        if self._held:
+            self.flush()
         return {**self.rec.close(summary), "echoes_not_logged": self.echoes}
 
 
