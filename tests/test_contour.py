@@ -40,3 +40,19 @@ def test_short_paths(n):
     d = contour.contour_error(np.array([[0.5, 2.0], [-1.0, 0.0]]), path)
     assert d[1] == pytest.approx(1.0)
     assert d[0] == pytest.approx(2.0 if n > 1 else np.hypot(0.5, 2.0))
+
+
+def test_distance_is_the_polyline_distance_near_a_dense_path():
+    """Close to a densely sampled path (the case the contour error is for) the distance to
+    the two segments at the nearest vertex is the distance to the whole polyline."""
+    rng = np.random.default_rng(11)
+    t = np.arange(6000) * 1e-3
+    path = np.column_stack([np.sin(t), 1 - np.cos(t)])  # most of a circle, no crossing
+    pts = path[rng.integers(0, len(path), 300)] + rng.normal(scale=1e-4, size=(300, 2))
+    a, b = path[:-1], path[1:]
+    ab = b - a
+    got = contour.ContourPath(path).distance(pts)
+    for k, p in enumerate(pts):
+        s = np.clip(((p - a) * ab).sum(axis=1) / (ab * ab).sum(axis=1), 0.0, 1.0)
+        brute = np.hypot(*(p - (a + s[:, None] * ab)).T).min()
+        assert got[k] == pytest.approx(brute, rel=1e-9, abs=1e-15), k

@@ -10,6 +10,8 @@ the distance to any other part of the path.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from servohil.numba_start import njit
@@ -131,12 +133,30 @@ def _nearest(px, py, xs, ys, order, start, end, left, box):
     return out
 
 
-def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    ab = b - a
-    denom = np.einsum("ij,ij->i", ab, ab)
-    s = np.einsum("ij,ij->i", p - a, ab) / np.where(denom > 0, denom, 1.0)
-    s = np.clip(np.where(denom > 0, s, 0.0), 0.0, 1.0)
-    return np.linalg.norm(p - (a + s[:, None] * ab), axis=1)
+@njit(cache=True, inline="always")
+def _segment_distance(x: float, y: float, ax: float, ay: float, bx: float, by: float) -> float:
+    """Distance from (x, y) to the segment a-b (to a when it has no length)."""
+    abx, aby = bx - ax, by - ay
+    denom = abx * abx + aby * aby
+    s = 0.0
+    if denom > 0:
+        s = min(max(((x - ax) * abx + (y - ay) * aby) / denom, 0.0), 1.0)
+    ex, ey = x - (ax + s * abx), y - (ay + s * aby)
+    return math.sqrt(ex * ex + ey * ey)
+
+
+@njit(cache=True)
+def _distances(px, py, xs, ys, order, start, end, left, box):
+    """Each point's distance to the two segments next to its nearest vertex (`_nearest`)."""
+    idx = _nearest(px, py, xs, ys, order, start, end, left, box)
+    last = xs.shape[0] - 2
+    out = np.empty(px.shape[0])
+    for k in range(px.shape[0]):
+        x, y, i = px[k], py[k], idx[k]
+        lo, hi = min(max(i - 1, 0), last), min(max(i, 0), last)
+        out[k] = min(_segment_distance(x, y, xs[lo], ys[lo], xs[lo + 1], ys[lo + 1]),
+                     _segment_distance(x, y, xs[hi], ys[hi], xs[hi + 1], ys[hi + 1]))
+    return out
 
 
 class ContourPath:
@@ -153,13 +173,8 @@ class ContourPath:
         points = np.asarray(points, dtype=float)
         if self.tree is None:
             return np.linalg.norm(points - path[0], axis=1)
-        idx = _nearest(np.ascontiguousarray(points[:, 0]), np.ascontiguousarray(points[:, 1]),
-                       *self._xy, *self.tree)
-        lo = np.clip(idx - 1, 0, path.shape[0] - 2)
-        hi = np.clip(idx, 0, path.shape[0] - 2)
-        d1 = _segment_distance(points, path[lo], path[lo + 1])
-        d2 = _segment_distance(points, path[hi], path[hi + 1])
-        return np.minimum(d1, d2)
+        return _distances(np.ascontiguousarray(points[:, 0]),
+                          np.ascontiguousarray(points[:, 1]), *self._xy, *self.tree)
 
 
 def contour_error(points: np.ndarray, path: np.ndarray) -> np.ndarray:
