@@ -434,3 +434,30 @@ def test_a_recording_translated_in_the_loop_is_the_one_its_writer_process_makes(
     assert len(files[True][0]) == stats["messages"]
     assert files[True][1] == files[False][1]
     assert json.loads(files[True][1]["recording"]["seen"]) == 2999
+
+
+def test_a_block_packs_the_bytes_of_its_messages_one_by_one():
+    """`Messages.add_block` (numpy, for a contour batch) against `add` of each message:
+    the same records, counts, time range and sequence numbers, also where they wrap."""
+    from servohil.telemetry import schemas
+    from servohil.telemetry.mcap_file import Block, Messages
+
+    rng = np.random.default_rng(5)
+    n = 37
+    payloads = np.empty(n, schemas.CONTOUR.dtype)
+    payloads["cycle"] = rng.integers(0, 2**32, n)
+    payloads["contour_um"] = rng.normal(size=n)
+    payloads["contour_counts"] = np.where(rng.random(n) < 0.2, np.nan, rng.normal(size=n))
+    log_times = 1_700_000_000_000_000_000 + rng.permutation(n).astype(np.int64) * 1_000_000
+    for first in (5, 2**32 - 10):
+        one, block = Messages(), Messages()
+        one.add(2, 99, b"\x01\x02", 98, 4)
+        block.add(2, 99, b"\x01\x02", 98, 4)
+        pack = schemas.CONTOUR.struct.pack
+        for i in range(n):
+            one.add(7, int(log_times[i]), pack(*payloads[i].tolist()), int(log_times[i]),
+                    (first + i) & 0xFFFFFFFF)
+        block.add_block(Block(7, log_times, payloads), first)
+        assert bytes(block.data) == bytes(one.data)
+        assert (block.counts, block.n, block.t_start, block.t_end) == (
+            one.counts, one.n, one.t_start, one.t_end)

@@ -47,6 +47,7 @@ from servohil.telemetry.common import (
     frame_record,
     open_recorder,
 )
+from servohil.telemetry.mcap_file import Block
 from servohil.telemetry.writer import Message
 
 CONTOUR_BATCH = 100
@@ -136,7 +137,7 @@ class ControllerLog:
 
     # --- the translation (writer process, or the lockstep loop while it waits) ---------
 
-    def _translate(self, item: tuple[Any, ...]) -> Sequence[Message]:
+    def _translate(self, item: tuple[Any, ...]) -> Sequence[Message | Block]:
         kind = item[0]
         if kind == "tx" or kind == "rx":
             return self._frame(item)
@@ -220,10 +221,10 @@ class ControllerLog:
             return None
         return None
 
-    def _cycle(self, item: tuple[Any, ...]) -> list[Message]:
+    def _cycle(self, item: tuple[Any, ...]) -> list[Message | Block]:
         _, k, syncs, t_sync, scheduled, compute_s, axes = item
         lt = self.tb.at(t_sync, syncs)
-        out = []
+        out: list[Message | Block] = []
         bridged = False
         meas = []
         refs = self.ref[k].tolist() if k < len(self.ref) else [math.nan] * len(axes)
@@ -253,20 +254,22 @@ class ControllerLog:
                 out += self._contour_batch()
         return out
 
-    def _contour_batch(self) -> list[Message]:
+    def _contour_batch(self) -> list[Message | Block]:
         if not self._pending or self.contour is None or self.c_contour is None:
             return []
         rows, self._pending = self._pending, []
-        to_m = [self.model.axis(n).screw_constant * math.tau / self.cpr[i]
-                for i, n in enumerate(self.names)]
-        pts = np.array([(r[2] * to_m[0], r[3] * to_m[1]) for r in rows], dtype=float)
+        to_m = np.array([self.model.axis(n).screw_constant * math.tau / self.cpr[i]
+                         for i, n in enumerate(self.names)])
+        k, lt, x, y = zip(*rows, strict=True)
+        pts = np.column_stack([x, y]) * to_m
         d = np.full(len(rows), np.nan)
         ok = np.isfinite(pts).all(axis=1)
         if ok.any():
             d[ok] = self.contour.distance(pts[ok])
-        pack = schemas.CONTOUR.struct.pack
-        return [(self.c_contour, r[1], r[1], pack(r[0], dm * 1e6, dm / to_m[0]))
-                for r, dm in zip(rows, d.tolist(), strict=True)]
+        payloads = np.empty(len(rows), schemas.CONTOUR.dtype)
+        payloads["cycle"], payloads["contour_um"] = k, d * 1e6
+        payloads["contour_counts"] = d / to_m[0]
+        return [Block(self.c_contour, np.array(lt, dtype=np.int64), payloads)]
 
 
 def _nmt_label(state: int | None) -> str:

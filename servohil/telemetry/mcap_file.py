@@ -15,11 +15,13 @@ its loop waits) and added to the open chunk whole (`add_records`).
 
 from __future__ import annotations
 
+import functools
 import struct
 import zlib
 from collections import defaultdict
-from typing import IO
+from typing import IO, NamedTuple
 
+import numpy as np
 import zstandard
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
@@ -41,6 +43,28 @@ from mcap.records import (
 MAGIC = b"\x89MCAP0\r\n"
 _MESSAGE = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log, publish
 _OP_MESSAGE = int(Opcode.MESSAGE)  # an int: struct packs an IntEnum at twice the cost
+
+
+_HEADER_DTYPE = [("opcode", "u1"), ("length", "<u8"), ("channel", "<u2"), ("sequence", "<u4"),
+                 ("log_time", "<u8"), ("publish_time", "<u8")]  # _MESSAGE's fields
+
+
+@functools.lru_cache(maxsize=16)
+def _block_dtype(payload: np.dtype) -> np.dtype:
+    """A whole message record with a payload of this layout."""
+    return np.dtype([*_HEADER_DTYPE, ("data", payload)])
+
+
+class Block(NamedTuple):
+    """Messages of one channel whose payloads share a fixed layout, each published at its
+    log time: packed by numpy at once (`Messages.add_block`), where one by one a batch of
+    a hundred costs a translating loop ~70 µs."""
+
+    channel: int
+    log_times: np.ndarray
+    """int64 ns, one per message."""
+    payloads: np.ndarray
+    """A structured array (`MsgSchema.dtype`), one row per message."""
 
 
 class Messages:
@@ -68,6 +92,28 @@ class Messages:
         elif log_time > self.t_end:
             self.t_end = log_time
         self.n += 1
+
+    def add_block(self, block: Block, sequence: int) -> None:
+        """`add` of each message of ``block``, numbered from ``sequence``, the same bytes."""
+        n = len(block.log_times)
+        if n == 0:
+            return
+        layout = _block_dtype(block.payloads.dtype)
+        rec = np.empty(n, layout)
+        rec["opcode"] = _OP_MESSAGE
+        rec["length"] = 22 + block.payloads.dtype.itemsize
+        rec["channel"] = block.channel
+        rec["sequence"] = (sequence + np.arange(n, dtype=np.uint64)) & 0xFFFFFFFF
+        rec["log_time"] = rec["publish_time"] = block.log_times
+        rec["data"] = block.payloads
+        self.data += rec.tobytes()
+        self.counts[block.channel] = self.counts.get(block.channel, 0) + n
+        t0, t1 = int(block.log_times.min()), int(block.log_times.max())
+        if self.n == 0:
+            self.t_start, self.t_end = t0, t1
+        else:
+            self.t_start, self.t_end = min(self.t_start, t0), max(self.t_end, t1)
+        self.n += n
 
     def extend(self, other: Messages) -> None:
         """Append ``other``'s records after these."""
@@ -132,6 +178,9 @@ class McapFile:
     def add_message(self, channel: int, log_time: int, data: bytes, publish_time: int,
                     sequence: int = 0) -> None:
         self._chunk.add(channel, log_time, data, publish_time, sequence)
+
+    def add_block(self, block: Block, sequence: int) -> None:
+        self._chunk.add_block(block, sequence)
 
     def add_records(self, messages: Messages) -> None:
         """Messages packed elsewhere, into the open chunk."""

@@ -56,7 +56,7 @@ import weakref
 from collections.abc import Callable, Iterable
 from typing import Any
 
-from servohil.telemetry.mcap_file import McapFile, Messages
+from servohil.telemetry.mcap_file import Block, McapFile, Messages
 from servohil.telemetry.schemas import MESSAGE_ENCODING, SCHEMA_ENCODING, MsgSchema
 
 FLUSH_PERIOD_S = 0.25  # with the lag bound below, a killed run loses < 0.5 s
@@ -78,7 +78,7 @@ READ_SIZE = 64 << 10  # the writer process takes at most this much at a time
 Message = tuple[int, int, int, bytes]
 """(channel id, log_time ns, publish_time ns, payload); the MCAP sequence field gets the
 message's index in the file, so frames of several channels can be merged in file order."""
-Translate = Callable[[tuple], Iterable[Message]]
+Translate = Callable[[tuple], Iterable[Message | Block]]
 
 _live: weakref.WeakSet[Recorder] = weakref.WeakSet()  # their pipe ends close in a new child
 
@@ -280,9 +280,14 @@ class Recorder:
             self._cut()
             self._batch.append(item)
         else:
-            messages = self._messages(item)
-            add, seq = self._records.add, self._sequence
-            for cid, log_time, publish_time, data in messages:
+            records = self._records
+            add, seq = records.add, self._sequence
+            for m in self._messages(item):
+                if isinstance(m, Block):
+                    records.add_block(m, seq)
+                    seq += len(m.log_times)
+                    continue
+                cid, log_time, publish_time, data = m
                 add(cid, log_time, data, publish_time, seq & 0xFFFFFFFF)
                 seq += 1
             self._sequence = seq
@@ -304,7 +309,7 @@ class Recorder:
         for k, v in attrs.items():
             setattr(owner, k, v)
 
-    def _messages(self, item: tuple) -> Iterable[Message]:
+    def _messages(self, item: tuple) -> Iterable[Message | Block]:
         """The item's messages ([] for a bad item: counted in `errors`, the recording goes on)."""
         try:
             return list(self.translate(item)) if self.translate is not None else [item]
@@ -493,7 +498,12 @@ class Recorder:
 
     def _add(self, item: tuple) -> None:
         add = self._writer.add_message
-        for cid, log_time, publish_time, data in self._messages(item):
+        for m in self._messages(item):
+            if isinstance(m, Block):
+                self._writer.add_block(m, self.written)
+                self.written += len(m.log_times)
+                continue
+            cid, log_time, publish_time, data = m
             add(cid, log_time, data, publish_time, self.written & 0xFFFFFFFF)
             self.written += 1
 
