@@ -100,7 +100,7 @@ class DriveUnits:
 
     def velocity(self, omega: float) -> int:
         """Velocity units (position units per second) of a shaft speed [rad/s]."""
-        # a float first: on a numpy scalar (a plant state's entry) this costs ~6x
+        # a float first: arithmetic on a numpy scalar (a plant state's entry) is much slower
         return round(float(omega) * self._velocity / math.tau)  # type: ignore[attr-defined]
 
     @property

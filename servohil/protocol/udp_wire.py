@@ -179,9 +179,9 @@ class LeanUdpMulticastBus(UdpMulticastBus):
         self._waiting.register(self._socket, select.POLLIN)
 
     def ready(self) -> bool:
-        """Whether a datagram waits on the socket: one ``poll`` (~1 µs), where a `recv(0)`
-        that finds none costs ~2.6 µs (the exception of a non-blocking ``recvmsg``), for a
-        loop that has other work while it waits.  A datagram the filters drop counts too."""
+        """Whether a datagram waits on the socket: one ``poll``, cheaper than a `recv(0)`
+        that finds none (the exception of a non-blocking ``recvmsg``), for a loop that has
+        other work while it waits.  A datagram the filters drop counts too."""
         return bool(self._waiting.poll(0))
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:

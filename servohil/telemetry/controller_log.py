@@ -231,7 +231,7 @@ class ControllerLog:
         for i, a in enumerate(axes):
             counts, measured, permille, command, fhat, th, om, z, sw = a
             cpr = self.cpr[i]
-            ref = refs[i]  # a float: numpy's scalars cost ~5x in this arithmetic
+            ref = refs[i]  # a float: arithmetic on numpy scalars is much slower
             ref_counts = ref * cpr / math.tau
             if measured:
                 pos = counts * math.tau / cpr

@@ -14,10 +14,11 @@ Channels:
 
 Ground truth is for tests and for checking models; analysis must not read it to
 diagnose.  The loop packs every message itself as it happens (`Recorder.add`: one
-struct call and a record, ~2 µs), the SYNC's truth after the TPDOs have gone out; the
-writer process only compresses and writes.  In lockstep the emulator has almost no
-time in which it waits, so a translation left for later would stall it at the
-recording's next send (see writer).
+struct call and a record), except that a SYNC and the frames its turnaround
+sends are held until the TPDOs are out (`flush`, in the order they passed), and the
+plant's truth comes after them; the writer process only compresses and writes.  In
+lockstep the emulator has almost no time in which it waits, so a translation left for
+later would stall it at the recording's next send (see writer).
 """
 
 from __future__ import annotations
@@ -115,7 +116,7 @@ class EmulatorLog:
         self.emulator: Emulator | None = None
         self._held: list[tuple[int, can.Message, float, int]] = []
         """A SYNC and the frames its turnaround sends (channel, frame, time, SYNCs), held
-        until the TPDOs are out: recording them costs the turnaround ~4 µs each."""
+        until the TPDOs are out: recording them would lengthen the turnaround."""
         self._record: Callable[[int, can.Message, float, int], None] = lambda *a: None
         _load_kernels(plant)
         self.rec.start()

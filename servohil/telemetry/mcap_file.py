@@ -10,7 +10,8 @@ files are read back by mcap's `make_reader` in the tests.  No message indexes: r
 use the chunk index (chunks are at most `FLUSH_PERIOD_S` of data).
 
 Message records can be packed elsewhere (`Messages`, e.g. in the recording process while
-its loop waits) and added to the open chunk whole (`add_records`).
+its loop waits) and added to the open chunk whole (`add_records`); messages whose
+payloads share a fixed layout can be packed by numpy in one go (`Block`).
 """
 
 from __future__ import annotations
@@ -42,9 +43,7 @@ from mcap.records import (
 
 MAGIC = b"\x89MCAP0\r\n"
 _MESSAGE = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log, publish
-_OP_MESSAGE = int(Opcode.MESSAGE)  # an int: struct packs an IntEnum at twice the cost
-
-
+_OP_MESSAGE = int(Opcode.MESSAGE)  # an int: struct packs an IntEnum slower
 _HEADER_DTYPE = [("opcode", "u1"), ("length", "<u8"), ("channel", "<u2"), ("sequence", "<u4"),
                  ("log_time", "<u8"), ("publish_time", "<u8")]  # _MESSAGE's fields
 
@@ -57,8 +56,8 @@ def _block_dtype(payload: np.dtype) -> np.dtype:
 
 class Block(NamedTuple):
     """Messages of one channel whose payloads share a fixed layout, each published at its
-    log time: packed by numpy at once (`Messages.add_block`), where one by one a batch of
-    a hundred costs a translating loop ~70 µs."""
+    log time: packed by numpy at once (`Messages.add_block`), not one struct call each
+    (a contour batch: a hundred messages in one piece of a loop's wait)."""
 
     channel: int
     log_times: np.ndarray
