@@ -461,3 +461,34 @@ def test_a_block_packs_the_bytes_of_its_messages_one_by_one():
         assert bytes(block.data) == bytes(one.data)
         assert (block.counts, block.n, block.t_start, block.t_end) == (
             one.counts, one.n, one.t_start, one.t_end)
+
+
+def test_messages_added_by_the_loop_come_after_the_items_put_before_them(tmp_path):
+    """`Recorder.add` (the emulator packs its own messages) keeps the order of the loop's
+    calls with `put` items, whatever `idle` had translated: sequence numbers are file
+    order, and a kick in between loses nothing."""
+    from servohil.telemetry import schemas
+    from servohil.telemetry.writer import Recorder
+
+    t = _Translator()
+    path = tmp_path / "added.mcap"
+    rec = Recorder(str(path), "servohil test", t.translate, encode_here=True)
+    cid = rec.channel("/controller/events", schemas.EVENT)
+    rec.start()
+    expected = []
+    for i in range(600):
+        rec.put((cid, 2 * i))  # an even n: one message each
+        expected.append(("e", str(2 * i)))
+        if i % 3 == 0:
+            rec.idle()
+        rec.add(cid, 5, schemas.EVENT.encode(2, "added", str(i)), 5)
+        expected.append(("added", str(i)))
+        if i % 50 == 0:
+            rec.kick()
+    stats = rec.close(None)
+    assert stats["dropped"] == 0 and stats["messages"] == len(expected), stats
+    with open(path, "rb") as f:
+        got = [(m.sequence, schemas.EVENT.decode(m.data))
+               for _, _, m in make_reader(f).iter_messages(log_time_order=False)]
+    assert [s for s, _ in got] == list(range(len(expected)))
+    assert [(d["name"], d["detail"]) for _, d in got] == expected
