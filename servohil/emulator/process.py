@@ -57,7 +57,7 @@ import numpy as np
 
 from servohil.plant.machine import Axis, Machine
 from servohil.protocol import echo_filter
-from servohil.protocol.bus import LOCKSTEP_SPIN_S, Poller, waiting_check
+from servohil.protocol.bus import LOCKSTEP_SPIN_S, Poller, waiting_check, waiting_frame
 from servohil.protocol.emcy import EmcyCode
 from servohil.protocol.frames import (
     NMT_COB_ID,
@@ -463,10 +463,8 @@ class Emulator:
     def _take_waiting(self) -> bool:
         """Handle a frame already waiting in the socket, if there is one (without blocking);
         whether one was there (an undecodable one counts)."""
-        if self._waiting is not None and not self._waiting():
-            return False
         try:
-            msg = self.bus.recv(0.0)
+            msg = waiting_frame(self.bus, self._waiting)
         except Exception:
             self.bad["undecodable"] += 1
             return True

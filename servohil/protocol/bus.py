@@ -332,7 +332,7 @@ def spin_recv(bus: can.BusABC, spin: float) -> can.Message | None:
     end = time.perf_counter() + spin
     ready = waiting_check(bus)
     while True:
-        msg = _waiting_frame(bus, ready)
+        msg = waiting_frame(bus, ready)
         if msg is not None or time.perf_counter() >= end:
             return msg
 
@@ -344,7 +344,7 @@ def waiting_check(bus: can.BusABC) -> Callable[[], bool] | None:
     return ready if callable(ready) else None
 
 
-def _waiting_frame(bus: can.BusABC, ready: Callable[[], bool] | None) -> can.Message | None:
+def waiting_frame(bus: can.BusABC, ready: Callable[[], bool] | None) -> can.Message | None:
     """A frame already waiting, without blocking (None: none); `ready` looks first."""
     return bus.recv(0.0) if ready is None or ready() else None
 
@@ -381,7 +381,7 @@ class Poller:
             end = time.perf_counter() + timeout
             ready = waiting_check(bus)
             while True:
-                msg = _waiting_frame(bus, ready)
+                msg = waiting_frame(bus, ready)
                 if msg is not None:
                     return msg
                 if time.perf_counter() >= end:

@@ -20,6 +20,7 @@ import functools
 import struct
 import zlib
 from collections import defaultdict
+from collections.abc import Iterable
 from typing import IO, NamedTuple
 
 import numpy as np
@@ -114,6 +115,20 @@ class Messages:
             self.t_start, self.t_end = min(self.t_start, t0), max(self.t_end, t1)
         self.n += n
 
+    def add_all(self, messages: Iterable[tuple[int, int, int, bytes] | Block],
+                sequence: int) -> int:
+        """Each (channel, log time, publish time, payload) or `Block` of ``messages``,
+        numbered from ``sequence``; the next number."""
+        for m in messages:
+            if isinstance(m, Block):
+                self.add_block(m, sequence)
+                sequence += len(m.log_times)
+                continue
+            channel, log_time, publish_time, data = m
+            self.add(channel, log_time, data, publish_time, sequence & 0xFFFFFFFF)
+            sequence += 1
+        return sequence
+
     def extend(self, other: Messages) -> None:
         """Append ``other``'s records after these."""
         self.data += other.data
@@ -178,8 +193,10 @@ class McapFile:
                     sequence: int = 0) -> None:
         self._chunk.add(channel, log_time, data, publish_time, sequence)
 
-    def add_block(self, block: Block, sequence: int) -> None:
-        self._chunk.add_block(block, sequence)
+    def add_all(self, messages: Iterable[tuple[int, int, int, bytes] | Block],
+                sequence: int) -> int:
+        """`Messages.add_all` into the open chunk."""
+        return self._chunk.add_all(messages, sequence)
 
     def add_records(self, messages: Messages) -> None:
         """Messages packed elsewhere, into the open chunk."""

@@ -280,17 +280,7 @@ class Recorder:
             self._cut()
             self._batch.append(item)
         else:
-            records = self._records
-            add, seq = records.add, self._sequence
-            for m in self._messages(item):
-                if isinstance(m, Block):
-                    records.add_block(m, seq)
-                    seq += len(m.log_times)
-                    continue
-                cid, log_time, publish_time, data = m
-                add(cid, log_time, data, publish_time, seq & 0xFFFFFFFF)
-                seq += 1
-            self._sequence = seq
+            self._sequence = self._records.add_all(self._messages(item), self._sequence)
 
     def _encode_rest(self) -> None:
         """Translate what `idle` has not reached yet."""
@@ -497,15 +487,7 @@ class Recorder:
             return {}
 
     def _add(self, item: tuple) -> None:
-        add = self._writer.add_message
-        for m in self._messages(item):
-            if isinstance(m, Block):
-                self._writer.add_block(m, self.written)
-                self.written += len(m.log_times)
-                continue
-            cid, log_time, publish_time, data = m
-            add(cid, log_time, data, publish_time, self.written & 0xFFFFFFFF)
-            self.written += 1
+        self.written = self._writer.add_all(self._messages(item), self.written)
 
     # --- end --------------------------------------------------------------------------------
 
