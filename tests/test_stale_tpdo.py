@@ -54,26 +54,37 @@ def test_a_sync_handled_late_gets_no_tpdo():
 
 
 def test_a_tpdo_that_arrived_before_the_sync_is_not_its_answer():
+    """In every try the stale TPDO is counted late and never taken; a try whose fresh
+    answers miss the 0.9-period wait (a starved host: the emulator runs in a thread of
+    this process) is repeated."""
     channel = f"stale-ctl-{uuid.uuid4()}"
     emu = _emulator(channel)
     port = MasterPort(can.Bus(interface="virtual", channel=channel), [1, 2])
     other = can.Bus(interface="virtual", channel=channel)
+    tries: list[dict[int, dict]] = []
     try:
         with running(emu):
             master.boot(port)
             drives = [inspection.inspect(port, n, a) for n, a in ((1, "x"), (2, "y"))]
             master.start(port, [1, 2])
             cyc = _Cycle(port, drives, TS, realtime=True)
-            cyc.t0 = time.perf_counter() - 1.0  # the SYNC is overdue: it goes out at once
             stale = drives[0].tpdo.encode({obj.STATUSWORD: 0x0237,
                                            obj.POSITION_ACTUAL: 123_456,
                                            obj.TORQUE_ACTUAL: 0})
-            other.send(stale)  # waiting in the master's queue when the SYNC goes out
-            time.sleep(0.01)
-            _, _, got = cyc.sync_and_collect()
+            for _ in range(20):
+                time.sleep(0.01)
+                port.drain()  # answers a starved try left behind
+                late = cyc.late_tpdo
+                cyc.t0 = time.perf_counter() - 1.0 - cyc.slot * TS  # overdue: out at once
+                other.send(stale)  # waiting in the master's queue when the SYNC goes out
+                time.sleep(0.01)
+                _, _, got = cyc.sync_and_collect()
+                assert cyc.late_tpdo == late + 1
+                assert 0 not in got or got[0][obj.POSITION_ACTUAL] != 123_456
+                tries.append(got)
+                if set(got) == {0, 1}:
+                    break
     finally:
         other.shutdown()
         port.bus.shutdown()
-    assert cyc.late_tpdo == 1
-    assert set(got) == {0, 1}  # both drives' fresh answers
-    assert got[0][obj.POSITION_ACTUAL] != 123_456
+    assert set(tries[-1]) == {0, 1}  # both drives' fresh answers
