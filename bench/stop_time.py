@@ -29,7 +29,8 @@ import time
 
 import benchdoc
 
-from servohil.protocol.bus import multicast_spec, open_bus
+from servohil.protocol.bus import open_bus
+from servohil.protocol.multicast import multicast_spec
 
 ENABLED_SYNCS = 500
 START_TIMEOUT_S = 120.0

@@ -43,7 +43,7 @@ def _session_env(name: str, value: str):
 @pytest.fixture(scope="session", autouse=True)
 def _log_root(tmp_path_factory):
     """Recordings of commands run by tests go under a temporary directory, not ./logs."""
-    from servohil.telemetry.common import LOG_ROOT_ENV
+    from servohil.telemetry.run_dir import LOG_ROOT_ENV
 
     yield from _session_env(LOG_ROOT_ENV, str(tmp_path_factory.mktemp("logs")))
 

@@ -20,7 +20,8 @@ import time
 import can
 import pytest
 
-from servohil.protocol.bus import multicast_spec, open_bus
+from servohil.protocol.bus import open_bus
+from servohil.protocol.multicast import multicast_spec
 
 pytestmark = [pytest.mark.subprocess, pytest.mark.slow]
 

@@ -33,7 +33,7 @@ def _top_modules(*args: str) -> set[str]:
 
 @pytest.mark.parametrize("args, absent", [
     (("--help",), HEAVY),
-    (("run", "--help"), ("scipy", "numba", "rerun", "matplotlib")),
+    (("run", "--help"), HEAVY),
     (("simulate", "--help"), ("can", "rerun", "mcap", "matplotlib")),
     (("simulate", "--duration", "0.05", "--json"), ("can", "rerun", "mcap", "matplotlib")),
 ])
@@ -41,6 +41,31 @@ def test_a_subcommand_loads_only_what_it_needs(args, absent):
     loaded = _top_modules(*args)
     assert "servohil" in loaded
     assert not loaded & set(absent), sorted(loaded & set(absent))
+
+
+_SPAWN_PROBE = """
+import json, runpy, subprocess, sys
+sys.argv = ["servohil", "run", "--clock", "lockstep", "--duration", "1", "--no-record"]
+class Spawned(BaseException): pass
+def popen(*args, **kwargs):
+    print(json.dumps(sorted(sys.modules)), file=sys.stderr)
+    raise Spawned
+subprocess.Popen = popen
+try:
+    runpy.run_module("servohil", run_name="__main__")
+except Spawned:
+    pass
+"""
+
+
+def test_run_starts_its_children_before_it_loads_anything_heavy():
+    """The children's start (imports, numba, the design) is most of a run's start-up: the
+    supervisor starts them first and checks the inputs while they load."""
+    r = subprocess.run([sys.executable, "-c", _SPAWN_PROBE], capture_output=True, text=True,
+                       timeout=300)
+    loaded = {m.partition(".")[0] for m in json.loads(r.stderr.strip().splitlines()[-1])}
+    assert "servohil" in loaded
+    assert not loaded & set(HEAVY), sorted(loaded & set(HEAVY))
 
 
 def test_simulate_loads_no_scipy_linalg_with_a_cached_design():

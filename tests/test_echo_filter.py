@@ -14,8 +14,9 @@ from servohil.emulator.clock import make_clock
 from servohil.emulator.process import Emulator, running
 from servohil.plant import machine
 from servohil.protocol import echo_filter
-from servohil.protocol.bus import multicast_spec, open_bus
+from servohil.protocol.bus import open_bus
 from servohil.protocol.frames import NmtCommand, encode_nmt, encode_sdo_request, encode_sync
+from servohil.protocol.multicast import multicast_spec
 
 RECV_S = 0.3  # how long a frame that should arrive may take; an absent one costs this wait
 OWN = {0x000, 0x080, 0x201, 0x202, 0x601, 0x77F}

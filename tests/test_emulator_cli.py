@@ -20,9 +20,10 @@ from support.emulator import rpdo, tpdo_fields
 
 from servohil import realtime
 from servohil.protocol import objects as obj
-from servohil.protocol.bus import multicast_spec, open_bus
+from servohil.protocol.bus import open_bus
 from servohil.protocol.cia402 import State, state_from_statusword
 from servohil.protocol.frames import NmtCommand, encode_nmt, encode_sdo_request, encode_sync
+from servohil.protocol.multicast import multicast_spec
 
 pytestmark = pytest.mark.subprocess
 

@@ -19,7 +19,8 @@ import time
 import numpy as np
 import pytest
 
-from servohil.protocol.bus import multicast_spec, open_bus
+from servohil.protocol.bus import open_bus
+from servohil.protocol.multicast import multicast_spec
 from servohil.telemetry import reader
 from servohil.telemetry.writer import KICK_PERIOD_S
 

@@ -10,11 +10,11 @@ import sys
 import numpy as np
 import pytest
 
-from servohil.commands import progress
+from servohil.commands.board import Board, Publisher, Tally, status_line
 from servohil.controller.cyclic import Record
 
 
-def _filled_record(board: progress.Board, n: int, k: int) -> Record:
+def _filled_record(board: Board, n: int, k: int) -> Record:
     """A Record on the board whose first k cycles ran: cycle i's error is i counts on x and
     -2i on y; cycle 3 bridged on y; cycle 5 sent 0.8 ms late."""
     rec = Record(n=n, axes=("x", "y"), alloc=board.array)
@@ -32,14 +32,14 @@ def _filled_record(board: progress.Board, n: int, k: int) -> Record:
 
 def test_the_loops_record_lives_on_the_board_and_a_reader_tallies_it(tmp_path):
     path = str(tmp_path / "run.board")
-    board = progress.Board.create(path, 100, 2, 1e-3, realtime=True)
-    assert progress.Board.attach(str(tmp_path / "none")) is None
-    reader = progress.Board.attach(path)
+    board = Board.create(path, 100, 2, 1e-3, realtime=True)
+    assert Board.attach(str(tmp_path / "none")) is None
+    reader = Board.attach(path)
     assert reader is not None and reader.phase == "starting"
     board.set_phase("booting drives")
     assert reader.phase == "booting drives"
     _filled_record(board, 100, 11)
-    tally = progress.Tally(reader).update()
+    tally = Tally(reader).update()
     assert tally.cycles == 10  # the latest cycle may be half written: not yet
     e = np.arange(10.0)
     assert math.isclose(tally.rms_counts()[0], math.sqrt(np.mean(e**2)))
@@ -48,7 +48,7 @@ def test_the_loops_record_lives_on_the_board_and_a_reader_tallies_it(tmp_path):
     assert tally.missed == 2  # the bridged cycle and the late SYNC
     assert math.isclose(tally.worst_period_error_s, 0.8e-3, rel_tol=1e-6)
     board.set_phase("enabling drives")
-    line = progress.status_line(reader, tally, ("x", "y"))
+    line = status_line(reader, tally, ("x", "y"))
     assert line.startswith("running   0.0 / 0.1 s · RMS x 5 counts (0.04 µm), y 11 counts ")
     assert "missed 2 (20.00 %)" in line
     board.close(remove=True)
@@ -56,7 +56,7 @@ def test_the_loops_record_lives_on_the_board_and_a_reader_tallies_it(tmp_path):
 
 
 def test_an_inert_publisher_still_knows_the_phase():
-    pub = progress.Publisher(None, 10, ("x",), 1e-3, realtime=False)
+    pub = Publisher(None, 10, ("x",), 1e-3, realtime=False)
     assert pub.board is None
     rec = Record(n=10, axes=("x",), alloc=pub.alloc)
     pub.phase("enabling drives")
@@ -76,7 +76,8 @@ def test_nothing_is_drawn_where_nobody_watches():
             "    note('half')\n"
             "with progress.ticker(3, 'steps') as tick:\n"
             "    for _ in range(3): tick()\n"
-            "w = progress.Watch(); w.poll(None, 'x'); w.close()\n"
+            "from servohil.commands.board import Watch\n"
+            "w = Watch(); w.poll(None, 'x'); w.close()\n"
             "print('ok')\n")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr

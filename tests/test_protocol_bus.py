@@ -8,14 +8,8 @@ import can
 import pytest
 
 from servohil.errors import ServohilError
-from servohil.protocol.bus import (
-    DEFAULT_BUS_SPEC,
-    is_host_local_group,
-    multicast_spec,
-    open_bus,
-    parse_bus_spec,
-    run_channel,
-)
+from servohil.protocol.bus import DEFAULT_BUS_SPEC, open_bus, parse_bus_spec
+from servohil.protocol.multicast import is_host_local_group, multicast_spec, run_channel
 
 needs_msgpack = pytest.mark.skipif(
     importlib.util.find_spec("msgpack") is None,

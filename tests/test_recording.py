@@ -17,7 +17,8 @@ from mcap.reader import make_reader
 from mcap_ros1.decoder import DecoderFactory
 from support.cli import servohil
 
-from servohil.protocol.bus import multicast_spec, open_bus
+from servohil.protocol.bus import open_bus
+from servohil.protocol.multicast import multicast_spec
 from servohil.telemetry import reader
 
 pytestmark = pytest.mark.subprocess

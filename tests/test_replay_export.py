@@ -15,7 +15,8 @@ from mcap.reader import make_reader
 from rerun.chunk import RrdReader
 from support.cli import servohil
 
-from servohil.protocol.bus import multicast_spec, open_bus
+from servohil.protocol.bus import open_bus
+from servohil.protocol.multicast import multicast_spec
 from servohil.telemetry import reader
 from servohil.telemetry.export import frames
 

@@ -20,7 +20,8 @@ import time
 
 import pytest
 
-from servohil.protocol.bus import multicast_spec, open_bus
+from servohil.protocol.bus import open_bus
+from servohil.protocol.multicast import multicast_spec
 from servohil.telemetry import reader
 
 pytestmark = [pytest.mark.subprocess, pytest.mark.slow]
@@ -179,3 +180,20 @@ def test_ctrl_c_while_stopping_lets_the_stop_finish(tmp_path):
     assert s["timing"]["cycles"] == 1000
     _drives_stopped(s)
     assert reader.read(tmp_path / "controller.mcap").finished
+
+
+def test_a_run_its_check_refuses_leaves_no_process_and_no_log(tmp_path):
+    """The children start before the inputs are checked; a check that fails stops both
+    (the controller never reached the bus) and removes what they had made."""
+    spec = multicast_spec(f"test-refused-{os.getpid()}-{next(_runs)}")
+    log_dir = tmp_path / "run"
+    r = subprocess.run([sys.executable, "-m", "servohil", "run", "--bus", spec, "--clock",
+                        "lockstep", "--duration", "1", "--log-dir", str(log_dir),
+                        "--reference", "nowhere"], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines() == [
+        "servohil: error: unknown reference 'nowhere' (expected paper1, paper2, circle or a "
+        "CSV file)"]
+    assert not log_dir.exists()
+    _no_process_left(spec)

@@ -19,7 +19,8 @@ from can.interfaces.udp_multicast import UdpMulticastBus
 from can.interfaces.udp_multicast.utils import pack_message, unpack_message
 
 from servohil.protocol import udp_wire
-from servohil.protocol.bus import multicast_spec, open_bus, resolve
+from servohil.protocol.bus import open_bus, resolve
+from servohil.protocol.multicast import multicast_spec
 
 SLOTS = ("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame",
          "is_error_frame", "channel", "dlc", "data", "is_fd", "is_rx", "bitrate_switch",

@@ -7,6 +7,7 @@ commands that measure accept ``--json`` and then print one JSON object on stdout
 from __future__ import annotations
 
 import argparse
+import gc
 import importlib
 import json
 import sys
@@ -306,9 +307,18 @@ COMMANDS = {"simulate": _cmd_simulate, "paper": _cmd_paper, "emulate": _cmd_emul
             "sweep": _cmd_sweep}
 
 
+LOOP_COMMANDS = ("emulate", "control")
+"""Their processes run a 1 kHz loop, which runs without the garbage collector; they go
+without it from the start: their start-up makes little cyclic garbage (a collection at
+its end frees about 1 % of the objects), while the collections during its imports take
+a tenth of it."""
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     threadlimit.limit_environment()  # before any subcommand loads numpy
     argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] and argv[0] in LOOP_COMMANDS:
+        gc.disable()
     try:
         args = _build_parser(argv).parse_args(argv)
         options.apply_cache_option(args)

@@ -40,7 +40,7 @@ import numpy as np
 
 from servohil import threadlimit
 from servohil.argtypes import positive_float, positive_int
-from servohil.commands import options, progress
+from servohil.commands import board, options
 from servohil.commands.summary import summary_text
 from servohil.controller import configuration, cyclic, inspection, master, references
 from servohil.controller.busio import MasterPort
@@ -239,7 +239,7 @@ def _main(args: argparse.Namespace, signals: _Signals) -> int:
                              quantize=args.quantize, discretisation=args.dob_discretisation)
                 for name in names]
     n = round(args.duration / TS)
-    shown = progress.Publisher(args.progress, n, names, TS, args.clock == "realtime")
+    shown = board.Publisher(args.progress, n, names, TS, args.clock == "realtime")
     signals.phase = shown.current
     try:
         return _run(args, signals, model, reference, names, settings, n, shown)
@@ -249,7 +249,7 @@ def _main(args: argparse.Namespace, signals: _Signals) -> int:
 
 def _run(args: argparse.Namespace, signals: _Signals, model: machine.Machine,
          reference: references.Reference, names: list[str], settings: list[Settings], n: int,
-         shown: progress.Publisher) -> int:
+         shown: board.Publisher) -> int:
     # a run designs its laws before it opens the bus (drives booted and configured wait
     # for nothing); the dry run and --configure-only need none
     if not (args.dry_run or args.configure_only):
@@ -339,7 +339,7 @@ class Session:
 
     def __init__(self, args: argparse.Namespace, signals: _Signals, model: machine.Machine,
                  names: list[str], reference: references.Reference, n: int,
-                 shown: progress.Publisher) -> None:
+                 shown: board.Publisher) -> None:
         self.args, self.signals, self.model, self.names = args, signals, model, names
         self.reference, self.n, self.shown = reference, n, shown
         self.log: SessionRecorder | None = None
@@ -510,16 +510,17 @@ class Session:
 
 def _laws(model: machine.Machine, names: list[str], settings: list[Settings],
           reference: references.Reference, n: int) -> list[AxisLaw]:
-    """Each axis' control law, designed, planned and compiled; then the heap collected and
-    frozen, since a full collection can take longer than the drives' heartbeat timeout:
-    this runs before the bus is opened."""
+    """Each axis' control law, designed, planned and compiled; then the heap frozen, out
+    of the collector's way, since a full collection can take longer than the drives'
+    heartbeat timeout: this runs before the bus is opened.  Frozen, not collected first:
+    the process has run without the collector since it started (`cli.LOOP_COMMANDS`),
+    and its start-up leaves little cyclic garbage."""
     laws = [AxisLaw(model.axis(name), s) for name, s in zip(names, settings, strict=True)]
     pos, vel = reference.at(AxisLaw.frame_times(n, 1))
     for name, law in zip(names, laws, strict=True):
         col = AXIS_NAMES.index(name)
         law.plan(pos[:, col], vel[:, col])
         law.warm_up()
-    gc.collect()
     gc.freeze()
     return laws
 
@@ -679,15 +680,15 @@ def _open_log(args, model, names, reference, n):
     """The controller's recorder, or None with --no-record."""
     if args.no_record:
         return None
-    from servohil.telemetry import common
+    from servohil.telemetry import common, run_dir
     from servohil.telemetry.controller_log import ControllerLog
 
-    run_id = args.run_id or common.new_run_id()
-    directory = common.run_directory(args.log_dir, run_id)
+    run_id = args.run_id or run_dir.new_run_id()
+    directory = run_dir.run_directory(args.log_dir, run_id)
     cols = [AXIS_NAMES.index(a) for a in names]
     ref = reference.at(np.arange(n) * TS)[0][:, cols]
     tb = common.TimeBase(args.clock == "lockstep", TS, args.run_start_ns)
-    return ControllerLog(os.path.join(directory, common.CONTROLLER_FILE), run_id, args, model,
+    return ControllerLog(os.path.join(directory, run_dir.CONTROLLER_FILE), run_id, args, model,
                          names, ref, tb)
 
 

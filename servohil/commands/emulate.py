@@ -91,14 +91,14 @@ def _open_log(args: argparse.Namespace, plant: Machine) -> EmulatorLog | None:
     import os
     import time
 
-    from servohil.telemetry import common
+    from servohil.telemetry import common, run_dir
     from servohil.telemetry.emulator_log import EmulatorLog
 
-    run_id = args.run_id or common.new_run_id()
-    directory = common.run_directory(args.log_dir, run_id)
+    run_id = args.run_id or run_dir.new_run_id()
+    directory = run_dir.run_directory(args.log_dir, run_id)
     tb = common.TimeBase(args.clock == "lockstep", args.period, args.run_start_ns,
                          clock=time.monotonic)
-    return EmulatorLog(os.path.join(directory, common.EMULATOR_FILE), run_id, args, plant, tb)
+    return EmulatorLog(os.path.join(directory, run_dir.EMULATOR_FILE), run_id, args, plant, tb)
 
 
 def _tell_when_started(emulator: Emulator, fd: int) -> None:
@@ -139,8 +139,7 @@ def main(args: argparse.Namespace) -> int:
                     for sig in (signal.SIGTERM, signal.SIGINT)}
         if args.ready_fd is not None:
             _tell_when_started(emulator, args.ready_fd)
-        gc.collect()
-        gc.freeze()  # start-up objects out of the collector's way: shorter pauses
+        gc.freeze()  # start-up objects out of the collector's way (`cli.LOOP_COMMANDS`)
         # and no collection in the loop at all: it makes no cyclic garbage (a full
         # collection after a 10 s recorded run found 0 objects), while the collector's
         # runs every ~512 SYNCs delayed TPDOs into missed cycles

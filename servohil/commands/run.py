@@ -7,7 +7,11 @@ controller's figures (the same fields as `simulate`, plus timing) and the frame 
 both sides, with the frames one side sent that the other never received.
 
 Everything the children would refuse (references, machine files, faults, the bus spec and
-whether the bus opens) is checked here first, before either starts.
+whether the bus opens) is checked here, before either touches the bus: both are started
+first, so that their imports (most of a run's start) overlap the check, and the
+controller begins only once the check has passed and the emulator's drives listen.  A
+check that fails stops them both and leaves nothing behind.  This module imports little
+at the top, for the same reason.
 
 Signals: the emulator runs in a session of its own, so the terminal's Ctrl-C reaches only
 this supervisor and the controller (which shares our process group); a SIGINT or SIGTERM
@@ -27,6 +31,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -34,13 +39,19 @@ from types import FrameType
 from typing import TYPE_CHECKING
 
 from servohil.argtypes import positive_int
-from servohil.commands import options, progress
-from servohil.commands.summary import run_text, shown_dir
+from servohil.commands import options
 from servohil.errors import ServohilError
-from servohil.protocol.bus import multicast_spec, open_bus, resolve
-from servohil.telemetry.common import CONTROLLER_FILE, EMULATOR_FILE, LOG_ROOT_ENV, new_run_id
+from servohil.protocol.multicast import multicast_spec
+from servohil.telemetry.run_dir import (
+    CONTROLLER_FILE,
+    EMULATOR_FILE,
+    board_path,
+    default_directory,
+    new_run_id,
+)
 
 if TYPE_CHECKING:
+    from servohil.commands.board import Watch
     from servohil.telemetry.rerun_view import View
 
 EMULATOR_STOP_TIMEOUT_S = 10.0
@@ -91,21 +102,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON summary object")
 
 
+def _check_options(args: argparse.Namespace) -> None:
+    """What the options alone tell, before anything starts."""
+    if not args.duration > 0:
+        raise ServohilError(f"--duration must be > 0, got {args.duration}")
+    if (args.rerun or args.rerun_connect or args.rerun_save) and args.no_record:
+        raise ServohilError("--rerun needs the recording: drop --no-record")
+
+
 def _check_inputs(args: argparse.Namespace) -> None:
     """Fail fast, in this process, on what the children would reject."""
     from servohil.controller import references
     from servohil.emulator import faults
     from servohil.emulator.dictionary import dictionaries
     from servohil.plant import machine
+    from servohil.protocol.bus import open_bus, resolve
 
-    if not args.duration > 0:
-        raise ServohilError(f"--duration must be > 0, got {args.duration}")
     dictionaries(machine.load(args.plant), args.eds)
     machine.load(args.model)
     references.get(args.reference)
     faults.parse(args.fault)
-    if (args.rerun or args.rerun_connect or args.rerun_save) and args.no_record:
-        raise ServohilError("--rerun needs the recording: drop --no-record")
     if args.bus is not None:  # the spec's keys, then whether it opens at all
         resolve(args.bus)
         open_bus(args.bus).shutdown()
@@ -130,8 +146,8 @@ class Plan:
 def plan(args: argparse.Namespace) -> Plan:
     run_id = new_run_id()
     log_dir = None if args.no_record else os.path.abspath(
-        args.log_dir or os.path.join(os.environ.get(LOG_ROOT_ENV, "logs"), run_id))
-    p = Plan(run_id, args.bus or multicast_spec(run_id), log_dir, progress.board_path(run_id))
+        args.log_dir or default_directory(run_id))
+    p = Plan(run_id, args.bus or multicast_spec(run_id), log_dir, board_path(run_id))
     log_args = ["--no-record"] if log_dir is None else [
         "--log-dir", log_dir, "--run-id", run_id, "--run-start-ns", str(time.time_ns())]
     py = [sys.executable, "-m", "servohil"]
@@ -218,37 +234,95 @@ def _feed(live: View, log_dir: str) -> None:
         live.send(reader.read(path), reader.read(emu) if os.path.exists(emu) else None)
 
 
-def supervise(args: argparse.Namespace, p: Plan, signals: _Signals,
-              watch: progress.Watch) -> Outcome:
-    """Start both children, wait for the controller, then stop the emulator."""
-    out = Outcome()
-    live = _live_feed(args, p)
-    # the emulator writes a line on the pipe once its drives listen; the controller,
-    # started at once (its imports and design overlap the emulator's start), waits for
-    # it before its first NMT reset, so that every run starts alike (lockstep logs repeat)
+@dataclass
+class Children:
+    """The two processes of a run, and the pipes between them.
+
+    The emulator writes a line on its pipe once its drives listen; the controller,
+    started at once (its imports and design overlap the emulator's start and this
+    supervisor's check), waits for a line on its own before its first NMT reset, so
+    that every run starts alike (lockstep logs repeat).  `release` passes the
+    emulator's line on once the inputs are checked (the end of file too, where the
+    emulator died first)."""
+
+    emulator: subprocess.Popen[str]
+    controller: subprocess.Popen[str] | None
+    ready: int  # read end of the emulator's pipe
+    gate: int  # write end of the controller's
+
+    def release(self) -> None:
+        threading.Thread(target=_pass_on, args=(self.ready, self.gate), daemon=True,
+                         name="servohil-run-gate").start()
+
+    def stop(self) -> None:
+        """Both stopped (SIGTERM, then SIGKILL) before the controller was released: it
+        has touched nothing, and each leaves its recording closed."""
+        for child in (self.controller, self.emulator):
+            if child is not None and child.poll() is None:
+                child.terminate()
+        for child in (self.controller, self.emulator):
+            if child is not None:
+                try:
+                    child.communicate(timeout=EMULATOR_STOP_TIMEOUT_S)
+                except subprocess.TimeoutExpired:
+                    child.kill()
+                    child.communicate()
+        for fd in (self.ready, self.gate):
+            with contextlib.suppress(OSError):
+                os.close(fd)
+
+
+def _pass_on(ready: int, gate: int) -> None:
+    try:
+        line = os.read(ready, 64)  # a line, or b"" at the end of file
+        if line:
+            with contextlib.suppress(OSError):  # the controller is gone already
+                os.write(gate, line)
+    finally:
+        os.close(ready)
+        os.close(gate)
+
+
+def start(p: Plan, signals: _Signals) -> Children:
+    """The emulator, then the controller (unless a signal came first)."""
     ready_r, ready_w = os.pipe()
+    gate_r, gate_w = os.pipe()
     try:
         emulator = subprocess.Popen([*p.emulator, "--ready-fd", str(ready_w)],
                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                     stdin=subprocess.DEVNULL, text=True,
                                     start_new_session=True, pass_fds=(ready_w,))
     except BaseException:
-        os.close(ready_r)
+        for fd in (ready_r, gate_r, gate_w):
+            os.close(fd)
         raise
     finally:
         os.close(ready_w)
-    controller = None
+    children = Children(emulator, None, ready_r, gate_w)
     try:
-        try:
-            if signals.first is None:
-                controller = subprocess.Popen([*p.controller, "--wait-fd", str(ready_r)],
-                                              stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                              stdin=subprocess.DEVNULL, text=True,
-                                              pass_fds=(ready_r,))
-        finally:
-            os.close(ready_r)
+        if signals.first is None:
+            children.controller = subprocess.Popen(
+                [*p.controller, "--wait-fd", str(gate_r)], stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True,
+                pass_fds=(gate_r,))
+            signals.controller = children.controller
+    except BaseException:
+        children.stop()
+        raise
+    finally:
+        os.close(gate_r)
+    return children
+
+
+def supervise(args: argparse.Namespace, p: Plan, children: Children, signals: _Signals,
+              watch: Watch) -> Outcome:
+    """Release the controller, wait for it, then stop the emulator."""
+    out = Outcome()
+    emulator, controller = children.emulator, children.controller
+    try:
+        children.release()
+        live = _live_feed(args, p)
         if controller is not None:
-            signals.controller = controller
             out.controller = _wait(controller, emulator, live, p, watch, out)
         watch.poll(None, "stopping the emulator…")
         if emulator.poll() is None:
@@ -274,7 +348,7 @@ def supervise(args: argparse.Namespace, p: Plan, signals: _Signals,
 
 
 def _wait(controller: subprocess.Popen[str], emulator: subprocess.Popen[str], live: View | None,
-          p: Plan, watch: progress.Watch,
+          p: Plan, watch: Watch,
           out: Outcome) -> tuple[int | None, str, str]:
     """The controller's (exit code, stdout, stderr) once it exits; meanwhile the display,
     the live feed, and a look at the emulator: if it dies, the controller is stopped."""
@@ -402,27 +476,40 @@ def interrupted_line(name: str, s: dict | None, phase: str | None, elapsed: floa
     if s is None or log_dir is None:
         log = "nothing recorded" if log_dir is not None else "not recorded"
     else:
+        from servohil.commands.summary import shown_dir
+
         log = f"log at {shown_dir(log_dir)}"
     return f"interrupted by {name} {when}; {drives}; {log}"
 
 
 def main(args: argparse.Namespace) -> int:
     t0 = time.monotonic()
-    watch = progress.Watch()
-    signals = _Signals(watch.phase)
+    watch: Watch | None = None
+    signals = _Signals(lambda: None if watch is None else watch.phase())
     p: Plan | None = None
     out = Outcome()
     existed = False
     try:
-        watch.poll(None, "checking the inputs…")
-        _check_inputs(args)
+        _check_options(args)
         p = plan(args)
         existed = p.log_dir is not None and os.path.exists(p.log_dir)
-        if signals.first is None:
+        children = start(p, signals) if signals.first is None else None
+        if children is not None:
+            try:
+                from servohil.commands import board
+
+                watch = board.Watch()
+                watch.poll(None, "checking the inputs…")
+                _check_inputs(args)
+            except BaseException:
+                children.stop()
+                _forget(p.log_dir, existed)
+                raise
             watch.poll(None, "starting the emulator and the controller…")
-            out = supervise(args, p, signals, watch)
+            out = supervise(args, p, children, signals, watch)
     finally:
-        watch.close()
+        if watch is not None:
+            watch.close()
         signals.restore()
         if p is not None:
             with contextlib.suppress(OSError):
@@ -454,6 +541,8 @@ def _report(args: argparse.Namespace, p: Plan | None, out: Outcome, existed: boo
     s = merge(s, _json(out.emulator[1]) or {}, p)
     _print(args, s)
     if code:
+        from servohil.commands.summary import shown_dir
+
         where = f"; log at {shown_dir(p.log_dir)}" if p.log_dir else ""
         print(f"servohil run: stopped early: {s.get('stop_reason')}{where}", file=sys.stderr)
     return code or 0
@@ -463,4 +552,6 @@ def _print(args: argparse.Namespace, s: dict) -> None:
     if args.json:
         print(json.dumps(s, sort_keys=True))
         return
+    from servohil.commands.summary import run_text
+
     print(run_text(s))

@@ -12,7 +12,8 @@ import ipaddress
 import os
 
 from servohil.errors import ServohilError
-from servohil.protocol.bus import MULTICAST_GROUP_PREFIX, parse_bus_spec
+from servohil.protocol.bus import parse_bus_spec
+from servohil.protocol.multicast import MULTICAST_GROUP_PREFIX
 
 FRAME_NAMES = {"sync": "SYNC", "rpdo1": "RPDO1", "tpdo1": "TPDO1", "nmt": "NMT",
                "sdo_rx": "SDO request", "sdo_tx": "SDO response", "emcy": "EMCY",

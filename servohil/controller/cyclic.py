@@ -418,7 +418,7 @@ class Loop:
         rec, port = self.rec, self.port
         if self.realtime:
             realtime_sched.fifo()
-        gc.disable()  # the caller has collected and frozen the heap before arming any watchdog
+        gc.disable()  # the caller has frozen the heap before arming any watchdog
         self.cyc = cyc = _Cycle(port, self.drives, self.ts, self.realtime, self.log)
         try:
             rec.stop_reason = _enable(cyc, self.enable_timeout, rec.enabled,

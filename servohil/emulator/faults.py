@@ -39,10 +39,12 @@ from __future__ import annotations
 import functools
 import random
 from dataclasses import dataclass
-
-import can
+from typing import TYPE_CHECKING
 
 from servohil.errors import ServohilError
+
+if TYPE_CHECKING:
+    import can
 
 KEYS = ("loss", "burst", "duplicate", "corrupt", "sync_loss", "reset", "fault", "latency",
         "reorder", "seed")
@@ -102,6 +104,8 @@ class FaultPlan:
         """A malformed frame to send after ``tpdo``, or None."""
         if not self.corrupt or self.rng.random() >= self.corrupt:
             return None
+        import can  # here: `servohil run` checks the faults asked for before python-can loads
+
         kind = self.rng.randrange(3)
         if kind == 0:  # the TPDO's COB-ID with a length its mapping cannot have
             return can.Message(arbitration_id=tpdo.arbitration_id, is_extended_id=False,

@@ -14,9 +14,7 @@ A spec's options are checked against the interface's own constructor (`known_opt
 from python-can's source) before anything opens: a misspelt key is refused by name, with the
 keys the interface takes, instead of being swallowed by python-can's ``**kwargs``.
 
-Concurrent runs must not share a group and port: `run_channel` picks one per run, and
-`multicast_spec` turns it into a spec. Linux delivers a multicast datagram to every socket
-bound to its port whatever group that socket joined, so the port matters as much as the group.
+The groups and ports themselves, and each run's own, are `multicast`'s.
 """
 
 from __future__ import annotations
@@ -25,12 +23,8 @@ import ast
 import difflib
 import errno
 import functools
-import hashlib
 import importlib.util
-import ipaddress
 import os
-import secrets
-import socket
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -43,14 +37,14 @@ except ImportError:  # not on Windows
 import can
 
 from servohil.errors import ServohilError
+from servohil.protocol.multicast import (
+    DEFAULT_MULTICAST_GROUP,
+    DEFAULT_MULTICAST_PORT,
+    is_host_local_group,
+)
 from servohil.protocol.udp_wire import LeanUdpMulticastBus
 
 DEFAULT_BUS_SPEC = "udp_multicast"
-DEFAULT_MULTICAST_GROUP = "ff11:7368:696c:6275:733a:6361:6e00:1"
-"""Interface-local (scope 1), transient (flag 1) group used when the spec names none."""
-DEFAULT_MULTICAST_PORT = 43113
-MULTICAST_GROUP_PREFIX = 0xFF11_7368_696C  # ff11:7368:696c ("shil"), then 80 bits per run
-PORT_RANGE = (20000, 60000)
 SERVOHIL_OPTIONS = frozenset({"bitrate"})
 """Spec keys servohil reads itself (the bus load is computed at ``bitrate``), accepted for
 every interface; python-can passes them on or ignores them."""
@@ -94,37 +88,6 @@ def parse_bus_spec(spec: str) -> tuple[str, str | None, dict[str, int | float | 
             raise ServohilError(f"bus spec {spec!r}: malformed option {pair!r} (want key=value)")
         options[key] = parse_value(value)
     return interface, channel.strip() or None, options
-
-
-def is_host_local_group(group: str) -> bool:
-    """Whether `group` is an IPv6 multicast address of interface-local scope (ffx1::/16)."""
-    try:
-        address = ipaddress.IPv6Address(group)
-    except ValueError:
-        return False
-    return address.is_multicast and (int(address) >> 112) & 0xF == 1
-
-
-def run_channel(run_id: str | None = None) -> tuple[str, int]:
-    """A (group, port) for one run: derived from `run_id`, or random with a free port.
-
-    Both halves differ between runs so that concurrent runs never hear each other.
-    """
-    if run_id is None:
-        suffix = secrets.randbits(80)
-        port = _free_udp_port()
-    else:
-        digest = int.from_bytes(hashlib.sha256(run_id.encode()).digest()[:12], "big")
-        suffix = digest >> 16
-        port = PORT_RANGE[0] + digest % (PORT_RANGE[1] - PORT_RANGE[0])
-    group = str(ipaddress.IPv6Address(MULTICAST_GROUP_PREFIX << 80 | suffix))
-    return group, port
-
-
-def multicast_spec(run_id: str | None = None) -> str:
-    """A `udp_multicast` spec on this run's own group and port (see `run_channel`)."""
-    group, port = run_channel(run_id)
-    return f"udp_multicast:{group},port={port}"
 
 
 def resolve(spec: str | None = DEFAULT_BUS_SPEC) -> dict[str, object]:
@@ -302,13 +265,6 @@ def _is_super_init(f: ast.expr) -> bool:
     return (isinstance(f, ast.Attribute) and f.attr == "__init__"
             and isinstance(f.value, ast.Call) and isinstance(f.value.func, ast.Name)
             and f.value.func.id == "super")
-
-
-def _free_udp_port() -> int:
-    """A UDP port nobody on this host has bound just now (the OS picks it)."""
-    with socket.socket(socket.AF_INET6, socket.SOCK_DGRAM) as probe:
-        probe.bind(("::1", 0))
-        return int(probe.getsockname()[1])
 
 
 LOCKSTEP_SPIN_S = 2e-4

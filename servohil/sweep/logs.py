@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from servohil.sweep import engine
-from servohil.telemetry.common import CONTROLLER_FILE
+from servohil.telemetry.run_dir import CONTROLLER_FILE
 
 
 @dataclass(frozen=True)

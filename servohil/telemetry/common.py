@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import secrets
 import sys
 import time
 from collections.abc import Callable
@@ -26,22 +25,7 @@ if TYPE_CHECKING:
     from servohil.plant.machine import Machine
     from servohil.telemetry.writer import Recorder, Translate
 
-LOG_ROOT_ENV = "SERVOHIL_LOG_ROOT"
-"""Where `logs/` is (default: ./logs); tests point it at a temporary directory."""
-CONTROLLER_FILE = "controller.mcap"
-EMULATOR_FILE = "emulator.mcap"
 _PACKAGES = ("servohil", "numpy", "scipy", "numba", "python-can", "mcap", "rerun-sdk")
-
-
-def new_run_id() -> str:
-    return time.strftime("%Y%m%d-%H%M%S-") + secrets.token_hex(3)
-
-
-def run_directory(log_dir: str | None, run_id: str) -> str:
-    """``log_dir``, or logs/<run-id>/ under $SERVOHIL_LOG_ROOT (default ./logs); created."""
-    path = log_dir or os.path.join(os.environ.get(LOG_ROOT_ENV, "logs"), run_id)
-    os.makedirs(path, exist_ok=True)
-    return path
 
 
 class TimeBase:

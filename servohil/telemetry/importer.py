@@ -54,13 +54,9 @@ from servohil.protocol import cia402, frames, od, pdo, scaling
 from servohil.protocol import objects as obj
 from servohil.protocol.frames import FrameError
 from servohil.telemetry import schemas
-from servohil.telemetry.common import (
-    CONTROLLER_FILE,
-    machine_metadata,
-    message_payload,
-    versions,
-)
+from servohil.telemetry.common import machine_metadata, message_payload, versions
 from servohil.telemetry.mcap_file import McapFile
+from servohil.telemetry.run_dir import CONTROLLER_FILE
 
 SDO_UPLOAD_EXPEDITED = {0x4F: 1, 0x4B: 2, 0x47: 3, 0x43: 4}  # command byte: data bytes
 MASTER_SENDS = (frames.NMT_COB_ID, frames.SYNC_COB_ID)

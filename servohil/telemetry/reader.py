@@ -38,8 +38,8 @@ from mcap.stream_reader import StreamReader
 from servohil.errors import ServohilError
 from servohil.numba_start import njit
 from servohil.telemetry import schemas as our
-from servohil.telemetry.common import CONTROLLER_FILE, EMULATOR_FILE
 from servohil.telemetry.mcap_file import MAGIC
+from servohil.telemetry.run_dir import CONTROLLER_FILE, EMULATOR_FILE
 from servohil.telemetry.schemas import MsgSchema, parse
 
 OP_SCHEMA, OP_CHANNEL, OP_MESSAGE = 0x03, 0x04, 0x05
