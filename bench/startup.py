@@ -7,8 +7,12 @@ a run filled it.  Each figure is the median of ``--repeat`` runs and also a rati
 ``python -c "import numpy, scipy.linalg"`` timed in the same run, so that loads and
 machines compare.  The numba kernels' first-run compile is ``simulate --duration 1`` with
 ``NUMBA_CACHE_DIR`` an empty directory, minus the same run with numba's cache filled.
+For ``run --clock lockstep --duration 1`` a listener on the run's own bus (read off the
+children's command lines) also gives the command's start to the first SYNC and the last
+SYNC to the command's exit, by the kernel's receive times.
 Targets (warm): ``--help`` ≤ 0.3 s, ``simulate --duration 1`` ≤ 0.8 s, ``simulate
---duration 300`` ≤ 2 s, ``run --clock lockstep --duration 20`` (recording) ≤ 6 s.
+--duration 300`` ≤ 2 s, ``run --clock lockstep --duration 20`` (recording) ≤ 6 s, first
+SYNC ≤ 1 s, last SYNC to exit ≤ 0.5 s.
 """
 
 from __future__ import annotations
@@ -39,6 +43,53 @@ def _time(argv: list[str], env: dict[str, str]) -> float:
     if r.returncode != 0:
         raise SystemExit(f"{' '.join(argv)} failed ({r.returncode}): {r.stderr.strip()[-500:]}")
     return wall
+
+
+def _run_bus(pid: int, timeout: float = 30.0) -> str | None:
+    """The ``--bus`` spec on the command line of a child of ``pid`` (`servohil run`'s)."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        try:
+            with open(f"/proc/{pid}/task/{pid}/children") as f:
+                children = f.read().split()
+            for child in children:
+                with open(f"/proc/{child}/cmdline", "rb") as f:
+                    argv = f.read().decode().split("\0")
+                if "--bus" in argv:
+                    return argv[argv.index("--bus") + 1]
+        except OSError:
+            pass
+        time.sleep(0.002)
+    return None
+
+
+def _sync_edges(argv: list[str], env: dict[str, str]) -> tuple[float, float, float]:
+    """(whole wall, start to first SYNC, last SYNC to exit) of one `servohil run`."""
+    from servohil.protocol.bus import open_bus
+
+    w0, t0 = time.time(), time.perf_counter()
+    run = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                           text=True)
+    spec = _run_bus(run.pid)
+    if spec is None:
+        run.kill()
+        raise SystemExit(f"{' '.join(argv)}: no child with a --bus found")
+    first = last = None
+    with open_bus(spec) as listener:
+        while run.poll() is None:
+            msg = listener.recv(0.05)
+            if msg is not None and msg.arbitration_id == 0x80:  # SYNC
+                first = msg.timestamp if first is None else first
+                last = msg.timestamp
+        wall = time.perf_counter() - t0
+        exit_wall = w0 + wall
+        while (msg := listener.recv(0.0)) is not None:
+            if msg.arbitration_id == 0x80:
+                last = msg.timestamp
+    if run.returncode != 0 or first is None or last is None:
+        raise SystemExit(f"{' '.join(argv)} failed ({run.returncode}): "
+                         f"{run.stderr.read().strip()[-500:] if run.stderr else ''}")
+    return wall, first - w0, exit_wall - last
 
 
 def _median(argv, env, repeat: int, before=None) -> float:
@@ -77,9 +128,15 @@ def measure(repeat: int, long_runs: bool) -> dict:
         rows["simulate --duration 300, warm"] = _median([*exe, "simulate", "--duration", "300"],
                                                         env, repeat)
         run1 = os.path.join(logs, "1")
-        rows["run --clock lockstep --duration 1"] = _median(
-            [*exe, "run", "--clock", "lockstep", "--duration", "1", "--log-dir", run1], env,
-            repeat, before=lambda: shutil.rmtree(run1, ignore_errors=True))
+        edges = []
+        for _ in range(repeat):
+            shutil.rmtree(run1, ignore_errors=True)
+            edges.append(_sync_edges([*exe, "run", "--clock", "lockstep", "--duration", "1",
+                                      "--log-dir", run1], env))
+        wall, first, after = (statistics.median(e) for e in zip(*edges, strict=True))
+        rows["run --clock lockstep --duration 1"] = wall
+        rows["run --clock lockstep --duration 1, start to first SYNC"] = first
+        rows["run --clock lockstep --duration 1, last SYNC to exit"] = after
         if long_runs:
             rows["run --clock lockstep --duration 20, recording"] = _median(
                 [*exe, "run", "--clock", "lockstep", "--duration", "20", "--log-dir",

@@ -1,6 +1,7 @@
 """Bus specs and opening: virtual, socketcan (where vcan0 exists), host-local UDP multicast."""
 
 import importlib.util
+import time
 import uuid
 from pathlib import Path
 
@@ -260,39 +261,52 @@ def test_poller_counts_neither_a_short_timeout_nor_a_receive_without_spin():
     assert poller.recv(bus, 1.0, 0.0).arbitration_id == 0x181
 
 
-def test_poller_does_not_poll_while_the_scheduler_keeps_preempting_it(monkeypatch):
+def _scheduler(monkeypatch, waiting_share: float) -> None:
+    """`_schedstat` of a thread that waits ``waiting_share`` of its runnable time."""
     from servohil.protocol import bus as busmod
 
-    switches = iter(range(0, 10**6, busmod.CONTENDED_SWITCHES + 1))  # a busy machine
-    monkeypatch.setattr(busmod, "_involuntary_switches", lambda: next(switches))
-    monkeypatch.setattr(busmod, "_runnable", lambda: busmod._CORES + 1)
+    clock = iter(range(10**9))
+
+    def sched() -> tuple[int, int]:
+        k = next(clock)
+        return round(k * 1e6 * (1 - waiting_share)), round(k * 1e6 * waiting_share)
+    monkeypatch.setattr(busmod, "_schedstat", sched)
+
+
+def test_poller_does_not_poll_while_it_waits_for_a_core(monkeypatch):
+    from servohil.protocol import bus as busmod
+
+    _scheduler(monkeypatch, 0.5)  # a busy machine: half its runnable time without a core
     bus, poller = _Quiet(), busmod.Poller()
-    bus.queued = [frame(0x181, b"\x01")] * (busmod.CONTENTION_WINDOW - 1)
-    assert all(_polled(poller, bus) for _ in range(busmod.CONTENTION_WINDOW - 1))
+    bus.queued = [frame(0x181, b"\x01")] * (2 * busmod.CONTENTION_WINDOW - 1)
+    assert all(_polled(poller, bus) for _ in range(2 * busmod.CONTENTION_WINDOW - 1))
     assert not _polled(poller, bus) and poller.contended  # the window's end: it blocks
-    quiet = poller._switches  # no switch from here on
-    monkeypatch.setattr(busmod, "_involuntary_switches", lambda: quiet)
-    for _ in range(busmod.CONTENTION_WINDOW - 1):
+    _scheduler(monkeypatch, 0.0)  # no wait from here on
+    bus.queued = [frame(0x181, b"\x01")] * (2 * busmod.CONTENTION_WINDOW)
+    for _ in range(2 * busmod.CONTENTION_WINDOW - 1):
         poller.recv(bus, 1.0, 1e-4)
-    bus.queued = [frame(0x181, b"\x01")]
     assert _polled(poller, bus) and not poller.contended  # a quiet window: it polls again
 
 
-def test_poller_polls_on_when_its_switches_come_from_its_peer_alone(monkeypatch):
-    """Preempted, but no more tasks runnable than cores: the switches are the peer's
-    wake-ups onto this core (a peer that blocks), not a loaded machine; it polls on."""
+def test_poller_polls_on_when_it_waits_for_a_core_only_now_and_then(monkeypatch):
+    """Short waits for a core (the peer's wake-ups onto this core, a recording's writer
+    processes at SCHED_IDLE) are no busy machine: it polls on."""
     from servohil.protocol import bus as busmod
 
-    switches = iter(range(0, 10**6, busmod.CONTENDED_SWITCHES + 1))
-    monkeypatch.setattr(busmod, "_involuntary_switches", lambda: next(switches))
-    monkeypatch.setattr(busmod, "_runnable", lambda: busmod._CORES)
+    _scheduler(monkeypatch, busmod.CONTENDED_WAIT / 4)
     bus, poller = _Quiet(), busmod.Poller()
     bus.queued = [frame(0x181, b"\x01")] * (3 * busmod.CONTENTION_WINDOW)
     assert all(_polled(poller, bus) for _ in range(3 * busmod.CONTENTION_WINDOW))
     assert not poller.contended
 
 
-def test_the_runnable_tasks_are_read_off_this_machine():
+def test_a_threads_time_on_a_core_is_read_off_this_machine():
     from servohil.protocol import bus as busmod
 
-    assert 1 <= busmod._runnable() < 1 << 30  # this process at least; Linux here
+    before = busmod._schedstat()
+    end = time.perf_counter() + 0.05
+    while time.perf_counter() < end:
+        pass
+    after = busmod._schedstat()
+    assert before is not None and after is not None  # Linux here
+    assert after[0] > before[0] and after[1] >= before[1]

@@ -29,11 +29,6 @@ import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
-try:
-    import resource
-except ImportError:  # not on Windows
-    resource = None  # type: ignore[assignment]
-
 import can
 
 from servohil.errors import ServohilError
@@ -274,10 +269,10 @@ is away (`Poller` stops polling while it goes unanswered)."""
 MAX_POLL_BACKOFF = 64
 """At most this many receives block without polling after a poll that went unanswered."""
 CONTENTION_WINDOW = 256
-"""Receives between two looks at this process's involuntary context switches (`Poller`)."""
-CONTENDED_SWITCHES = 4
-"""More than this many in a window, with more tasks runnable than cores: the core is
-shared, the next window does not poll."""
+"""Receives between two looks at how long the receiving thread waited for a core."""
+CONTENDED_WAIT = 0.2
+"""More than this share of a window's runnable time spent waiting for a core: the core
+is shared, the next window does not poll (`Poller`)."""
 
 
 def spin_recv(bus: can.BusABC, spin: float) -> can.Message | None:
@@ -307,14 +302,15 @@ def waiting_frame(bus: can.BusABC, ready: Callable[[], bool] | None) -> can.Mess
 
 class Poller:
     """``bus.recv(timeout)``, polled for first for up to ``spin`` (`spin_recv`; 0: not),
-    while polling pays.  It does not while the core is shared: a poller the scheduler
-    keeps preempting (more than `CONTENDED_SWITCHES` involuntary context switches of
-    this process in `CONTENTION_WINDOW` receives, and more tasks runnable than cores at
-    its end: a loaded machine) only spends the CPU time the other side waits for, and a
-    blocked receiver is woken ahead of busy tasks.  Switches alone are no proof: a side
-    that blocks is woken by the other's send onto the sender's core, and preempts it
-    there, so that two loops which once blocked would go on finding each other's switches
-    and never poll again.
+    while polling pays.  It does not while the core is shared: a poller that spent more
+    than `CONTENDED_WAIT` of its runnable time in `CONTENTION_WINDOW` receives waiting
+    for a core (the scheduler's own count, `_schedstat`: a loaded machine) only spends
+    the CPU time the other side waits for, and a blocked receiver is woken ahead of busy
+    tasks.  Neither preemptions nor the machine's runnable tasks tell that: a side that
+    blocks is woken by the other's send onto the sender's core and preempts it there,
+    and a recording's writer processes (at SCHED_IDLE) are runnable and take a core now
+    and then, which costs a loop a few per cent of its time, not the half a busy
+    machine takes.
     Nor while the other side is not running: after a poll of the whole ``spin`` that no
     frame answered, the next receives block at once, twice as many after each further
     such poll, up to `MAX_POLL_BACKOFF`; a poll that a frame answers ends the back-off."""
@@ -330,7 +326,7 @@ class Poller:
         self.contended = False
         """The last window found the core shared."""
         self._count = 0
-        self._switches = _involuntary_switches()
+        self._sched: tuple[int, int] | None = None  # at the window's start
 
     def recv(self, bus: can.BusABC, timeout: float, spin: float) -> can.Message | None:
         if self.idle is not None:  # a frame waiting first, then a piece of work, …
@@ -349,10 +345,11 @@ class Poller:
             return bus.recv(timeout)
         self._count += 1
         if self._count >= CONTENTION_WINDOW:
-            switches = _involuntary_switches()
-            self.contended = (switches - self._switches > CONTENDED_SWITCHES
-                              and _runnable() > _CORES)
-            self._count, self._switches = 0, switches
+            sched = _schedstat()
+            if sched is not None and self._sched is not None:
+                ran, waited = sched[0] - self._sched[0], sched[1] - self._sched[1]
+                self.contended = waited > CONTENDED_WAIT * (ran + waited)
+            self._count, self._sched = 0, sched
         if self.contended:
             return bus.recv(timeout)
         if self.skip:
@@ -369,19 +366,17 @@ class Poller:
         return bus.recv(timeout)
 
 
-_CORES = os.cpu_count() or 1
-
-
-def _runnable() -> int:
-    """Tasks runnable on the machine now, this one included (Linux's /proc/loadavg); more
-    than any machine has where that is not known, so that switches alone decide."""
+def _schedstat() -> tuple[int, int] | None:
+    """(ns on a core, ns runnable waiting for one) of the calling thread so far (Linux's
+    /proc/thread-self/schedstat); None where not known."""
     try:
-        with open("/proc/loadavg", "rb") as f:
-            return int(f.read().split()[3].split(b"/")[0])
-    except (OSError, ValueError, IndexError):
-        return 1 << 30
-
-
-def _involuntary_switches() -> int:
-    """This process's involuntary context switches so far (0 where not counted)."""
-    return resource.getrusage(resource.RUSAGE_SELF).ru_nivcsw if resource else 0
+        fd = os.open("/proc/thread-self/schedstat", os.O_RDONLY)
+    except OSError:
+        return None
+    try:
+        ran, waited, *_ = os.read(fd, 128).split()
+        return int(ran), int(waited)
+    except (OSError, ValueError):
+        return None
+    finally:
+        os.close(fd)
