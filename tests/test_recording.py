@@ -493,3 +493,20 @@ def test_messages_added_by_the_loop_come_after_the_items_put_before_them(tmp_pat
                for _, _, m in make_reader(f).iter_messages(log_time_order=False)]
     assert [s for s, _ in got] == list(range(len(expected)))
     assert [(d["name"], d["detail"]) for _, d in got] == expected
+
+
+def test_the_versions_a_recording_notes_are_the_installed_distributions():
+    """A loaded module's ``__version__`` stands in for its distribution's lookup."""
+    from importlib import metadata
+
+    import can  # noqa: F401 - loaded, as in a recording process
+    import numpy  # noqa: F401
+
+    from servohil.telemetry.common import PACKAGES, versions
+
+    got = versions()
+    for name in PACKAGES:
+        try:
+            assert got[name] == metadata.version(name), name
+        except metadata.PackageNotFoundError:
+            assert got[name] == "not installed"

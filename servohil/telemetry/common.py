@@ -25,7 +25,9 @@ if TYPE_CHECKING:
     from servohil.plant.machine import Machine
     from servohil.telemetry.writer import Recorder, Translate
 
-_PACKAGES = ("servohil", "numpy", "scipy", "numba", "python-can", "mcap", "rerun-sdk")
+PACKAGES = {"servohil": "servohil", "numpy": "numpy", "scipy": "scipy", "numba": "numba",
+             "python-can": "can", "mcap": "mcap", "rerun-sdk": "rerun"}
+"""The distributions whose versions a recording notes, and the module each installs."""
 
 
 class TimeBase:
@@ -78,8 +80,15 @@ def bus_time_ns(timestamp: float, fallback: int) -> int:
 
 
 def versions() -> dict[str, str]:
+    """Python's, the platform's and `PACKAGES`' versions: a module loaded already says
+    its own (``__version__``, the same string), the others' distributions are looked up
+    (a few ms each, in every recorded process's start)."""
     out = {"python": platform.python_version(), "platform": platform.platform()}
-    for name in _PACKAGES:
+    for name, module in PACKAGES.items():
+        version = getattr(sys.modules.get(module), "__version__", None)
+        if isinstance(version, str):
+            out[name] = version
+            continue
         try:
             out[name] = importlib_metadata.version(name)
         except importlib_metadata.PackageNotFoundError:
