@@ -309,9 +309,8 @@ COMMANDS = {"simulate": _cmd_simulate, "paper": _cmd_paper, "emulate": _cmd_emul
 
 LOOP_COMMANDS = ("emulate", "control")
 """Their processes run a 1 kHz loop, which runs without the garbage collector; they go
-without it from the start: their start-up makes little cyclic garbage (a collection at
-its end frees about 1 % of the objects), while the collections during its imports take
-a tenth of it."""
+without it from the start: their start-up makes little cyclic garbage, while the
+collections during its imports (numba's, mostly) are a good part of it."""
 
 
 def main(argv: Sequence[str] | None = None) -> int:
