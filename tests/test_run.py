@@ -51,6 +51,8 @@ def test_realtime_run_reports_timing():
 @pytest.mark.parametrize("args, needle", [
     (("--reference", "nowhere"), "unknown reference"),
     (("--plant", "/nonexistent.toml"), "no such file"),
+    (("--model", "/nonexistent.toml"), "no such file"),
+    (("--fault", "nonsense=1"), "nonsense"),
     (("--clock", "sometimes"), "invalid choice"),
     (("--duration", "-1"), "must be > 0"),
 ])

@@ -110,19 +110,39 @@ def _check_options(args: argparse.Namespace) -> None:
         raise ServohilError("--rerun needs the recording: drop --no-record")
 
 
-def _check_inputs(args: argparse.Namespace) -> None:
-    """Fail fast, in this process, on what the children would reject."""
-    from servohil.controller import references
-    from servohil.emulator import faults
-    from servohil.emulator.dictionary import dictionaries
-    from servohil.plant import machine
-    from servohil.protocol.bus import open_bus, resolve
+def _given(args: argparse.Namespace) -> set[str]:
+    """The options whose values are not `add_arguments`' defaults."""
+    p = argparse.ArgumentParser(add_help=False)
+    add_arguments(p)
+    defaults = vars(p.parse_args([]))
+    return {k for k, v in vars(args).items() if k in defaults and v != defaults[k]}
 
-    dictionaries(machine.load(args.plant), args.eds)
-    machine.load(args.model)
-    references.get(args.reference)
-    faults.parse(args.fault)
+
+def _check_inputs(args: argparse.Namespace) -> None:
+    """Fail fast, in this process, on what the children would reject, of what the user
+    gave: the defaults are the package's own (its tests load them), and checking them
+    would only take CPU from the children's start."""
+    given = _given(args)
+    if given & {"plant", "eds"}:
+        from servohil.emulator.dictionary import dictionaries
+        from servohil.plant import machine
+
+        dictionaries(machine.load(args.plant), args.eds)
+    if "model" in given:
+        from servohil.plant import machine
+
+        machine.load(args.model)
+    if "reference" in given:
+        from servohil.controller import references
+
+        references.get(args.reference)
+    if args.fault:
+        from servohil.emulator import faults
+
+        faults.parse(args.fault)
     if args.bus is not None:  # the spec's keys, then whether it opens at all
+        from servohil.protocol.bus import open_bus, resolve
+
         resolve(args.bus)
         open_bus(args.bus).shutdown()
 
