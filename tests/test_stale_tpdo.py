@@ -54,9 +54,10 @@ def test_a_sync_handled_late_gets_no_tpdo():
 
 
 def test_a_tpdo_that_arrived_before_the_sync_is_not_its_answer():
-    """In every try the stale TPDO is counted late and never taken; a try whose fresh
-    answers miss the 0.9-period wait (a starved host: the emulator runs in a thread of
-    this process) is repeated."""
+    """In every try the stale TPDO is never taken; in the first whose fresh answers both
+    came within the 0.9-period wait it is counted late.  A try that misses the wait (a
+    starved host: the emulator runs in a thread of this process, and the wait may be over
+    before the loop reads its first frame) is repeated."""
     channel = f"stale-ctl-{uuid.uuid4()}"
     emu = _emulator(channel)
     port = MasterPort(can.Bus(interface="virtual", channel=channel), [1, 2])
@@ -79,12 +80,13 @@ def test_a_tpdo_that_arrived_before_the_sync_is_not_its_answer():
                 other.send(stale)  # waiting in the master's queue when the SYNC goes out
                 time.sleep(0.01)
                 _, _, got = cyc.sync_and_collect()
-                assert cyc.late_tpdo == late + 1
                 assert 0 not in got or got[0][obj.POSITION_ACTUAL] != 123_456
-                tries.append(got)
+                tries.append((cyc.late_tpdo - late, got))
                 if set(got) == {0, 1}:
                     break
     finally:
         other.shutdown()
         port.bus.shutdown()
-    assert set(tries[-1]) == {0, 1}  # both drives' fresh answers
+    late, got = tries[-1]
+    assert set(got) == {0, 1}  # both drives' fresh answers, and the stale one before them:
+    assert late >= 1  # counted late (with any answer a starved try left behind)

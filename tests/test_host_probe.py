@@ -1,0 +1,60 @@
+"""A realtime test that fails on a machine that cannot keep 1 kHz is reported as skipped
+with what the host probe measured; any other failure stays a failure (`support.host`)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from support import host
+
+TESTS = Path(__file__).parent
+
+PROBE = '''
+import pytest
+
+@pytest.mark.realtime
+def test_realtime_failing():
+    assert False, "late"
+
+def test_not_realtime_failing():
+    assert False, "wrong"
+
+@pytest.mark.realtime
+def test_realtime_passing():
+    pass
+'''
+
+
+def _probe_run(tmp_path: Path, probe: tuple[float, float]) -> str:
+    (tmp_path / "test_probe.py").write_text(PROBE)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PYTEST")}
+    r = subprocess.run(
+        [sys.executable, "-m", "pytest", "-p", "conftest", "-p", "no:cacheprovider", "-rA",
+         "-q", "-o", "markers=realtime", str(tmp_path / "test_probe.py")],
+        capture_output=True, text=True, cwd=tmp_path, timeout=120,
+        env={**env, "PYTHONPATH": str(TESTS), host.PROBE_ENV: json.dumps(probe)})
+    assert r.returncode == 1, r.stdout
+    return r.stdout
+
+
+def test_on_a_host_that_cannot_keep_time_only_the_realtime_failure_is_skipped(tmp_path):
+    out = _probe_run(tmp_path, (0.021, 0.0027))
+    assert "1 failed, 1 passed, 1 skipped" in out, out
+    assert "FAILED test_probe.py::test_not_realtime_failing" in out
+    assert "a bare 1 kHz loop missed 2.1% of 1000 cycles (limit 0.3%), the latest 2.7 ms" \
+        in out, out
+
+
+def test_on_a_host_that_keeps_time_a_failure_is_a_failure(tmp_path):
+    out = _probe_run(tmp_path, (0.001, 0.0006))
+    assert "2 failed, 1 passed" in out, out
+    assert "FAILED test_probe.py::test_realtime_failing" in out
+
+
+def test_the_probe_runs_a_loop_on_every_cpu():
+    share, worst = host.missed_cycles(20)
+    assert 0.0 <= share <= 1.0 and worst >= 0.0
