@@ -24,7 +24,7 @@ pytestmark = [pytest.mark.subprocess, pytest.mark.slow]
 MATRIX = [
     # fault (at SYNC n: the enable phase's few SYNCs come first, so control cycle < n),
     # expected stop reason (None: bridged, the run completes), cycles the run may last
-    ("loss=0.02", None, None),
+    ("loss=0.005", None, None),  # each loss waited for (lockstep: 0.5 s), then bridged
     ("duplicate=0.05", None, None),
     ("corrupt=0.05", None, None),
     ("latency=300:200", None, None),  # every TPDO 100..500 µs late

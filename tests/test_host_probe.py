@@ -55,6 +55,6 @@ def test_on_a_host_that_keeps_time_a_failure_is_a_failure(tmp_path):
     assert "FAILED test_probe.py::test_realtime_failing" in out
 
 
-def test_the_probe_runs_a_loop_on_every_cpu():
+def test_the_probe_runs_its_loops():
     share, worst = host.missed_cycles(20)
     assert 0.0 <= share <= 1.0 and worst >= 0.0

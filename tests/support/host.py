@@ -3,9 +3,9 @@
 A realtime test needs the machine to keep time.  On a VM whose host runs other guests
 on the same physical cores, the vCPUs stall now and then for a millisecond or more: the
 emulator then answers SYNCs late and the loop bridges or stops, whatever servohil does.
-When a realtime test fails, `missed_cycles` runs a bare 1 kHz loop in one process per
-CPU, as the two loops run (SCHED_FIFO where permitted; wait, then spin the last 300 µs
-to each millisecond), and counts the cycles that came more than half a period late.  If
+When a realtime test fails, `missed_cycles` runs a bare 1 kHz loop in as many processes
+as there are CPUs, as the two loops run (SCHED_FIFO where permitted; wait, then spin the
+last 300 µs to each millisecond), and counts the cycles that came more than half a period late.  If
 one process missed more than `MISSED_LIMIT` of its `PROBE_CYCLES`, three times what a
 realtime run of ours may miss, the failure says nothing about servohil and is reported as skipped,
 with what the probe measured.  On a machine that keeps time the failure stays a failure.
@@ -25,11 +25,10 @@ PROBE_ENV = "SERVOHIL_TEST_HOST_PROBE"  # a JSON result in the probe's place (it
 _LOOP = """
 import json, os, sys, time
 try:
-    os.sched_setaffinity(0, {int(sys.argv[1])})
     os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
 except (AttributeError, OSError):
     pass
-n, spin, ts = int(sys.argv[2]), 3e-4, 1e-3
+n, spin, ts = int(sys.argv[1]), 3e-4, 1e-3
 t0 = time.perf_counter() + 10 * ts
 missed = worst = 0.0
 for k in range(n):
@@ -46,13 +45,13 @@ print(json.dumps([missed / n, worst]))
 
 
 def missed_cycles(cycles: int = PROBE_CYCLES) -> tuple[float, float]:
-    """(the largest share of cycles missed by one CPU's loop, the latest cycle [s])."""
+    """(the largest share of cycles one of the loops missed, the latest cycle [s])."""
     if os.environ.get(PROBE_ENV):
         share, worst = json.loads(os.environ[PROBE_ENV])
         return float(share), float(worst)
-    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [0]
-    procs = [subprocess.Popen([sys.executable, "-c", _LOOP, str(c), str(cycles)],
-                              stdout=subprocess.PIPE, text=True) for c in cpus]
+    procs = [subprocess.Popen([sys.executable, "-c", _LOOP, str(cycles)],
+                              stdout=subprocess.PIPE, text=True)
+             for _ in range(os.cpu_count() or 1)]
     results = [json.loads(p.communicate(timeout=cycles * 1e-3 + 60)[0]) for p in procs]
     return max(r[0] for r in results), max(r[1] for r in results)
 
