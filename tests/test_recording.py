@@ -510,3 +510,111 @@ def test_the_versions_a_recording_notes_are_the_installed_distributions():
             assert got[name] == metadata.version(name), name
         except metadata.PackageNotFoundError:
             assert got[name] == "not installed"
+
+
+def test_what_the_translator_holds_back_is_written_when_the_recording_process_dies(
+        tmp_path):
+    """A translator that batches (the controller's cycles) gives up what it holds at its
+    ``end_item``: put by `close`, and taken by the writer process itself when the process
+    that recorded died without closing (the log then ends "abandoned", nothing held lost)."""
+    from servohil.telemetry import schemas
+    from servohil.telemetry.writer import Recorder
+
+    path = tmp_path / "held.mcap"
+    pid = os.fork()
+    if pid == 0:  # the recording process: puts 50 items, sends them, dies
+        code = 1
+        try:
+            held: list[int] = []
+            cid = [0]
+
+            def translate(item):
+                if item[0] == "end":
+                    out = [(cid[0], n, n, schemas.EVENT.encode(1, "held", str(n))) for n in held]
+                    held.clear()
+                    return out
+                held.append(item[1])
+                return []
+
+            rec = Recorder(str(path), "servohil test", translate, end_item=("end",))
+            cid[0] = rec.channel("/controller/events", schemas.EVENT)
+            rec.start()
+            for i in range(50):
+                rec.put(("cycle", i))
+            rec.send()
+            code = 0
+        finally:
+            os._exit(code)
+    assert os.waitpid(pid, 0)[1] == 0
+    end = time.monotonic() + 60
+    log = None
+    while time.monotonic() < end:  # the writer process (its child) finishes the file
+        try:
+            log = reader.read(path)
+            if log.finished:
+                break
+        except reader.LogError:
+            pass
+        time.sleep(0.1)
+    assert log is not None and log.finished
+    assert log.meta("recording", "ended") == "abandoned"
+    assert [d["detail"] for d in log["/controller/events"].data] == [str(n) for n in range(50)]
+
+
+def test_cycles_translated_in_batches_are_those_translated_one_at_a_time(monkeypatch):
+    """`ControllerLog` packs its cycles in batches of `CYCLE_BATCH` by numpy: the same
+    messages, per channel, as batches of one, across batch ends, bridged cycles, a cycle
+    past the reference's end and scaling set by `update` in the middle."""
+    import argparse
+
+    from servohil.plant import machine
+    from servohil.telemetry import controller_log
+    from servohil.telemetry.common import TimeBase
+    from servohil.telemetry.mcap_file import Messages
+
+    rng = np.random.default_rng(3)
+    n = 430
+    ref = rng.normal(size=(n - 5, 2))
+    items = []
+    for k in range(n):
+        axes = tuple((int(rng.integers(-2**30, 2**30)), bool(rng.random() > 0.05),
+                      int(rng.integers(-3000, 3000)), *rng.normal(size=5).tolist(),
+                      int(rng.integers(0, 2**16))) for _ in range(2))
+        items.append(("cycle", k, k + 7, 100.0 + k * 1e-3 + rng.random() * 1e-5,
+                      100.0 + k * 1e-3, float(rng.random() * 1e-4), axes))
+    model = machine.load("model")
+    time_bases = {lockstep: TimeBase(lockstep, 1e-3, start_ns=1_700_000_000_000_000_000)
+                  for lockstep in (False, True)}
+    got = {}
+    for batch in (1, controller_log.CYCLE_BATCH):
+        monkeypatch.setattr(controller_log, "CYCLE_BATCH", batch)
+        for lockstep in (False, True):
+            log = controller_log.ControllerLog(os.devnull, "r", argparse.Namespace(), model,
+                                               ["x", "y"], ref, time_bases[lockstep])
+            msgs = Messages()
+            for k, item in enumerate(items):
+                if k == 250:  # what `drives` sends through `update`
+                    log.rec._set({"cpr": [-250_000, 131_072], "quantum": [0.00064, -0.001]})
+                msgs.add_all(log._translate(item), 0)
+            msgs.add_all(log._translate(("end",)), 0)
+            log.close(None)
+            got[batch, lockstep] = _per_channel(bytes(msgs.data))
+    for lockstep in (False, True):
+        one, batched = got[1, lockstep], got[controller_log.CYCLE_BATCH, lockstep]
+        assert one == batched
+        assert sorted(len(v) for v in one.values()) == [n] * 4
+
+
+def _per_channel(records: bytes) -> dict[int, list[tuple[int, int, bytes]]]:
+    """Message records (as `Messages` packs them) by channel: (log, publish time, data)."""
+    import struct
+
+    out: dict[int, list] = {}
+    i = 0
+    while i < len(records):
+        _op, length, channel, _seq, log_time, publish_time = struct.unpack_from(
+            "<BQHIQQ", records, i)
+        data = records[i + 31:i + 9 + length]
+        out.setdefault(channel, []).append((log_time, publish_time, data))
+        i += 9 + length
+    return out

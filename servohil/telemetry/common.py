@@ -18,6 +18,7 @@ from importlib import metadata as importlib_metadata
 from typing import TYPE_CHECKING, Any
 
 import can
+import numpy as np
 
 from servohil.telemetry import schemas
 
@@ -44,6 +45,13 @@ class TimeBase:
         if self.lockstep:
             return self.start_ns + max(syncs - 1, 0) * self.period_ns
         return self.offset_ns + round(t_mono * 1e9)
+
+    def at_many(self, t_mono: np.ndarray, syncs: np.ndarray) -> np.ndarray:
+        """`at` of each pair, int64 ns: the same values (``round`` and ``np.rint`` both
+        round half to even)."""
+        if self.lockstep:
+            return self.start_ns + np.maximum(syncs.astype(np.int64) - 1, 0) * self.period_ns
+        return self.offset_ns + np.rint(t_mono * 1e9).astype(np.int64)
 
 
 FrameRecord = tuple[int, bool, bool, bool, int, bytes, float]
@@ -118,7 +126,8 @@ def machine_metadata(machine: Machine) -> dict[str, Any]:
 def open_recorder(path: str, process: str, translate: Translate | None, run_id: str,
                   args: argparse.Namespace, machine: Machine, time_base: TimeBase,
                   counts: Callable[[], dict[str, Any]] | None = None,
-                  encode_here: bool | None = None) -> tuple[Recorder, int, int]:
+                  encode_here: bool | None = None, end_item: tuple | None = None
+                  ) -> tuple[Recorder, int, int]:
     """A Recorder with the run and machine metadata and the two frame channels
     registered; returns (recorder, tx channel id, rx channel id).  Items are translated
     in the loop's process (``encode_here``) by default in lockstep, where the loop polls
@@ -126,7 +135,8 @@ def open_recorder(path: str, process: str, translate: Translate | None, run_id: 
     from servohil.telemetry.writer import Recorder
 
     rec = Recorder(path, f"servohil {process}", translate, counts=counts,
-                   encode_here=time_base.lockstep if encode_here is None else encode_here)
+                   encode_here=time_base.lockstep if encode_here is None else encode_here,
+                   end_item=end_item)
     rec.metadata("run", run_metadata(process, run_id, args, time_base))
     rec.metadata("machine", machine_metadata(machine))
     return rec, rec.channel("/can/tx", schemas.CAN_FRAME), rec.channel("/can/rx",

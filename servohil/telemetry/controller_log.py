@@ -13,10 +13,11 @@ Channels (schemas in `schemas`):
   CiA 402 states (from the statusword), EMCY, stop and its reason;
 - metadata ``run``, ``machine`` (the model), ``summary`` (the figures printed).
 
-The loop hands over tuples (`frame`, `cycle`); the translation into messages, derived
-events and the contour error (batched against the reference path's k-d tree) all run
-where the recording translates (`writer`): in the writer process, which holds its own
-copy of this object, or in lockstep in the loop itself while it waits.  State set after
+The loop hands over tuples (`frame`, `cycle`); the translation into messages and derived
+events, and the cycles' messages in batches of `CYCLE_BATCH` (numpy; the contour error
+against the reference path's k-d tree), all run where the recording translates
+(`writer`): in the writer process, which holds its own copy of this object, or in
+lockstep in the loop itself while it waits.  State set after
 the writer started goes through `Recorder.update`, in order with the items.
 """
 
@@ -50,7 +51,9 @@ from servohil.telemetry.common import (
 from servohil.telemetry.mcap_file import Block
 from servohil.telemetry.writer import Message
 
-CONTOUR_BATCH = 100
+CYCLE_BATCH = 100
+"""Cycles translated together, by numpy (`ControllerLog._cycle_batch`): a few µs a cycle
+instead of tens one at a time, taken from the lockstep loop's waits."""
 
 
 class ControllerLog:
@@ -66,7 +69,7 @@ class ControllerLog:
         self.model = model
         self.rec, self.c_tx, self.c_rx = open_recorder(
             path, "controller", self._translate, run_id, args, model, time_base,
-            counts=lambda: {"echoes_not_logged": self.echoes})
+            counts=lambda: {"echoes_not_logged": self.echoes}, end_item=("end",))
         ch = self.rec.channel
         self.c_axis = [ch(f"/controller/axis/{n}", schemas.AXIS_CYCLE) for n in names]
         self.c_timing = ch("/controller/timing", schemas.LOOP_TIMING)
@@ -78,15 +81,17 @@ class ControllerLog:
             rs = [model.axis(n).screw_constant for n in names]
             self.contour = ContourPath(np.column_stack([reference_rad[:, i] * rs[i]
                                                         for i in range(len(names))]))
-        self._pending: list[tuple[int, int, float, float]] = []
+        self._pending: list[tuple] = []  # cycle items not translated yet
+        self._batch_scaling: tuple[list, list] = ([], [])  # (cpr, quantum) they were made with
         self.cpr = [model.axis(n).encoder_counts for n in names]
         self.quantum = [0.0] * len(names)
         self.tpdo: dict[int, tuple[int, PdoLayout]] = {}  # cob -> (node, layout)
         self.echo_ids: frozenset[int] = frozenset()
         self.echoes = 0
         self._sw: dict[int, cia402.State] = {}
-        self._sw_last: dict[int, tuple[PdoLayout, slice | None, bytes]] = {}
-        """cob -> its layout, the statusword's bytes in it, those of the last TPDO decoded"""
+        self._sw_last: dict[int, tuple[PdoLayout, slice | None, bytes, int]] = {}
+        """cob -> its layout, the statusword's bytes in it, those of the last TPDO decoded,
+        the layout's length"""
         self._nmt: dict[int, int] = {}
         self._last_sync: float | None = None
         self.put = self.rec.put
@@ -132,7 +137,6 @@ class ControllerLog:
 
     def close(self, summary: dict | None) -> dict:
         """Finish the file; the recording's own counts (messages, drops, echoes)."""
-        self.rec.put(("end",))
         return self.rec.close(summary)
 
     # --- the translation (writer process, or the lockstep loop while it waits) ---------
@@ -148,7 +152,7 @@ class ControllerLog:
             return [(self.c_event, self.tb.at(t, syncs), 0,
                      schemas.EVENT.encode(node, name, detail))]
         if kind == "end":
-            return self._contour_batch()
+            return self._cycle_batch()
         return ()
 
     def _frame(self, item: tuple[Any, ...]) -> Sequence[Message]:
@@ -179,13 +183,13 @@ class ControllerLog:
         layout = self.tpdo[cob][1]
         last = self._sw_last.get(cob)
         if last is None or last[0] is not layout:
-            last = (layout, layout.span(obj.STATUSWORD), b"")
+            last = (layout, layout.span(obj.STATUSWORD), b"", layout.length)
         span = last[1]
-        if span is None or len(data) != layout.length:
+        if span is None or len(data) != last[3]:
             return False
         if last[2] == data[span]:
             return True
-        self._sw_last[cob] = (layout, span, data[span])
+        self._sw_last[cob] = (layout, span, data[span], last[3])
         return False
 
     def _frame_event(self, direction: str, msg: can.Message) -> tuple[int, str, str] | None:
@@ -222,54 +226,86 @@ class ControllerLog:
         return None
 
     def _cycle(self, item: tuple[Any, ...]) -> list[Message | Block]:
-        _, k, syncs, t_sync, scheduled, compute_s, axes = item
-        lt = self.tb.at(t_sync, syncs)
+        """A cycle joins the batch; a full batch (or one made with other scaling, set by
+        `update` since) becomes its messages."""
         out: list[Message | Block] = []
-        bridged = False
-        meas = []
-        refs = self.ref[k].tolist() if k < len(self.ref) else [math.nan] * len(axes)
-        for i, a in enumerate(axes):
-            counts, measured, permille, command, fhat, th, om, z, sw = a
-            cpr = self.cpr[i]
-            ref = refs[i]  # a float: arithmetic on numpy scalars is much slower
-            ref_counts = ref * cpr / math.tau
-            if measured:
-                pos = counts * math.tau / cpr
-                err = ref_counts - counts
-            else:
-                pos = err = math.nan
-                bridged = True
-            meas.append(counts if measured else math.nan)
-            out.append((self.c_axis[i], lt, lt, schemas.AXIS_CYCLE.struct.pack(
-                k, syncs - 1, ref, ref_counts, counts if measured else 0, pos, bool(measured),
-                om, th, command, permille, permille * self.quantum[i], fhat, z, err, sw)))
-        perr = math.nan if self.tb.lockstep else (t_sync - scheduled) * 1e6
-        period = (t_sync - self._last_sync) * 1e6 if self._last_sync is not None else math.nan
-        self._last_sync = t_sync
-        out.append((self.c_timing, lt, lt, schemas.LOOP_TIMING.struct.pack(
-            k, syncs - 1, perr, period, compute_s * 1e6, bridged)))
-        if self.contour is not None:
-            self._pending.append((k, lt, meas[0], meas[1]))
-            if len(self._pending) >= CONTOUR_BATCH:
-                out += self._contour_batch()
+        if self._pending and (self._batch_scaling[0] is not self.cpr
+                              or self._batch_scaling[1] is not self.quantum):
+            out = self._cycle_batch()
+        if not self._pending:
+            self._batch_scaling = (self.cpr, self.quantum)
+        self._pending.append(item)
+        if len(self._pending) >= CYCLE_BATCH:
+            out += self._cycle_batch()
         return out
 
-    def _contour_batch(self) -> list[Message | Block]:
-        if not self._pending or self.contour is None or self.c_contour is None:
+    def _cycle_batch(self) -> list[Message | Block]:
+        """The batch's cycles as blocks (numpy, one per channel): each axis' AxisCycle,
+        LoopTiming, ContourCycle.  The same values, op for op, as one cycle at a time."""
+        if not self._pending:
             return []
         rows, self._pending = self._pending, []
-        to_m = np.array([self.model.axis(n).screw_constant * math.tau / self.cpr[i]
+        cpr, quantum = self._batch_scaling
+        n, n_axes = len(rows), len(self.names)
+        # two conversions from Python numbers, exact (ints and bools are far below 2**53)
+        head = np.array([r[1:6] for r in rows], dtype=np.float64)
+        per_axis = np.array([r[6] for r in rows], dtype=np.float64)  # (n, axes, 9)
+        k, syncs = head[:, 0].astype(np.int64), head[:, 1].astype(np.int64)
+        t_sync, scheduled, compute_s = head[:, 2], head[:, 3], head[:, 4]
+        lt = self.tb.at_many(t_sync, syncs)
+        inside = k < len(self.ref)
+        refs = np.full((n, n_axes), np.nan)
+        refs[inside] = self.ref[k[inside]]
+        out: list[Message | Block] = []
+        measured_xy = []
+        bridged = np.zeros(n, bool)
+        for i in range(n_axes):
+            counts, measured, permille, command, fhat, th, om, z, sw = per_axis[:, i, :].T
+            measured = measured != 0
+            ref = refs[:, i]
+            ref_counts = ref * cpr[i] / math.tau
+            p = np.empty(n, schemas.AXIS_CYCLE.dtype)
+            p["cycle"], p["sync_index"] = k, syncs - 1
+            p["reference_rad"], p["reference_counts"] = ref, ref_counts
+            p["position_counts"] = np.where(measured, counts, 0)
+            p["position_rad"] = np.where(measured, counts * math.tau / cpr[i], np.nan)
+            p["measured"] = measured
+            p["velocity_hat_rad_s"], p["theta_hat_rad"] = om, th
+            p["command_nm"], p["command_permille"] = command, permille
+            p["command_torque_nm"] = permille * quantum[i]
+            p["friction_hat_n"], p["bristle_hat_m"] = fhat, z
+            p["error_counts"] = np.where(measured, ref_counts - counts, np.nan)
+            p["statusword"] = sw
+            out.append(Block(self.c_axis[i], lt, p))
+            bridged |= ~measured
+            measured_xy.append(np.where(measured, counts, np.nan))
+        last = np.nan if self._last_sync is None else self._last_sync
+        self._last_sync = float(t_sync[-1])
+        timing = np.empty(n, schemas.LOOP_TIMING.dtype)
+        timing["cycle"], timing["sync_index"] = k, syncs - 1
+        timing["period_error_us"] = (np.nan if self.tb.lockstep
+                                     else (t_sync - scheduled) * 1e6)
+        timing["period_us"] = np.diff(t_sync, prepend=last) * 1e6
+        timing["compute_us"] = compute_s * 1e6
+        timing["bridged"] = bridged
+        out.append(Block(self.c_timing, lt, timing))
+        if self.contour is not None and self.c_contour is not None:
+            out.append(self._contour(self.c_contour, k, lt, measured_xy, cpr))
+        return out
+
+    def _contour(self, channel: int, k: np.ndarray, lt: np.ndarray,
+                 measured: list[np.ndarray], cpr: Sequence[int]) -> Block:
+        to_m = np.array([self.model.axis(n).screw_constant * math.tau / cpr[i]
                          for i, n in enumerate(self.names)])
-        k, lt, x, y = zip(*rows, strict=True)
-        pts = np.column_stack([x, y]) * to_m
-        d = np.full(len(rows), np.nan)
+        pts = np.column_stack(measured[:2]) * to_m
+        d = np.full(len(k), np.nan)
         ok = np.isfinite(pts).all(axis=1)
-        if ok.any():
+        if ok.any() and self.contour is not None:
             d[ok] = self.contour.distance(pts[ok])
-        payloads = np.empty(len(rows), schemas.CONTOUR.dtype)
+        payloads = np.empty(len(k), schemas.CONTOUR.dtype)
         payloads["cycle"], payloads["contour_um"] = k, d * 1e6
         payloads["contour_counts"] = d / to_m[0]
-        return [Block(self.c_contour, np.array(lt, dtype=np.int64), payloads)]
+        return Block(channel, lt, payloads)
 
 
 def _nmt_label(state: int | None) -> str:

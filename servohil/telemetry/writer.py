@@ -131,7 +131,8 @@ class Recorder:
 
     def __init__(self, path: str, library: str, translate: Translate | None = None,
                  buffer_cap: int = BUFFER_CAP, compress: bool = True,
-                 counts: Callable[[], dict] | None = None, encode_here: bool = False) -> None:
+                 counts: Callable[[], dict] | None = None, encode_here: bool = False,
+                 end_item: tuple | None = None) -> None:
         self.path = path
         self._file = open(path, "wb")  # noqa: SIM115 - closed in close()
         self._writer = McapFile(self._file, library, compress=compress)
@@ -141,6 +142,10 @@ class Recorder:
         self.counts = counts  # called where translate runs, at the end: extra stats
         self.encode_here = encode_here
         """Items are translated in this process (`idle`, `send`), not the writer process."""
+        self.end_item = end_item
+        """The item after which the translator holds nothing back (its batches made into
+        messages): put by `close`, and translated by the writer process itself when the
+        recording process died without closing."""
         self.cap = buffer_cap
         self.dropped = 0  # items
         self.backlog_max = 0  # bytes that waited for the pipe at most
@@ -457,6 +462,8 @@ class Recorder:
         except Exception as exc:  # finish the file with what it holds
             self.errors.append(f"writer process: {type(exc).__name__}: {exc}")
             ended = "writer failed"
+        if ended == "abandoned" and self.end_item is not None and not self.encode_here:
+            self._add(self.end_item)  # what the translator held back of the items it had
         stats = {"messages": self.written, "dropped": dropped, "errors": self.errors,
                  "ended": ended}
         if extra is not None:
@@ -498,6 +505,8 @@ class Recorder:
         if self._stats is not None:
             return self._stats
         if not self._pid:  # never started: write here
+            if self.end_item is not None:
+                self._items.append(self.end_item)
             for item in self._items:
                 self._add(item)
             self._items = []
@@ -518,6 +527,8 @@ class Recorder:
         flat = None if summary is None else _flat(summary, default=str)
         if not self.closed:
             extra = None
+            if self.end_item is not None:
+                self.put(self.end_item)
             if self.encode_here:
                 self._encode_rest()  # the counts below include them
                 extra = {**self._counts(), "errors": list(self.errors)}
