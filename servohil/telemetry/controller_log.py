@@ -52,8 +52,8 @@ from servohil.telemetry.mcap_file import Block
 from servohil.telemetry.writer import Message
 
 CYCLE_BATCH = 100
-"""Cycles translated together, by numpy (`ControllerLog._cycle_batch`): a few µs a cycle
-instead of tens one at a time, taken from the lockstep loop's waits."""
+"""Cycles translated together (`ControllerLog._cycle_batch`): a numpy pass per channel
+instead of a struct call per message, which the lockstep loop makes in its waits."""
 
 
 class ControllerLog:
