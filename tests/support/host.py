@@ -52,13 +52,23 @@ def missed_cycles(cycles: int = PROBE_CYCLES) -> tuple[float, float]:
     procs = [subprocess.Popen([sys.executable, "-c", _LOOP, str(cycles)],
                               stdout=subprocess.PIPE, text=True)
              for _ in range(os.cpu_count() or 1)]
-    results = [json.loads(p.communicate(timeout=cycles * 1e-3 + 60)[0]) for p in procs]
+    try:
+        results = [json.loads(p.communicate(timeout=cycles * 1e-3 + 60)[0]) for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
     return max(r[0] for r in results), max(r[1] for r in results)
 
 
 def cannot_keep_time() -> str | None:
-    """Why this machine cannot keep 1 kHz now (what the probe measured), or None."""
-    share, worst = missed_cycles()
+    """Why this machine cannot keep 1 kHz now (what the probe measured), or None (also
+    when the probe itself could not run: the failure then stands)."""
+    try:
+        share, worst = missed_cycles()
+    except (OSError, ValueError, IndexError, subprocess.SubprocessError):
+        return None
     if share > MISSED_LIMIT:
         return (f"this machine cannot keep 1 kHz now: a bare 1 kHz loop missed {share:.1%} "
                 f"of {PROBE_CYCLES} cycles (limit {MISSED_LIMIT:.1%}), the latest "
