@@ -5,10 +5,11 @@ on the same physical cores, the vCPUs stall now and then for a millisecond or mo
 emulator then answers SYNCs late and the loop bridges or stops, whatever servohil does.
 When a realtime test fails, `missed_cycles` runs a bare 1 kHz loop in as many processes
 as there are CPUs, as the two loops run (SCHED_FIFO where permitted; wait, then spin the
-last 300 µs to each millisecond), and counts the cycles that came more than half a period late.  If
-one process missed more than `MISSED_LIMIT` of its `PROBE_CYCLES`, three times what a
-realtime run of ours may miss, the failure says nothing about servohil and is reported as skipped,
-with what the probe measured.  On a machine that keeps time the failure stays a failure.
+last 300 µs to each millisecond), and counts the cycles that came more than half a
+period late.  If one process missed more than `MISSED_LIMIT` of its `PROBE_CYCLES`,
+three times what a realtime run of ours may miss, the failure says nothing about
+servohil and is reported as skipped, with what the probe measured.  On a machine that
+keeps time the failure stays a failure.
 """
 
 from __future__ import annotations
