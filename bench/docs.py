@@ -4,9 +4,9 @@ Run: ``.venv/bin/python bench/docs.py`` (every bench; long: the realtime and soa
 run for minutes) or ``bench/docs.py --only startup simulate`` (those sections only; the
 others stay as they were).  Each bench runs as ``bench/NAME.py --markdown ARGS`` in a
 child process, one after the other, and its section is stamped with the commit, the date,
-the machine and the load average when it started, so that a figure always says where it
-came from.  Run it on a quiet machine: the timing benches measure the machine as much as
-servohil.
+the machine, the load average when it started and the host's speed (`PROBE`), so that a
+figure always says where it came from.  Run it on a quiet machine: the timing benches
+measure the machine as much as servohil.
 """
 
 from __future__ import annotations
@@ -64,6 +64,19 @@ def machine() -> str:
             + (f" ({cpu})" if cpu else "") + f", Python {platform.python_version()}")
 
 
+PROBE = ("import time\nt = time.perf_counter()\ns = 0\nfor i in range(3_000_000):\n"
+         "    s += i\nprint(time.perf_counter() - t)")
+"""The host's speed: a pure-Python loop in a fresh process.  On a shared VM it moves by
+more than the load average says (the host's other guests do not show in it)."""
+
+
+def host_speed() -> float:
+    """`PROBE`'s best of three runs [s]."""
+    times = [float(subprocess.run([sys.executable, "-c", PROBE], capture_output=True,
+                                  text=True, check=True).stdout) for _ in range(3)]
+    return min(times)
+
+
 def stamp() -> str:
     commit = subprocess.run(["git", "-C", str(BENCH), "rev-parse", "--short", "HEAD"],
                             capture_output=True, text=True).stdout.strip() or "unknown"
@@ -72,7 +85,8 @@ def stamp() -> str:
     load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
     when = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     return (f"*Measured at commit {commit}{' (with local changes)' if dirty else ''}, "
-            f"{when}; {machine()}; load average {load} at the start.*")
+            f"{when}; {machine()}; load average {load} at the start; a Python loop of "
+            f"3e6 additions took {host_speed():.2f} s.*")
 
 
 def sections(text: str) -> dict[str, str]:
