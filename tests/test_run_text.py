@@ -61,3 +61,23 @@ def test_summary_spells_units_and_warns():
     warnings = [ln for ln in text.splitlines() if ln.startswith("warning:")]
     assert len(warnings) == 3
     assert "14.0 ms late, more than one period" in warnings[0]
+
+
+def test_late_answers_are_put_down_to_the_machine():
+    """TPDOs the emulator withheld (SYNCs it handled too late): a warning says the machine
+    did not keep 1 kHz; without any, nothing is said."""
+    from servohil.commands.summary import late_answers
+
+    s = {"settings": {"reference": "paper1", "duration_s": 3.0, "clock": "realtime",
+                      "model": "model (shipped)", "dob": {"x": "asym"}, "quantize": "shaped",
+                      "bus": "udp_multicast", "torque_limit_nm": {"x": 1.9}},
+         "axes": {}, "stop_reason": "node 1: no TPDO for 10 cycles in a row",
+         "frames": {"controller": {"sent": {}, "received": {}, "bad": {}},
+                    "emulator": {"sent": {"tpdo1": 50, "tpdo_withheld_late": 64}},
+                    "lost": {}}}
+    text = run_text(s)
+    assert ("warning: the emulator withheld 64 TPDOs, their SYNCs handled too late for an "
+            "answer to count: the machine did not let it keep 1 kHz") in text
+    s["frames"]["emulator"]["sent"]["tpdo_withheld_late"] = 0
+    assert late_answers(s) is None
+    assert "withheld" not in run_text(s)

@@ -561,10 +561,13 @@ def _report(args: argparse.Namespace, p: Plan | None, out: Outcome, existed: boo
     s = merge(s, _json(out.emulator[1]) or {}, p)
     _print(args, s)
     if code:
-        from servohil.commands.summary import shown_dir
+        from servohil.commands.summary import late_answers, shown_dir
 
         where = f"; log at {shown_dir(p.log_dir)}" if p.log_dir else ""
-        print(f"servohil run: stopped early: {s.get('stop_reason')}{where}", file=sys.stderr)
+        why = late_answers(s)
+        late = f" ({why})" if why and "no TPDO for" in str(s.get("stop_reason")) else ""
+        print(f"servohil run: stopped early: {s.get('stop_reason')}{late}{where}",
+              file=sys.stderr)
     return code or 0
 
 

@@ -128,6 +128,17 @@ def _timing(s: dict, tm: dict, warnings: list[str]) -> list[str]:
     return out
 
 
+def late_answers(s: dict) -> str | None:
+    """What the emulator's count of SYNCs it answered too late says (`run`, where both
+    sides are ours): the machine, not a drive, lost those cycles."""
+    n = s.get("frames", {}).get("emulator", {}).get("sent", {}).get("tpdo_withheld_late", 0)
+    if not n:
+        return None
+    return (f"the emulator withheld {_n(n, 'TPDO')}, their SYNCs handled too late for an "
+            "answer to count: the machine did not let it keep 1 kHz (other load, or a busy "
+            "VM host)")
+
+
 def run_text(s: dict) -> str:
     """`run`'s summary: the controller's, then both sides' frames and where it recorded."""
     lines = summary_text(s).splitlines()
@@ -148,6 +159,8 @@ def run_text(s: dict) -> str:
             f"{what} {_frames(d)}" for what, d in (("controller → emulator", c2e),
                                                    ("emulator → controller", e2c)) if d)
         warnings.append("warning: frames were lost on the bus (see the frames line)")
+    if late_answers(s):
+        warnings.append(f"warning: {late_answers(s)}")
     body.append(line)
     if s.get("log_dir"):
         body.append(f"  recorded to {shown_dir(s['log_dir'])} (controller.mcap, emulator.mcap)")
