@@ -618,3 +618,61 @@ def _per_channel(records: bytes) -> dict[int, list[tuple[int, int, bytes]]]:
         out.setdefault(channel, []).append((log_time, publish_time, data))
         i += 9 + length
     return out
+
+
+def test_a_frame_translates_alike_as_the_message_and_as_its_record():
+    """The controller log takes a frame as the can.Message itself (lockstep, translated in
+    the loop's process) or as its `FrameRecord` (sent to a writer process): the same
+    messages and derived events either way, for TPDOs that change the state and those
+    that do not, NMT, heartbeats, EMCY, a short TPDO, echoes and odd frames."""
+    import argparse
+
+    import can
+
+    from servohil.plant import machine
+    from servohil.protocol import frames
+    from servohil.protocol.od import OdValues, load_od
+    from servohil.protocol.pdo import TPDO1, PdoLayout
+    from servohil.telemetry import schemas
+    from servohil.telemetry.common import TimeBase, frame_record
+    from servohil.telemetry.controller_log import ControllerLog
+
+    layout = PdoLayout.from_values(OdValues(load_od(), node_id=1), TPDO1)
+
+    def tpdo(sw: int, pos: int) -> can.Message:
+        return can.Message(arbitration_id=layout.cob_id, is_extended_id=False,
+                           data=sw.to_bytes(2, "little") + pos.to_bytes(4, "little", signed=True)
+                           + bytes(2), timestamp=1_797_000_000.5)
+
+    sent = [("rx", tpdo(0x0250, 5)), ("rx", tpdo(0x0250, 6)), ("rx", tpdo(0x0237, 7)),
+            ("rx", tpdo(0x0237, 8)), ("tx", frames.encode_nmt(frames.NmtCommand.START, 0)),
+            ("tx", frames.encode_sync()), ("rx", frames.encode_heartbeat(1, frames.NmtState(5))),
+            ("rx", can.Message(arbitration_id=0x081, is_extended_id=False,
+                               data=bytes([0x10, 0x82, 1, 0, 0, 0, 0, 0]))),
+            ("rx", can.Message(arbitration_id=layout.cob_id, is_extended_id=False,
+                               data=bytes(3))),
+            ("rx", can.Message(arbitration_id=0x201, is_extended_id=False, data=bytes(4))),
+            ("rx", can.Message(arbitration_id=0x1234567, is_extended_id=True,
+                               data=bytes(range(8)))),
+            ("rx", can.Message(arbitration_id=layout.cob_id, is_extended_id=False,
+                               is_remote_frame=True, dlc=8))]
+    model = machine.load("model")
+    tb = TimeBase(False, 1e-3)
+    got = []
+    for as_record in (False, True):
+        log = ControllerLog(os.devnull, "r", argparse.Namespace(), model, ["x", "y"],
+                            np.zeros((10, 2)), tb)
+        log.rec._set({"tpdo": {layout.cob_id: (1, layout)}, "echo_ids": frozenset({0x201})})
+        out = []
+        for i, (direction, m) in enumerate(sent):
+            frame = frame_record(m) if as_record else m
+            out.append(list(log._translate((direction, 1.0 + i * 1e-3, i, frame))))
+        got.append((out, log.echoes))
+        log.close(None)
+    assert got[0] == got[1]
+    events = [schemas.EVENT.decode(m[3]) for ms in got[0][0] for m in ms[1:]]
+    assert [(e["name"], e["detail"]) for e in events] == [
+        ("cia402", "? -> Switch On Disabled"), ("cia402", "Switch On Disabled -> "
+                                                          "Operation Enabled"),
+        ("nmt_command", "start"), ("nmt", "? -> operational"), ("emcy", "0x8210")]
+    assert got[0][1] == 1  # the echo

@@ -40,17 +40,16 @@ from servohil.protocol import objects as obj
 from servohil.protocol.pdo import PdoLayout
 from servohil.telemetry import schemas
 from servohil.telemetry.common import (
-    FrameRecord,
     TimeBase,
     bus_time_ns,
     frame_message,
-    frame_payload,
     frame_record,
     open_recorder,
 )
 from servohil.telemetry.mcap_file import Block
 from servohil.telemetry.writer import Message
 
+_CAN_FRAME = schemas.CAN_FRAME.struct.pack  # its data field (8s) pads and cuts to 8 bytes
 CYCLE_BATCH = 100
 """Cycles translated together (`ControllerLog._cycle_batch`): a numpy pass per channel
 instead of a struct call per message, which the lockstep loop makes in its waits."""
@@ -157,28 +156,35 @@ class ControllerLog:
 
     def _frame(self, item: tuple[Any, ...]) -> Sequence[Message]:
         direction, t, syncs, r = item
-        if type(r) is not tuple:
-            r = frame_record(r)
-        lt = self.tb.at(t, syncs)
-        if direction == "rx" and r[0] in self.echo_ids:
+        if type(r) is tuple:  # a FrameRecord, from the loop's process
+            cob, rtr, ext, err, dlc, data, stamp = r
+        else:  # the can.Message itself (lockstep: translated where it was put)
+            cob, rtr, ext, err = (r.arbitration_id, r.is_remote_frame, r.is_extended_id,
+                                  r.is_error_frame)
+            dlc, data, stamp = r.dlc, r.data, r.timestamp
+        tb = self.tb
+        lt = tb.at(t, syncs)
+        rx = direction == "rx"
+        if rx and cob in self.echo_ids:
             self.echoes += 1
             return ()
-        out = [(self.c_tx if direction == "tx" else self.c_rx, lt,
-                bus_time_ns(r[6], lt) if not self.tb.lockstep else lt, frame_payload(r))]
-        if direction == "tx" and r[0] != frames.NMT_COB_ID:
+        out = [(self.c_rx if rx else self.c_tx, lt,
+                lt if tb.lockstep else bus_time_ns(stamp, lt), _CAN_FRAME(cob, rtr, ext, err,
+                                                                       dlc, data))]
+        if not rx and cob != frames.NMT_COB_ID:
             return out  # of what the master sends, only NMT makes an event
-        if direction == "rx" and self._same_statusword(r):
+        if rx and not (rtr or ext or err) and self._same_statusword(cob, data):
             return out
-        ev = self._frame_event(direction, frame_message(r))
+        ev = self._frame_event(direction, frame_message((cob, rtr, ext, err, dlc, bytes(data),
+                                                         stamp)))
         if ev is not None:
             out.append((self.c_event, lt, lt, schemas.EVENT.encode(*ev)))
         return out
 
-    def _same_statusword(self, r: FrameRecord) -> bool:
+    def _same_statusword(self, cob: int, data: bytes | bytearray) -> bool:
         """A well-formed TPDO whose statusword bytes are those of the last one taken
         (which then made its state known): it cannot change the state."""
-        cob, data = r[0], r[5]
-        if cob not in self.tpdo or r[1] or r[2] or r[3]:
+        if cob not in self.tpdo:
             return False
         layout = self.tpdo[cob][1]
         last = self._sw_last.get(cob)
@@ -189,7 +195,7 @@ class ControllerLog:
             return False
         if last[2] == data[span]:
             return True
-        self._sw_last[cob] = (layout, span, data[span], last[3])
+        self._sw_last[cob] = (layout, span, bytes(data[span]), last[3])
         return False
 
     def _frame_event(self, direction: str, msg: can.Message) -> tuple[int, str, str] | None:
