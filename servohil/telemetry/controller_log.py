@@ -49,7 +49,7 @@ from servohil.telemetry.common import (
 from servohil.telemetry.mcap_file import Block
 from servohil.telemetry.writer import Message
 
-_CAN_FRAME = schemas.CAN_FRAME.struct.pack  # its data field (8s) pads and cuts to 8 bytes
+_pack_frame = schemas.CAN_FRAME.struct.pack  # `common.frame_payload`, without the call
 CYCLE_BATCH = 100
 """Cycles translated together (`ControllerLog._cycle_batch`): a numpy pass per channel
 instead of a struct call per message, which the lockstep loop makes in its waits."""
@@ -169,8 +169,8 @@ class ControllerLog:
             self.echoes += 1
             return ()
         out = [(self.c_rx if rx else self.c_tx, lt,
-                lt if tb.lockstep else bus_time_ns(stamp, lt), _CAN_FRAME(cob, rtr, ext, err,
-                                                                       dlc, data))]
+                lt if tb.lockstep else bus_time_ns(stamp, lt),
+                _pack_frame(cob, rtr, ext, err, dlc, data))]
         if not rx and cob != frames.NMT_COB_ID:
             return out  # of what the master sends, only NMT makes an event
         if rx and not (rtr or ext or err) and self._same_statusword(cob, data):
