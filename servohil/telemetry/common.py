@@ -70,14 +70,9 @@ def frame_message(r: FrameRecord) -> can.Message:
                        is_error_frame=r[3], dlc=r[4], data=r[5], timestamp=r[6], check=False)
 
 
-def frame_payload(r: FrameRecord) -> bytes:
+def message_payload(msg: can.Message) -> bytes:
     """A frame in the CanFrame schema (the fields of can_msgs/Frame; the data field's
     ``8s`` pads and cuts to 8 bytes)."""
-    return schemas.CAN_FRAME.struct.pack(r[0], r[1], r[2], r[3], r[4], r[5])
-
-
-def message_payload(msg: can.Message) -> bytes:
-    """`frame_payload` of a can.Message, without making its `FrameRecord`."""
     return schemas.CAN_FRAME.struct.pack(msg.arbitration_id, msg.is_remote_frame,
                                          msg.is_extended_id, msg.is_error_frame, msg.dlc,
                                          msg.data)

@@ -49,7 +49,7 @@ from servohil.telemetry.common import (
 from servohil.telemetry.mcap_file import Block
 from servohil.telemetry.writer import Message
 
-_pack_frame = schemas.CAN_FRAME.struct.pack  # `common.frame_payload`, without the call
+_pack_frame = schemas.CAN_FRAME.struct.pack  # a frame's fields (`common.message_payload`)
 CYCLE_BATCH = 100
 """Cycles translated together (`ControllerLog._cycle_batch`): a numpy pass per channel
 instead of a struct call per message, which the lockstep loop makes in its waits."""
