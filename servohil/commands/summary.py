@@ -159,8 +159,9 @@ def run_text(s: dict) -> str:
             f"{what} {_frames(d)}" for what, d in (("controller → emulator", c2e),
                                                    ("emulator → controller", e2c)) if d)
         warnings.append("warning: frames were lost on the bus (see the frames line)")
-    if late_answers(s):
-        warnings.append(f"warning: {late_answers(s)}")
+    late = late_answers(s)
+    if late:
+        warnings.append(f"warning: {late}")
     body.append(line)
     if s.get("log_dir"):
         body.append(f"  recorded to {shown_dir(s['log_dir'])} (controller.mcap, emulator.mcap)")
