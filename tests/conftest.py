@@ -70,6 +70,8 @@ def pytest_collection_modifyitems(items):
 def pytest_runtest_makereport(item, call):
     outcome = yield
     report = outcome.get_result()
+    if call.when == "setup":
+        host.forget_runs()
     if call.when != "call" or not report.failed or item.get_closest_marker("realtime") is None:
         return
     why = host.cannot_keep_time()

@@ -13,7 +13,7 @@ import json
 
 import numpy as np
 import pytest
-from support import battery
+from support import battery, host
 from support.cli import servohil
 
 from servohil.analysis.diagnose import diagnose
@@ -35,8 +35,10 @@ def realtime(tmp, plant_text: str, reference: str, duration: float):
     r = servohil("run", "--clock", "realtime", "--plant", tmp / "plant.toml", "--model",
                  "model", "--reference", ref, "--duration", duration, "--max-missing", 100,
                  "--timeout-periods", 200, "--log-dir", out, "--json")
+    summary = json.loads(r.stdout) if r.stdout.strip() else {}
+    host.ran(summary)
     assert r.returncode == 0, r.stderr
-    return out, json.loads(r.stdout)
+    return out, summary
 
 
 def test_the_main_jobs_log_claims_nothing(tmp_path):

@@ -26,6 +26,19 @@ def test_not_realtime_failing():
 @pytest.mark.realtime
 def test_realtime_passing():
     pass
+
+@pytest.mark.realtime
+def test_realtime_whose_run_was_starved():
+    from support import host
+    host.ran({"timing": {"cycles": 15000, "missed_cycles": 600},
+              "frames": {"emulator": {"sent": {"tpdo_withheld_late": 410}}}})
+    assert False, "residual above the floor"
+
+@pytest.mark.realtime
+def test_realtime_whose_run_missed_without_late_answers():
+    from support import host
+    host.ran({"timing": {"cycles": 15000, "missed_cycles": 600}, "frames": {}})
+    assert False, "missed cycles of its own"
 '''
 
 
@@ -43,16 +56,20 @@ def _probe_run(tmp_path: Path, probe: tuple[float, float]) -> str:
 
 def test_on_a_host_that_cannot_keep_time_only_the_realtime_failure_is_skipped(tmp_path):
     out = _probe_run(tmp_path, (0.021, 0.0027))
-    assert "1 failed, 1 passed, 1 skipped" in out, out
+    assert "1 failed, 1 passed, 3 skipped" in out, out
     assert "FAILED test_probe.py::test_not_realtime_failing" in out
     assert "a bare 1 kHz loop missed 2.1% of 1000 cycles (limit 0.3%), the latest 2.7 ms" \
         in out, out
 
 
 def test_on_a_host_that_keeps_time_a_failure_is_a_failure(tmp_path):
+    """... unless the test's own run said the machine did not keep time then."""
     out = _probe_run(tmp_path, (0.001, 0.0006))
-    assert "2 failed, 1 passed" in out, out
+    assert "3 failed, 1 passed, 1 skipped" in out, out
     assert "FAILED test_probe.py::test_realtime_failing" in out
+    assert "FAILED test_probe.py::test_realtime_whose_run_missed_without_late_answers" in out
+    assert ("did not keep 1 kHz during the test's run: it missed 4.0% of its cycles (limit "
+            "0.3%) and its emulator withheld 410 TPDOs") in out, out
 
 
 def test_the_probe_runs_its_loops():

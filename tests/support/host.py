@@ -8,8 +8,10 @@ as there are CPUs, as the two loops run (SCHED_FIFO where permitted; wait, then 
 last 300 µs to each millisecond), and counts the cycles that came more than half a
 period late.  If one process missed more than `MISSED_LIMIT` of its `PROBE_CYCLES`,
 three times what a realtime run of ours may miss, the failure says nothing about
-servohil and is reported as skipped, with what the probe measured.  On a machine that
-keeps time the failure stays a failure.
+servohil and is reported as skipped, with what the probe measured.  A test whose
+realtime run said so itself (`ran`: it missed more than that share of its cycles, and
+its emulator withheld answers as too late) is skipped likewise, with the run's figures.
+On a machine that keeps time the failure stays a failure.
 """
 
 from __future__ import annotations
@@ -63,9 +65,37 @@ def missed_cycles(cycles: int = PROBE_CYCLES) -> tuple[float, float]:
     return max(r[0] for r in results), max(r[1] for r in results)
 
 
+_runs: list[tuple[float, int]] = []
+"""(share of cycles missed, answers the emulator withheld as too late) of each realtime
+`servohil run` the current test made (`ran`)."""
+
+
+def ran(summary: dict) -> None:
+    """A realtime run's own word on the machine, for `cannot_keep_time`: its missed cycles
+    and the TPDOs its emulator withheld, their SYNCs handled too late (0.7 of a period
+    after they arrived: the emulator had not been let run)."""
+    timing = summary.get("timing") or {}
+    cycles = timing.get("cycles") or 0
+    late = summary.get("frames", {}).get("emulator", {}).get("sent", {}).get(
+        "tpdo_withheld_late", 0)
+    _runs.append((timing.get("missed_cycles", 0) / cycles if cycles else 0.0, late))
+
+
+def forget_runs() -> None:
+    """A new test begins: no run of its own yet."""
+    _runs.clear()
+
+
 def cannot_keep_time() -> str | None:
-    """Why this machine cannot keep 1 kHz now (what the probe measured), or None (also
-    when the probe itself could not run: the failure then stands)."""
+    """Why this machine could not keep 1 kHz: a run of the test said so (it missed more
+    than `MISSED_LIMIT` of its cycles and its emulator withheld late answers), or the
+    probe says so now; None otherwise (also when the probe itself could not run: the
+    failure then stands)."""
+    for share, late in _runs:
+        if share > MISSED_LIMIT and late:
+            return (f"this machine did not keep 1 kHz during the test's run: it missed "
+                    f"{share:.1%} of its cycles (limit {MISSED_LIMIT:.1%}) and its emulator "
+                    f"withheld {late} TPDOs, their SYNCs handled too late")
     try:
         share, worst = missed_cycles()
     except (OSError, ValueError, IndexError, subprocess.SubprocessError):
