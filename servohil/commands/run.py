@@ -565,7 +565,7 @@ def _report(args: argparse.Namespace, p: Plan | None, out: Outcome, existed: boo
 
         where = f"; log at {shown_dir(p.log_dir)}" if p.log_dir else ""
         why = late_answers(s)
-        late = f" ({why})" if why and "no TPDO for" in str(s.get("stop_reason")) else ""
+        late = f" ({why})" if why else ""
         print(f"servohil run: stopped early: {s.get('stop_reason')}{late}{where}",
               file=sys.stderr)
     return code or 0
