@@ -52,6 +52,18 @@ def _log_root(tmp_path_factory):
 
 
 @pytest.fixture(scope="session", autouse=True)
+def _bytecode_cache(tmp_path_factory):
+    """The commands tests start write their bytecode under a temporary directory and read
+    it back, also where PYTHONDONTWRITEBYTECODE is set: a clean clone holds none of
+    servohil's, and each of the suite's hundreds of child processes would compile every
+    module it imports again.  The source tree gets no bytecode from it."""
+    with pytest.MonkeyPatch.context() as env:
+        env.setenv("PYTHONPYCACHEPREFIX", str(tmp_path_factory.mktemp("pycache")))
+        env.delenv("PYTHONDONTWRITEBYTECODE", raising=False)
+        yield
+
+
+@pytest.fixture(scope="session", autouse=True)
 def _design_cache(tmp_path_factory):
     """Controller designs are cached under a temporary directory, not the user's cache."""
     from servohil.controller.design_cache import CACHE_ENV

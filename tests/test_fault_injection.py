@@ -160,7 +160,10 @@ def test_plan_of_the_new_keys():
 
 
 def test_latency_in_the_running_loop_on_a_virtual_bus():
-    """The real loop holds the TPDO at least the delay after the SYNC was sent."""
+    """The real loop holds the TPDO at least the delay after the SYNC was sent.  A SYNC
+    the emulator (a thread of this process) handled too late to answer, as it counts in
+    ``tpdo_withheld_late``, is followed by another: only then, never on a TPDO that
+    merely fails to come."""
     delay = 0.02
     channel = f"emu-latency-{uuid.uuid4()}"
     emu = Emulator(can.Bus(interface="virtual", channel=channel), PLANT,
@@ -170,14 +173,21 @@ def test_latency_in_the_running_loop_on_a_virtual_bus():
     try:
         with running(emu):
             master.send(encode_nmt(NmtCommand.START, 0))
-            sent_at = time.monotonic()
-            master.send(encode_sync())
-            got = {}
-            while len(got) < 2:
-                msg = master.recv(10.0)
-                assert msg is not None, "the held TPDOs never came"
-                if msg.arbitration_id in TPDO:
-                    got[msg.arbitration_id] = time.monotonic()
+            for _try in range(5):
+                withheld = emu.sent["tpdo_withheld_late"]
+                sent_at = time.monotonic()
+                master.send(encode_sync())
+                got: dict[int, float] = {}
+                end = sent_at + 10.0
+                while len(got) < 2 and time.monotonic() < end:
+                    msg = master.recv(0.05)
+                    if msg is not None and msg.arbitration_id in TPDO:
+                        got[msg.arbitration_id] = time.monotonic()
+                    elif not got and emu.sent["tpdo_withheld_late"] > withheld:
+                        break  # this SYNC's answers were withheld: none will come
+                if got or emu.sent["tpdo_withheld_late"] == withheld:
+                    break
+            assert len(got) == 2, "the held TPDOs never came"
         assert min(got.values()) - sent_at >= delay
         lat = emu.summary()["tpdo_latency_us"]
         assert lat["n"] == 2 and lat["mean"] >= delay * 1e6
