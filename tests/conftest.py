@@ -100,10 +100,9 @@ _channels = itertools.count()
 def glue_bus():
     """A canopen network on a fresh python-can virtual channel: (network, channel); the
     drives of `support.canopen_drive` join it."""
-    import canopen
+    from support.canopen_drive import network as connect
 
     channel = f"servohil-test-canopen-{next(_channels)}-{uuid.uuid4().hex[:8]}"
-    network = canopen.Network()
-    network.connect(interface="virtual", channel=channel)
+    network = connect(channel)
     yield network, channel
     network.disconnect()

@@ -15,6 +15,7 @@ import uuid
 import can
 import canopen
 import pytest
+from support.canopen_drive import network as canopen_network
 from support.eds import FOREIGN
 
 from servohil.emulator.clock import make_clock
@@ -33,9 +34,7 @@ def canopen_master(eds=None):
     channel = f"emu-interop-{uuid.uuid4()}"
     emu = Emulator(can.Bus(interface="virtual", channel=channel), machine.load("plant"),
                    make_clock("lockstep", 1e-3, 10), eds=eds)
-    network = canopen.Network()
-    network.NOTIFIER_CYCLE = 0.02
-    network.connect(interface="virtual", channel=channel)
+    network = canopen_network(channel)
     drive = canopen.BaseNode402(1, str(eds or EDS_PATH))
     drive.sdo.RESPONSE_TIMEOUT = WAIT_S
     drive.TIMEOUT_SWITCH_STATE_SINGLE = drive.TIMEOUT_SWITCH_STATE_FINAL = WAIT_S

@@ -13,6 +13,7 @@ import json
 
 import pytest
 from support.canopen_drive import CanopenDrive, Capture, wait_for
+from support.canopen_drive import network as canopen_network
 from support.control_runs import control_args
 from support.eds import GEAR_POLARITY, MODE_IN_RPDO, NO_CST, PDO1_INVALID
 
@@ -288,8 +289,6 @@ def test_polarity_minus_one_inverts_position_and_torque_together(tmp_path, capsy
     unchanged, the crude plant integrates torque)."""
     import itertools
 
-    import canopen
-
     from servohil.plant import machine
 
     text = machine.dumps(machine.load("model"))
@@ -301,9 +300,8 @@ def test_polarity_minus_one_inverts_position_and_torque_together(tmp_path, capsy
     plain.write_text(text)
     results = []
     for i, model in zip(itertools.count(), (plain, inverted)):
-        network = canopen.Network()
         channel = f"servohil-test-polarity-{i}-{id(results)}"
-        network.connect(interface="virtual", channel=channel)
+        network = canopen_network(channel)
         try:
             results.append(_torques((network, channel), model))
         finally:

@@ -12,6 +12,7 @@ import can
 import canopen
 import pytest
 from canopen.sdo.exceptions import SdoAbortedError
+from support.canopen_drive import network as connect
 
 from servohil.protocol import objects
 from servohil.protocol.frames import (
@@ -31,11 +32,6 @@ NODE = 1
 RECV_TIMEOUT = 2.0  # upper bound for a reply to arrive; never asserted on
 
 
-def connect(channel: str) -> canopen.Network:
-    network = canopen.Network()
-    network.NOTIFIER_CYCLE = 0.02  # only so that disconnect returns quickly
-    network.connect(interface="virtual", channel=channel)
-    return network
 
 
 class SdoServerLoop:

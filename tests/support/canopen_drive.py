@@ -376,13 +376,26 @@ class CanopenDrive:
         return [var.decode_raw(v) for i, s, v in self.writes if (i, s) == (index, subindex)]
 
 
+NOTIFIER_CYCLE_S = 0.02
+"""How long a receive of canopen's notifier thread (and of `Capture`'s) waits: what its
+stop waits for the thread (python-can's and canopen's default 1 s, at every test's end)."""
+
+
+def network(channel: str) -> canopen.Network:
+    """A canopen network connected to a python-can virtual channel."""
+    net = canopen.Network()
+    net.NOTIFIER_CYCLE = NOTIFIER_CYCLE_S
+    net.connect(interface="virtual", channel=channel)
+    return net
+
+
 class Capture:
     """Every frame on a virtual channel, in order, for candump-style assertions."""
 
     def __init__(self, channel: str) -> None:
         self.bus = can.Bus(interface="virtual", channel=channel)
         self.frames: list[can.Message] = []
-        self.notifier = can.Notifier(self.bus, [self.frames.append])
+        self.notifier = can.Notifier(self.bus, [self.frames.append], NOTIFIER_CYCLE_S)
 
     def stop(self) -> list[can.Message]:
         self.notifier.stop()
