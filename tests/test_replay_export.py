@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import socket
 import threading
 
 import can
@@ -60,22 +61,31 @@ def test_replay_bus_round_trip(run):
     recorded one: a shared machine's scheduler, not the replay, sets the tail."""
     spec = multicast_spec(f"test-replay-{os.getpid()}")
     listener = open_bus(spec)
+    # room for seconds of frames: this thread may be starved while the replay sends
+    with socket.fromfd(listener.fileno(), socket.AF_INET6, socket.SOCK_DGRAM) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
     recorded = frames(reader.read(run / "controller.mcap"), "tx")
     got: list[can.Message] = []
+    replayed = threading.Event()
 
-    def listen():
+    def listen():  # until every frame came, or the replay has ended and no more come
         while len(got) < len(recorded):
-            msg = listener.recv(timeout=5.0)
-            if msg is None:
+            msg = listener.recv(timeout=1.0)
+            if msg is not None:
+                got.append(msg)
+            elif replayed.is_set():
                 return
-            got.append(msg)
 
     t = threading.Thread(target=listen)
     t.start()
-    r = servohil("replay", str(run), "--bus", spec, "--json")
-    t.join(60)
-    listener.shutdown()
+    try:
+        r = servohil("replay", str(run), "--bus", spec, "--json")
+    finally:
+        replayed.set()
+        t.join(60)
+        listener.shutdown()
     assert r.returncode == 0, r.stderr
+    assert len(got) == len(recorded)
     assert [(m.arbitration_id, bytes(m.data)) for m in got] == [
         (m.arbitration_id, bytes(m.data)) for m in recorded]
     rec_t = np.array([m.timestamp for m in recorded]) - recorded[0].timestamp
