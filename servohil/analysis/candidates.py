@@ -111,6 +111,25 @@ class Context:
         return self.idx.size >= MIN_FIT_SAMPLES
 
     @property
+    def unusable_because(self) -> tuple[str, str]:
+        """Why an axis that is not `usable` is not (a sentence about axis ``name``), and
+        what would reveal it: too few of its cycles fit for analysis at all (missing, of
+        irregular length, near a cut, or near one of those), or too few of them with a
+        known bristle state (it did not move enough)."""
+        sig = self.sig
+        if fit_samples(sig, sig.mask).size >= MIN_FIT_SAMPLES:
+            return (f"axis {self.name} did not move enough on this run for its bristle state "
+                    "to be known (while an axis sticks, a constant torque and a bristle "
+                    "deflection are the same thing)", "a move of the axis in both directions")
+        missing = int(np.count_nonzero(~np.isfinite(sig.measured)))
+        irregular = int(np.count_nonzero(np.abs(sig.dt - sig.ts)
+                                         > res_mod.IRREGULAR_PERIOD * sig.ts))
+        return (f"axis {self.name}: only {int(np.count_nonzero(sig.mask))} of its {sig.n} "
+                f"cycles can be analysed on this run ({missing} missing, {irregular} of "
+                "irregular length; the filter's reach around each of them is left out too)",
+                "a log with fewer missing and irregular cycles")
+
+    @property
     def r(self) -> np.ndarray:
         return self.base.r
 

@@ -86,7 +86,14 @@ def _paths(theta, omega, z, u, meas, starts, horizon, ts, nsub, p, tab, end_err,
         path_n[j] = cnt
 
 
+def _rms(x: np.ndarray) -> float:
+    """RMS of x; NaN for no samples (nothing was compared)."""
+    return float(np.sqrt(np.mean(x**2))) if x.size else math.nan
+
+
 def fit_percent(y: np.ndarray, yhat: np.ndarray) -> float:
+    if y.size == 0:
+        return math.nan
     d = np.linalg.norm(y - y.mean())
     return float(100.0 * (1.0 - np.linalg.norm(y - yhat) / d)) if d > 0 else math.nan
 
@@ -188,13 +195,13 @@ def compare(axis: Axis, sig: Signals, res: Residual, counts_per_rad: float,
     pe = prediction_errors(axis, res.motion, res.z, sig, horizon, mask=m)
     e_sim = (y[m] - sim[m]) * counts_per_rad
     return {
-        "simulation_rms_counts": float(np.sqrt(np.mean(e_sim**2))),
+        "simulation_rms_counts": _rms(e_sim),
         "simulation_fit_percent": fit_percent(y[m], sim[m]),
-        "window_simulation_rms_counts": math.sqrt(pe["window_sse"] / max(pe["window_n"], 1))
-        * counts_per_rad,
+        "window_simulation_rms_counts": (math.sqrt(pe["window_sse"] / pe["window_n"])
+                                         * counts_per_rad if pe["window_n"] else math.nan),
         "window_s": WINDOW_S,
         "prediction_horizon_cycles": horizon,
-        "prediction_rms_counts": float(np.sqrt(np.mean(e_pred**2))),
+        "prediction_rms_counts": _rms(e_pred),
         "prediction_fit_percent": fit_percent(y[ends], pred),
         "prediction_increment_fit_percent": fit_percent(dy, dy - e_pred),
         "torque_rms_mnm": res.rms(m) * 1e3,

@@ -481,8 +481,7 @@ def unexplained(rnd: Round, baseline: dict, floors: dict[str, float]) -> dict:
                 "window_simulation_rms_counts": fig["window_simulation_rms_counts"],
                 "where": "-", "where_explained": 0.0, "explained": {},
                 "spectrum_peaks_hz": [], "angle_orders": [],
-                "note": f"axis {name} did not move enough on this run for its friction state "
-                        "to be known: nothing can be said about it"}
+                "note": f"{ctx.unusable_because[0]}: nothing can be said about it"}
             continue
         loc = locate.locate(sig, ctx.r, ctx.screw, ctx.idx, ctx.orders)
         m = sig.mask & ctx.base.determined
@@ -510,7 +509,10 @@ def unexplained(rnd: Round, baseline: dict, floors: dict[str, float]) -> dict:
     note = ("residual structure that no candidate explains: see where it lives and its "
             "spectrum" if structured else
             "what is left is at this run's noise floor; effects without a torque "
-            "signature on this run are listed under unobservable")
+            "signature on this run are listed under unobservable"
+            if any(a["usable"] for a in per_axis.values()) else
+            "no axis could be analysed on this run (see each axis' note): nothing is known "
+            "of what the model leaves")
     return {"torque_rms_mnm": tot["torque_rms_mnm"], "fraction_of_baseline_rms": frac,
             "structured": bool(structured), "axes": per_axis, "note": note}
 

@@ -42,6 +42,8 @@ def noise_floor(axis: Axis, sig: Signals) -> float:
     p, tab = axis.kernel_params()
     sub, noisy = (signals(theta, sig.applied[:n], sig.ts, sig.fc, sig.dt[:n], sig.restart[:n])
                   for theta in (sig.measured[:n], sig.measured[:n] + noise))
+    if not sub.mask.any():  # no sample fit for analysis: no floor either
+        return math.nan
     r = [residual(s, axis, motion_mod.reconstruct(s.measured, s.applied, s.dt, p, tab,
                                                   restart=s.restart)).r for s in (sub, noisy)]
     return float(np.sqrt(np.mean((r[1] - r[0])[sub.mask] ** 2)))
@@ -80,11 +82,9 @@ def unobservable(rnd: _Round, floors: dict[str, float]) -> list[dict]:
     out: list[dict[str, Any]] = []
     for name, ctx in rnd.contexts.items():
         if not ctx.usable:
-            out.append({"effect": "any", "axis": name, "message": (
-                f"axis {name} did not move enough on this run for its bristle state to be "
-                "known (while an axis sticks, a constant torque and a bristle deflection are "
-                "the same thing): nothing is claimed for it"),
-                "reveal": "a move of the axis in both directions"})
+            why, reveal = ctx.unusable_because
+            out.append({"effect": "any", "axis": name,
+                        "message": f"{why}: nothing is claimed for it", "reveal": reveal})
             continue
         h_min = lowest_order(ctx)
         if h_min > 1:

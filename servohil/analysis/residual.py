@@ -352,7 +352,9 @@ class Residual:
     determined: np.ndarray | None = None  # samples where z no longer depends on its start
 
     def rms(self, mask: np.ndarray) -> float:
-        return float(np.sqrt(np.mean(self.r[mask] ** 2)))
+        """RMS of the residual on ``mask``; NaN where it selects nothing."""
+        r = self.r[mask]
+        return float(np.sqrt(np.mean(r**2))) if r.size else math.nan
 
 
 def friction_torque(sig: Signals, f: np.ndarray, p: np.ndarray) -> np.ndarray:
