@@ -4,7 +4,8 @@ Two reasons: too few of its cycles are fit for analysis at all (a log whose TPDO
 mostly lost: the samples are missing, not the motion), or the axis did not move enough
 for its bristle state to be known.  Either way nothing is claimed for it, the other axis
 is analysed as usual, and no figure of an empty selection is made up (NaN, not 0) or
-warned about by numpy.
+warned about by numpy.  An axis without a single position, or whose first ten seconds
+(the floor's span) are missing, no longer stops the diagnosis (np.interp had no points).
 """
 
 import json
@@ -66,3 +67,28 @@ def test_a_parked_axis_is_said_not_to_have_moved():
     u = _unobservable_any(d, "y")
     assert u["message"].startswith("axis y did not move enough"), u["message"]
     assert "both directions" in u["reveal"]
+
+
+def test_an_axis_without_a_single_position_leaves_the_other_analysed():
+    case = battery.case("load x + cogging y, sines")
+    meas = battery.measure(case)
+    meas.axes["x"].counts[:] = np.nan
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        d = diagnose(meas)
+    assert [(f.effect, f.axis) for f in d.added] == [("cogging", "y")]
+    assert "0 of its" in _unobservable_any(d, "x")["message"]
+    assert math.isnan(d.floors["x"])
+
+
+def test_a_gap_longer_than_the_floors_span_at_the_start_of_a_log():
+    """The floor is measured from the axis' first position on: a log whose first ten
+    seconds of x were lost still has a floor for x, and its load is found."""
+    meas = battery.measure(battery.case("load x + cogging y, sines"), duration=16.0)
+    gap = int(10.5 / meas.ts)
+    meas.axes["x"].counts[:gap] = np.nan
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        d = diagnose(meas)
+    assert math.isfinite(d.floors["x"]) and d.floors["x"] > 0
+    assert {(f.effect, f.axis) for f in d.added} == {("load_torque", "x"), ("cogging", "y")}

@@ -35,13 +35,17 @@ SEED = 20240613
 
 
 def noise_floor(axis: Axis, sig: Signals) -> float:
-    """The floor [N m RMS] of the residual on this axis of this run."""
+    """The floor [N m RMS] of the residual on this axis of this run, measured on its first
+    `FLOOR_SPAN_S` from its first position on (NaN where none of it can be analysed)."""
     q = 2 * math.pi / axis.encoder_counts
-    n = min(sig.n, max(int(FLOOR_SPAN_S / sig.ts), 2000))
+    start = int(np.argmax(np.isfinite(sig.measured)))  # past a leading gap in the log
+    n = min(sig.n - start, max(int(FLOOR_SPAN_S / sig.ts), 2000))
+    span = slice(start, start + n)
     noise = np.random.default_rng(SEED).uniform(-0.5 * q, 0.5 * q, n)
     p, tab = axis.kernel_params()
-    sub, noisy = (signals(theta, sig.applied[:n], sig.ts, sig.fc, sig.dt[:n], sig.restart[:n])
-                  for theta in (sig.measured[:n], sig.measured[:n] + noise))
+    sub, noisy = (signals(theta, sig.applied[span], sig.ts, sig.fc, sig.dt[span],
+                          sig.restart[span])
+                  for theta in (sig.measured[span], sig.measured[span] + noise))
     if not sub.mask.any():  # no sample fit for analysis: no floor either
         return math.nan
     r = [residual(s, axis, motion_mod.reconstruct(s.measured, s.applied, s.dt, p, tab,

@@ -116,7 +116,9 @@ def signals(theta: np.ndarray, applied: np.ndarray, ts: float,
     restart = np.zeros(n, bool) if restart is None else np.asarray(restart, bool)
     missing = ~np.isfinite(theta)
     mask = ~_near(missing | restart | (np.abs(dt - ts) > IRREGULAR_PERIOD * ts), g)
-    if missing.any():
+    if missing.all():  # no position at all: nothing to interpolate, every sample masked
+        theta[:] = 0.0
+    elif missing.any():
         idx = np.arange(n)
         theta[missing] = np.interp(idx[missing], idx[~missing], theta[~missing])
     mask[:g] = False
