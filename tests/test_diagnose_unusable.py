@@ -17,6 +17,7 @@ import pytest
 from support import battery
 
 from servohil.analysis.diagnose import diagnose
+from servohil.commands.diagnose import finite, text
 
 pytestmark = pytest.mark.slow
 
@@ -46,7 +47,7 @@ def test_an_axis_whose_cycles_are_mostly_missing_is_named_for_them():
     assert "missing" in left["axes"]["x"]["note"]
     figures = d.rounds[0].figures["x"]
     assert math.isnan(figures["window_simulation_rms_counts"])  # nothing compared: no 0.0
-    json.dumps(d.to_json())
+    json.dumps(finite(d.to_json()), allow_nan=False)  # what --json prints: NaN as null
 
 
 def test_no_axis_to_analyse_is_not_called_a_residual_at_the_floor():
@@ -60,6 +61,8 @@ def test_no_axis_to_analyse_is_not_called_a_residual_at_the_floor():
     assert not d.added
     note = d.to_json()["unexplained"]["note"]
     assert "noise floor" not in note and "no axis could be analysed" in note
+    printed = text(d.to_json())
+    assert "did not move" not in printed and printed.count("cycles can be analysed") == 2
 
 
 def test_a_parked_axis_is_said_not_to_have_moved():
