@@ -32,8 +32,6 @@ NODE = 1
 RECV_TIMEOUT = 2.0  # upper bound for a reply to arrive; never asserted on
 
 
-
-
 class SdoServerLoop:
     """Test helper: a thread that feeds SDO requests from a bus to SdoServer.handle."""
 
