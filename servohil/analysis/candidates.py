@@ -122,8 +122,7 @@ class Context:
                     "to be known (while an axis sticks, a constant torque and a bristle "
                     "deflection are the same thing)", "a move of the axis in both directions")
         missing = int(np.count_nonzero(~np.isfinite(sig.measured)))
-        irregular = int(np.count_nonzero(np.abs(sig.dt - sig.ts)
-                                         > res_mod.IRREGULAR_PERIOD * sig.ts))
+        irregular = int(np.count_nonzero(res_mod.irregular(sig.dt, sig.ts)))
         return (f"axis {self.name}: only {int(np.count_nonzero(sig.mask))} of its {sig.n} "
                 f"cycles can be analysed on this run ({missing} missing, {irregular} of "
                 "irregular length; the filter's reach around each of them is left out too)",

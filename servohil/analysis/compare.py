@@ -21,7 +21,7 @@ import numpy as np
 
 from servohil.analysis import stats
 from servohil.analysis.motion import Motion
-from servohil.analysis.residual import Residual, Signals
+from servohil.analysis.residual import Residual, Signals, rms
 from servohil.numba_start import njit
 from servohil.plant import dynamics
 from servohil.plant import params as P
@@ -84,11 +84,6 @@ def _paths(theta, omega, z, u, meas, starts, horizon, ts, nsub, p, tab, end_err,
         end_err[j] = e
         path_sse[j] = sse
         path_n[j] = cnt
-
-
-def _rms(x: np.ndarray) -> float:
-    """RMS of x; NaN for no samples (nothing was compared)."""
-    return float(np.sqrt(np.mean(x**2))) if x.size else math.nan
 
 
 def fit_percent(y: np.ndarray, yhat: np.ndarray) -> float:
@@ -195,13 +190,13 @@ def compare(axis: Axis, sig: Signals, res: Residual, counts_per_rad: float,
     pe = prediction_errors(axis, res.motion, res.z, sig, horizon, mask=m)
     e_sim = (y[m] - sim[m]) * counts_per_rad
     return {
-        "simulation_rms_counts": _rms(e_sim),
+        "simulation_rms_counts": rms(e_sim),
         "simulation_fit_percent": fit_percent(y[m], sim[m]),
         "window_simulation_rms_counts": (math.sqrt(pe["window_sse"] / pe["window_n"])
                                          * counts_per_rad if pe["window_n"] else math.nan),
         "window_s": WINDOW_S,
         "prediction_horizon_cycles": horizon,
-        "prediction_rms_counts": _rms(e_pred),
+        "prediction_rms_counts": rms(e_pred),
         "prediction_fit_percent": fit_percent(y[ends], pred),
         "prediction_increment_fit_percent": fit_percent(dy, dy - e_pred),
         "torque_rms_mnm": res.rms(m) * 1e3,

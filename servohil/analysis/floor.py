@@ -27,7 +27,7 @@ import numpy as np
 from servohil.analysis import explain
 from servohil.analysis import motion as motion_mod
 from servohil.analysis.candidates import MAX_ENCODER_ERROR, MAX_ORDER, Context
-from servohil.analysis.residual import Signals, derivatives, residual, signals
+from servohil.analysis.residual import Signals, derivatives, residual, rms, signals
 from servohil.plant.machine import Axis
 
 FLOOR_SPAN_S = 10.0  # of the run the floor is measured on
@@ -43,14 +43,18 @@ def noise_floor(axis: Axis, sig: Signals) -> float:
     span = slice(start, start + n)
     noise = np.random.default_rng(SEED).uniform(-0.5 * q, 0.5 * q, n)
     p, tab = axis.kernel_params()
-    sub, noisy = (signals(theta, sig.applied[span], sig.ts, sig.fc, sig.dt[span],
-                          sig.restart[span])
-                  for theta in (sig.measured[span], sig.measured[span] + noise))
+
+    def on_span(theta: np.ndarray) -> Signals:
+        return signals(theta, sig.applied[span], sig.ts, sig.fc, sig.dt[span],
+                       sig.restart[span])
+
+    sub = on_span(sig.measured[span])
     if not sub.mask.any():  # no sample fit for analysis: no floor either
         return math.nan
+    noisy = on_span(sig.measured[span] + noise)
     r = [residual(s, axis, motion_mod.reconstruct(s.measured, s.applied, s.dt, p, tab,
                                                   restart=s.restart)).r for s in (sub, noisy)]
-    return float(np.sqrt(np.mean((r[1] - r[0])[sub.mask] ** 2)))
+    return rms((r[1] - r[0])[sub.mask])
 
 
 def encoder_threshold(ctx: Context, floor: float, order: float) -> float:

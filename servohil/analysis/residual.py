@@ -95,6 +95,16 @@ class Signals:
         return np.arange(self.n) * self.ts
 
 
+def irregular(dt: np.ndarray, ts: float) -> np.ndarray:
+    """The cycles whose real length is off Ts by more than `IRREGULAR_PERIOD` (masked)."""
+    return np.abs(dt - ts) > IRREGULAR_PERIOD * ts
+
+
+def rms(x: np.ndarray) -> float:
+    """RMS of x; NaN for no samples (nothing was compared)."""
+    return float(np.sqrt(np.mean(x**2))) if x.size else math.nan
+
+
 def _near(bad: np.ndarray, g: int) -> np.ndarray:
     if not bad.any():
         return np.zeros(bad.size, bool)
@@ -115,7 +125,7 @@ def signals(theta: np.ndarray, applied: np.ndarray, ts: float,
     dt = np.full(n, ts) if dt is None else np.asarray(dt, dtype=np.float64)
     restart = np.zeros(n, bool) if restart is None else np.asarray(restart, bool)
     missing = ~np.isfinite(theta)
-    mask = ~_near(missing | restart | (np.abs(dt - ts) > IRREGULAR_PERIOD * ts), g)
+    mask = ~_near(missing | restart | irregular(dt, ts), g)
     if missing.all():  # no position at all: nothing to interpolate, every sample masked
         theta[:] = 0.0
     elif missing.any():
@@ -355,8 +365,7 @@ class Residual:
 
     def rms(self, mask: np.ndarray) -> float:
         """RMS of the residual on ``mask``; NaN where it selects nothing."""
-        r = self.r[mask]
-        return float(np.sqrt(np.mean(r**2))) if r.size else math.nan
+        return rms(self.r[mask])
 
 
 def friction_torque(sig: Signals, f: np.ndarray, p: np.ndarray) -> np.ndarray:
