@@ -128,10 +128,15 @@ def _timing(s: dict, tm: dict, warnings: list[str]) -> list[str]:
     return out
 
 
+def withheld_late(s: dict) -> int:
+    """The TPDOs the emulator of a `run` withheld, their SYNCs handled too late."""
+    return s.get("frames", {}).get("emulator", {}).get("sent", {}).get("tpdo_withheld_late", 0)
+
+
 def late_answers(s: dict) -> str | None:
     """What the emulator's count of SYNCs it answered too late says (`run`, where both
     sides are ours): the machine, not a drive, lost those cycles."""
-    n = s.get("frames", {}).get("emulator", {}).get("sent", {}).get("tpdo_withheld_late", 0)
+    n = withheld_late(s)
     if not n:
         return None
     return (f"the emulator withheld {_n(n, 'TPDO')}, their SYNCs handled too late for an "

@@ -74,11 +74,12 @@ def ran(summary: dict) -> None:
     """A realtime run's own word on the machine, for `cannot_keep_time`: its missed cycles
     and the TPDOs its emulator withheld, their SYNCs handled too late (0.7 of a period
     after they arrived: the emulator had not been let run)."""
+    from servohil.commands.summary import withheld_late
+
     timing = summary.get("timing") or {}
     cycles = timing.get("cycles") or 0
-    late = summary.get("frames", {}).get("emulator", {}).get("sent", {}).get(
-        "tpdo_withheld_late", 0)
-    _runs.append((timing.get("missed_cycles", 0) / cycles if cycles else 0.0, late))
+    _runs.append((timing.get("missed_cycles", 0) / cycles if cycles else 0.0,
+                  withheld_late(summary)))
 
 
 def forget_runs() -> None:
