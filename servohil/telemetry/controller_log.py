@@ -296,18 +296,18 @@ class ControllerLog:
         timing["bridged"] = bridged
         out.append(Block(self.c_timing, lt, timing))
         if self.contour is not None and self.c_contour is not None:
-            out.append(self._contour(self.c_contour, k, lt, measured_xy, cpr))
+            out.append(self._contour(self.contour, self.c_contour, k, lt, measured_xy, cpr))
         return out
 
-    def _contour(self, channel: int, k: np.ndarray, lt: np.ndarray,
+    def _contour(self, path: ContourPath, channel: int, k: np.ndarray, lt: np.ndarray,
                  measured: list[np.ndarray], cpr: Sequence[int]) -> Block:
         to_m = np.array([self.model.axis(n).screw_constant * math.tau / cpr[i]
                          for i, n in enumerate(self.names)])
         pts = np.column_stack(measured[:2]) * to_m
         d = np.full(len(k), np.nan)
         ok = np.isfinite(pts).all(axis=1)
-        if ok.any() and self.contour is not None:
-            d[ok] = self.contour.distance(pts[ok])
+        if ok.any():
+            d[ok] = path.distance(pts[ok])
         payloads = np.empty(len(k), schemas.CONTOUR.dtype)
         payloads["cycle"], payloads["contour_um"] = k, d * 1e6
         payloads["contour_counts"] = d / to_m[0]
