@@ -564,9 +564,12 @@ def test_what_the_translator_holds_back_is_written_when_the_recording_process_di
 def test_cycles_translated_in_batches_are_those_translated_one_at_a_time(monkeypatch):
     """`ControllerLog` packs its cycles in batches of `CYCLE_BATCH` by numpy: the same
     messages, per channel, as batches of one, across batch ends, bridged cycles, a cycle
-    past the reference's end and scaling set by `update` in the middle."""
+    past the reference's end and scaling set by `update` in the middle; and the same
+    whether the batch reads the loop's record (lockstep) or the rows' values copied for a
+    writer process."""
     import argparse
 
+    from servohil.controller.cyclic import Record
     from servohil.plant import machine
     from servohil.telemetry import controller_log
     from servohil.telemetry.common import TimeBase
@@ -575,33 +578,44 @@ def test_cycles_translated_in_batches_are_those_translated_one_at_a_time(monkeyp
     rng = np.random.default_rng(3)
     n = 430
     ref = rng.normal(size=(n - 5, 2))
-    items = []
+    rec = Record(n=n, axes=("x", "y"))
     for k in range(n):
-        axes = tuple((int(rng.integers(-2**30, 2**30)), bool(rng.random() > 0.05),
-                      int(rng.integers(-3000, 3000)), *rng.normal(size=5).tolist(),
-                      int(rng.integers(0, 2**16))) for _ in range(2))
-        items.append(("cycle", k, k + 7, 100.0 + k * 1e-3 + rng.random() * 1e-5,
-                      100.0 + k * 1e-3, float(rng.random() * 1e-4), axes))
+        rec.syncs[k] = k + 7
+        rec.sync_time[k] = 100.0 + k * 1e-3 + rng.random() * 1e-5
+        rec.scheduled[k], rec.compute_s[k] = 100.0 + k * 1e-3, rng.random() * 1e-4
+        for i in range(2):
+            rec.bridged[k, i] = rng.random() < 0.05
+            rec.command_permille[k, i] = rng.integers(-3000, 3000)
+            rec.law_out[k, i] = rng.normal(size=5)
+            if not rec.bridged[k, i]:  # the loop writes no position of a bridged cycle
+                rec.counts[k, i] = rng.integers(-2**30, 2**30)
+                rec.statusword[k, i] = rng.integers(0, 2**16)
+    assert rec.bridged.any()
+    forms = {"record": [("cycle", k, rec) for k in range(n)],
+             "copied": [("cycle", k, *controller_log._row(rec, k)) for k in range(n)]}
     model = machine.load("model")
     time_bases = {lockstep: TimeBase(lockstep, 1e-3, start_ns=1_700_000_000_000_000_000)
                   for lockstep in (False, True)}
     got = {}
     for batch in (1, controller_log.CYCLE_BATCH):
         monkeypatch.setattr(controller_log, "CYCLE_BATCH", batch)
-        for lockstep in (False, True):
-            log = controller_log.ControllerLog(os.devnull, "r", argparse.Namespace(), model,
-                                               ["x", "y"], ref, time_bases[lockstep])
-            msgs = Messages()
-            for k, item in enumerate(items):
-                if k == 250:  # what `drives` sends through `update`
-                    log.rec._set({"cpr": [-250_000, 131_072], "quantum": [0.00064, -0.001]})
-                msgs.add_all(log._translate(item), 0)
-            msgs.add_all(log._translate(("end",)), 0)
-            log.close(None)
-            got[batch, lockstep] = _per_channel(bytes(msgs.data))
+        for form, items in forms.items():
+            for lockstep in (False, True):
+                log = controller_log.ControllerLog(os.devnull, "r", argparse.Namespace(), model,
+                                                   ["x", "y"], ref, time_bases[lockstep])
+                msgs = Messages()
+                for k, item in enumerate(items):
+                    if k == 250:  # what `drives` sends through `update`
+                        log.rec._set({"cpr": [-250_000, 131_072], "quantum": [0.00064, -0.001]})
+                    msgs.add_all(log._translate(item), 0)
+                msgs.add_all(log._translate(("end",)), 0)
+                log.close(None)
+                got[batch, form, lockstep] = _per_channel(bytes(msgs.data))
     for lockstep in (False, True):
-        one, batched = got[1, lockstep], got[controller_log.CYCLE_BATCH, lockstep]
-        assert one == batched
+        one = got[1, "copied", lockstep]
+        for batch in (1, controller_log.CYCLE_BATCH):
+            for form in forms:
+                assert got[batch, form, lockstep] == one
         assert sorted(len(v) for v in one.values()) == [n] * 4
 
 

@@ -89,9 +89,11 @@ class Record:
     axes: tuple[str, ...]
     counts: np.ndarray = field(init=False)
     command_permille: np.ndarray = field(init=False)
-    fhat: np.ndarray = field(init=False)
+    law_out: np.ndarray = field(init=False)
+    """(n, axes, 5): each axis law's `AxisLaw.out` [command N·m, F̂, θ̂, ω̂, ẑ]."""
     statusword: np.ndarray = field(init=False)
     bridged: np.ndarray = field(init=False)
+    syncs: np.ndarray = field(init=False)  # SYNCs the port had sent by the cycle's end
     sync_time: np.ndarray = field(init=False)  # perf_counter at SYNC send [s]
     scheduled: np.ndarray = field(init=False)
     compute_s: np.ndarray = field(init=False)  # per cycle: each axis' TPDO in -> RPDO out
@@ -113,16 +115,17 @@ class Record:
         alloc = self.alloc or (lambda _name, shape, dtype: np.zeros(shape, dtype))
         self.counts = alloc("counts", shape, np.int64)
         self.command_permille = alloc("command_permille", shape, np.int64)
-        self.fhat = alloc("fhat", shape, np.float64)
+        self.law_out = alloc("law_out", (*shape, 5), np.float64)
         self.statusword = alloc("statusword", shape, np.int64)
         self.bridged = alloc("bridged", shape, np.bool_)
+        self.syncs = alloc("syncs", (self.n,), np.int64)
         self.sync_time = alloc("sync_time", (self.n,), np.float64)
         self.scheduled = alloc("scheduled", (self.n,), np.float64)
         self.compute_s = alloc("compute_s", (self.n,), np.float64)
         # np.zeros maps pages lazily: write them now, so the loop takes no page faults
         # (and the process's memory does not grow through the run as the record fills)
-        for a in (self.counts, self.command_permille, self.fhat, self.statusword,
-                  self.bridged, self.sync_time, self.scheduled, self.compute_s):
+        for a in (self.counts, self.command_permille, self.law_out, self.statusword,
+                  self.bridged, self.syncs, self.sync_time, self.scheduled, self.compute_s):
             a.fill(0)
 
     def timing(self, ts: float, realtime: bool) -> dict:
@@ -319,7 +322,8 @@ def _enable(cyc: _Cycle, timeout: float, enabled: list[bool],
 class Loop:
     """The enable phase, ``n`` control cycles and the RPDO half of the stop.
 
-    ``log`` (`LoopRecorder`) gets one small tuple per cycle and a kick where the loop
+    ``log`` (`LoopRecorder`) is told of each cycle the record holds whole (`cycle`:
+    one whose every axis had its turn) and gets a kick where the loop
     would wait: realtime once the cycle's RPDOs are out, lockstep once the next SYNC is
     (its answer takes the drives longer than the kick).  ``stop_requested`` (e.g. a signal came) is
     asked before every cycle, the enable phase's included; when it names a reason the
@@ -352,7 +356,7 @@ class Loop:
         self.cyc: _Cycle | None = None
         self._emcy_seen = 0  # EMCYs already judged
 
-    def _axis(self, k: int, i: int, fields: dict | None, logged: list) -> str | None:
+    def _axis(self, k: int, i: int, fields: dict | None) -> str | None:
         """Cycle k of drive i from its TPDO (None: bridged): RPDO out; a stop reason."""
         d, law, rec = self.drives[i], self.laws[i], self.rec
         if fields is None:
@@ -384,11 +388,8 @@ class Loop:
         torque = law.step(theta, k)
         permille = self.scales[i].permille(torque)
         rec.command_permille[k, i] = permille
-        rec.fhat[k, i] = law.out[1]
         self.cyc.rpdo(i, cia402.ENABLE_OPERATION, permille)  # type: ignore[union-attr]
-        if self.log is not None:
-            logged[i] = ((0, False, permille, *law.out.tolist(), 0) if fields is None
-                         else (counts, True, permille, *law.out.tolist(), sw))
+        rec.law_out[k, i] = law.out
         return None
 
     def _ignored(self, i: int, sw: int) -> str | None:
@@ -456,19 +457,19 @@ class Loop:
         if log is not None and not self.realtime:
             log.kick()  # lockstep: the last cycle's batch goes while the drives answer
         rec.sync_time[k], rec.scheduled[k] = t_sync, scheduled
-        logged: list = [None] * len(self.drives)
         compute = 0.0
         why = None
         for i, fields in cyc.each_drive():
             t_rx = time.perf_counter()
-            why = self._axis(k, i, fields, logged)
+            why = self._axis(k, i, fields)
             compute += time.perf_counter() - t_rx
             if why:
                 break
         rec.compute_s[k] = compute
+        rec.syncs[k] = port.syncs
         rec.cycles = k + 1
-        if log is not None and None not in logged:
-            log.put(("cycle", k, port.syncs, t_sync, scheduled, compute, tuple(logged)))
+        if log is not None and not why:  # every axis had its cycle (`each_drive`)
+            log.cycle(rec, k)
             if self.realtime:
                 log.kick()  # the loop idles until the next SYNC's time
         return why or self._bus_events(failed)

@@ -7,12 +7,15 @@ The controller layer sits below telemetry, so it names the recorder it needs by 
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
+
+if TYPE_CHECKING:
+    from servohil.controller.cyclic import Record
 
 
 @runtime_checkable
 class LoopRecorder(Protocol):
-    """The cyclic loop's side: one small tuple per cycle, events, and the writer's lag."""
+    """The cyclic loop's side: its cycles, events, and the writer's lag."""
 
     @property
     def lags(self) -> bool:
@@ -21,7 +24,13 @@ class LoopRecorder(Protocol):
         ...
 
     def put(self, item: tuple) -> None:
-        """One record (a cycle, a frame, an event) for the writer; never blocks."""
+        """One record (a frame, an event) for the writer; never blocks."""
+        ...
+
+    def cycle(self, record: Record, k: int) -> None:
+        """Cycle k of ``record`` is whole (each axis' row written): its messages will be
+        made from the record's rows, read here or copied for a writer process; never
+        blocks."""
         ...
 
     def kick(self) -> None:

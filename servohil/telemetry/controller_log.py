@@ -13,12 +13,13 @@ Channels (schemas in `schemas`):
   CiA 402 states (from the statusword), EMCY, stop and its reason;
 - metadata ``run``, ``machine`` (the model), ``summary`` (the figures printed).
 
-The loop hands over tuples (`frame`, `cycle`); the translation into messages and derived
-events, and the cycles' messages in batches of `CYCLE_BATCH` (numpy; the contour error
-against the reference path's k-d tree), all run where the recording translates
-(`writer`): in the writer process, which holds its own copy of this object, or in
-lockstep in the loop itself while it waits.  State set after
-the writer started goes through `Recorder.update`, in order with the items.
+The loop hands over tuples (`frame`) and its cycles (`cycle`: the record's row, named or
+copied); the translation into messages and derived events, and the cycles' messages in
+batches of `CYCLE_BATCH` (numpy; the contour error against the reference path's k-d
+tree), all run where the recording translates (`writer`): in the writer process, which
+holds its own copy of this object, or in lockstep in the loop itself while it waits.
+State set after the writer started goes through `Recorder.update`, in order with the
+items.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ import argparse
 import math
 import time
 from collections.abc import Iterable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import can
 import numpy as np
@@ -48,6 +49,9 @@ from servohil.telemetry.common import (
 )
 from servohil.telemetry.mcap_file import Block
 from servohil.telemetry.writer import Message
+
+if TYPE_CHECKING:
+    from servohil.controller.cyclic import Record
 
 _pack_frame = schemas.CAN_FRAME.struct.pack  # a frame's fields (`common.message_payload`)
 CYCLE_BATCH = 100
@@ -133,6 +137,15 @@ class ControllerLog:
 
     def event(self, node: int, name: str, detail: object = "", syncs: int = 0) -> None:
         self.put(("event", time.perf_counter(), syncs, node, name, str(detail)))
+
+    def cycle(self, record: Record, k: int) -> None:
+        """`LoopRecorder.cycle`: where the loop translates itself (lockstep) the item names
+        the record, whose rows the batch reads in one numpy pass; to a writer process the
+        row's values go (`_row`)."""
+        if self._here:
+            self.put(("cycle", k, record))
+        else:
+            self.put(("cycle", k, *_row(record, k)))
 
     def close(self, summary: dict | None) -> dict:
         """Finish the file; the recording's own counts (messages, drops, echoes)."""
@@ -253,11 +266,9 @@ class ControllerLog:
         rows, self._pending = self._pending, []
         cpr, quantum = self._batch_scaling
         n, n_axes = len(rows), len(self.names)
-        # two conversions from Python numbers, exact (ints and bools are far below 2**53)
-        head = np.array([r[1:6] for r in rows], dtype=np.float64)
-        per_axis = np.array([r[6] for r in rows], dtype=np.float64)  # (n, axes, 9)
-        k, syncs = head[:, 0].astype(np.int64), head[:, 1].astype(np.int64)
-        t_sync, scheduled, compute_s = head[:, 2], head[:, 3], head[:, 4]
+        k = np.array([r[1] for r in rows], dtype=np.int64)
+        c = _columns(rows, k)
+        syncs, t_sync, scheduled, compute_s = c.syncs, c.sync_time, c.scheduled, c.compute_s
         lt = self.tb.at_many(t_sync, syncs)
         inside = k < len(self.ref)
         refs = np.full((n, n_axes), np.nan)
@@ -266,8 +277,9 @@ class ControllerLog:
         measured_xy = []
         bridged = np.zeros(n, bool)
         for i in range(n_axes):
-            counts, measured, permille, command, fhat, th, om, z, sw = per_axis[:, i, :].T
-            measured = measured != 0
+            counts, permille, sw = c.counts[:, i], c.command_permille[:, i], c.statusword[:, i]
+            command, fhat, th, om, z = c.law_out[:, i, :].T
+            measured = ~c.bridged[:, i]
             ref = refs[:, i]
             ref_counts = ref * cpr[i] / math.tau
             p = np.empty(n, schemas.AXIS_CYCLE.dtype)
@@ -312,6 +324,46 @@ class ControllerLog:
         payloads["cycle"], payloads["contour_um"] = k, d * 1e6
         payloads["contour_counts"] = d / to_m[0]
         return Block(channel, lt, payloads)
+
+
+def _row(record: Record, k: int) -> tuple:
+    """Cycle k of ``record``, as Python values (for a writer process): `_Columns`' fields
+    after ``k``, each axis' as a list."""
+    return (int(record.syncs[k]), float(record.sync_time[k]), float(record.scheduled[k]),
+            float(record.compute_s[k]), record.counts[k].tolist(), record.bridged[k].tolist(),
+            record.command_permille[k].tolist(), record.law_out[k].tolist(),
+            record.statusword[k].tolist())
+
+
+class _Columns(NamedTuple):
+    """A batch's cycles, column by column, in the dtypes of `cyclic.Record`."""
+
+    syncs: np.ndarray
+    sync_time: np.ndarray
+    scheduled: np.ndarray
+    compute_s: np.ndarray
+    counts: np.ndarray  # (n, axes)
+    bridged: np.ndarray
+    command_permille: np.ndarray
+    law_out: np.ndarray  # (n, axes, 5)
+    statusword: np.ndarray
+
+
+def _columns(rows: list[tuple], k: np.ndarray) -> _Columns:
+    """The columns of cycles ``k``: read from the loop's record where every item names the
+    same one (``("cycle", k, record)``), else from the items' values (`_row`); exact
+    either way (the same numbers in the same dtypes)."""
+    record = rows[0][2] if len(rows[0]) == 3 else None
+    if record is not None and all(len(r) == 3 and r[2] is record for r in rows):
+        return _Columns(*(getattr(record, f)[k] for f in _Columns._fields))
+    values = [r[2:] if len(r) > 3 else _row(r[2], r[1]) for r in rows]
+    return _Columns(*(np.array([v[j] for v in values], dtype=dt)
+                      for j, dt in enumerate(_DTYPES)))
+
+
+_DTYPES = (np.int64, np.float64, np.float64, np.float64, np.int64, np.bool_, np.int64,
+           np.float64, np.int64)
+"""`_Columns`' dtypes, those of the arrays of `cyclic.Record`."""
 
 
 def _nmt_label(state: int | None) -> str:
