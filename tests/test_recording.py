@@ -398,13 +398,16 @@ class _Translator:
 
 
 @pytest.mark.parametrize("polls", [0, 1, 3])
-def test_a_recording_translated_in_the_loop_is_the_one_its_writer_process_makes(tmp_path,
-                                                                                polls):
+def test_a_recording_translated_in_the_loop_is_the_one_its_writer_process_makes(
+        tmp_path, polls, monkeypatch):
     """``encode_here`` (lockstep: the loop translates while it polls, `idle`): the same
     messages in the same order with the same sequence numbers, `update`s taking effect
-    where they were made, metadata, a bad item counted, the translator's counts."""
-    from servohil.telemetry import schemas
+    where they were made, metadata, a bad item counted, the translator's counts; every
+    kick sends, leaving what `idle` had not reached for later batches."""
+    from servohil.telemetry import schemas, writer
     from servohil.telemetry.writer import Recorder
+
+    monkeypatch.setattr(writer, "KICK_PERIOD_S", 0.0)
 
     files = {}
     for here in (False, True):
@@ -414,6 +417,7 @@ def test_a_recording_translated_in_the_loop_is_the_one_its_writer_process_makes(
                        counts=lambda t=t: {"seen": t.seen})
         cid = rec.channel("/controller/events", schemas.EVENT)
         rec.start()
+        left = []  # items put and not yet translated as a kick sent
         for i in range(3000):
             rec.put((cid, "bad") if i == 700 else (cid, i))
             if i == 1000:
@@ -423,6 +427,9 @@ def test_a_recording_translated_in_the_loop_is_the_one_its_writer_process_makes(
                 rec.idle()
             if i % 50 == 0:
                 rec.kick()
+                left.append(len(rec._items))
+        if here:
+            assert max(left) > 0
         stats = rec.close({"done": True})
         assert stats["dropped"] == 0 and stats["seen"] == 2999, stats
         assert stats["errors"] == ["ValueError: a bad item"], stats

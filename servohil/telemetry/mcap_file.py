@@ -80,6 +80,11 @@ class Messages:
         self.n = 0
         self.t_start = self.t_end = 0
 
+    def __reduce__(self) -> tuple:
+        """Pickled as its fields (for the writer process): copyreg's generic reduce of a
+        slotted object runs in Python, a tenth of a send's time."""
+        return _messages, (self.data, self.counts, self.n, self.t_start, self.t_end)
+
     def add(self, channel: int, log_time: int, data: bytes, publish_time: int,
             sequence: int = 0) -> None:
         self.data += _MESSAGE.pack(_OP_MESSAGE, 22 + len(data), channel, sequence,
@@ -143,6 +148,14 @@ class Messages:
             self.t_start = min(self.t_start, other.t_start)
             self.t_end = max(self.t_end, other.t_end)
         self.n += other.n
+
+
+def _messages(data: bytearray, counts: dict[int, int], n: int, t_start: int,
+              t_end: int) -> Messages:
+    """`Messages` from its fields (`Messages.__reduce__`)."""
+    m = Messages()
+    m.data, m.counts, m.n, m.t_start, m.t_end = data, counts, n, t_start, t_end
+    return m
 
 
 class McapFile:

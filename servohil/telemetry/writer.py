@@ -32,7 +32,8 @@ carries the time it was sent; the writer process publishes the stamp of the last
 it has taken in a shared word, which the loop's side compares when it sends.  If the
 recording process dies without `close` (SIGKILL), the writer process sees the pipe's
 end, writes what it holds and finishes the file, noting ``"ended": "abandoned"`` in the
-``recording`` metadata; what is lost is the last unsent batch (≤ `KICK_PERIOD_S`).  If
+``recording`` metadata; what is lost is the last unsent batch (≤ `KICK_PERIOD_S`, and
+where the loop translates, the items of its last cycle it had not reached).  If
 both die, the file is unfinished and readable up to its last chunk: the last
 `FLUSH_PERIOD_S` plus what waited unread (< 0.5 s).
 """
@@ -269,12 +270,14 @@ class Recorder:
 
     def idle(self) -> bool:
         """The loop has time (it polls for a frame): translate one item (``encode_here``
-        only); whether there was one."""
-        items = self._items
-        if not self.encode_here or not self._pid or self._encoded >= len(items):
+        only); whether there was one.  The item is let go here too: freed at the send, a
+        batch's items (their frames) took a piece longer than the wait the send begins."""
+        items, i = self._items, self._encoded
+        if not self.encode_here or not self._pid or i >= len(items):
             return False
-        self._encode(items[self._encoded])
-        self._encoded += 1
+        self._encode(items[i])
+        items[i] = None
+        self._encoded = i + 1
         return True
 
     def _encode(self, item: tuple) -> None:
@@ -317,26 +320,31 @@ class Recorder:
         if len(self.errors) < 10:
             self.errors.append(f"{type(exc).__name__}: {exc}")
 
-    def _take_items(self) -> list:
-        """The items to send: as they are, or (``encode_here``) translated."""
+    def _take_items(self, whole: bool) -> list:
+        """The items to send: as they are, or (``encode_here``) translated: all of them
+        (``whole``), or those `idle` has reached (the rest stay for it, in order)."""
         if not self.encode_here:
             items, self._items = self._items, []
             return items
-        self._encode_rest()
-        self._items, self._encoded = [], 0
+        if whole:
+            self._encode_rest()
+        self._items, self._encoded = self._items[self._encoded:], 0
         self._cut()
         batch, self._batch = self._batch, []
         return batch
 
     def kick(self) -> None:
-        """The loop is idle: send the batch if it is `KICK_PERIOD_S` old (never blocks)."""
+        """The loop is about to wait: send the batch if it is `KICK_PERIOD_S` old (never
+        blocks).  Items `idle` has not translated yet stay for it: translated here they
+        would be one piece longer than the wait it begins."""
         if time.monotonic() - self._since >= KICK_PERIOD_S:
-            self.send()
+            self.send(whole=False)
         elif self._out:
             self._push()
 
-    def send(self) -> None:
-        """Hand the items so far to the writer process (never blocks)."""
+    def send(self, whole: bool = True) -> None:
+        """Hand the items so far to the writer process (never blocks); ``whole=False``:
+        only those already translated (``encode_here``)."""
         if not self._pid:
             return
         if self.closed:  # the writer process is gone (or the file closed): count, forget
@@ -345,8 +353,9 @@ class Recorder:
             self._items, self._encoded, self._batch = [], 0, []
             return
         self._since = time.monotonic()
-        if self._items or self._batch or self._records.data:
-            items = self._take_items()
+        items = self._take_items(whole) if (self._items or self._batch
+                                            or self._records.data) else []
+        if items:
             blob = pickle.dumps(items, protocol=pickle.HIGHEST_PROTOCOL)
             if len(self._out) + len(blob) > self.cap:
                 self.dropped += _count(items)
