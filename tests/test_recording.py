@@ -583,7 +583,7 @@ def test_cycles_translated_in_batches_are_those_translated_one_at_a_time(monkeyp
     from servohil.telemetry.mcap_file import Messages
 
     rng = np.random.default_rng(3)
-    n = 430
+    n = 1130
     ref = rng.normal(size=(n - 5, 2))
     rec = Record(n=n, axes=("x", "y"))
     for k in range(n):
@@ -604,8 +604,10 @@ def test_cycles_translated_in_batches_are_those_translated_one_at_a_time(monkeyp
     time_bases = {lockstep: TimeBase(lockstep, 1e-3, start_ns=1_700_000_000_000_000_000)
                   for lockstep in (False, True)}
     got = {}
-    for batch in (1, controller_log.CYCLE_BATCH):
+    batches = (1, controller_log.CYCLE_BATCH, controller_log.CYCLE_BATCH_HERE)
+    for batch in batches:
         monkeypatch.setattr(controller_log, "CYCLE_BATCH", batch)
+        monkeypatch.setattr(controller_log, "CYCLE_BATCH_HERE", batch)
         for form, items in forms.items():
             for lockstep in (False, True):
                 log = controller_log.ControllerLog(os.devnull, "r", argparse.Namespace(), model,
@@ -620,7 +622,7 @@ def test_cycles_translated_in_batches_are_those_translated_one_at_a_time(monkeyp
                 got[batch, form, lockstep] = _per_channel(bytes(msgs.data))
     for lockstep in (False, True):
         one = got[1, "copied", lockstep]
-        for batch in (1, controller_log.CYCLE_BATCH):
+        for batch in batches:
             for form in forms:
                 assert got[batch, form, lockstep] == one
         assert sorted(len(v) for v in one.values()) == [n] * 4

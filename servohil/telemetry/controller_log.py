@@ -55,8 +55,13 @@ if TYPE_CHECKING:
 
 _pack_frame = schemas.CAN_FRAME.struct.pack  # a frame's fields (`common.message_payload`)
 CYCLE_BATCH = 100
-"""Cycles translated together (`ControllerLog._cycle_batch`): a numpy pass per channel
-instead of a struct call per message, which the lockstep loop makes in its waits."""
+"""Cycles translated together (`ControllerLog._cycle_batch`) by a writer process: a numpy
+pass per channel instead of a struct call per message."""
+CYCLE_BATCH_HERE = 500
+"""... by the loop itself (lockstep), in one of its waits: a batch costs mostly a fixed
+part (some 60 numpy calls), which this spreads over five times the cycles.  A kill loses
+the cycles of the batch not yet full, under half a second of simulated time (the
+frames are kept)."""
 
 
 class ControllerLog:
@@ -254,7 +259,7 @@ class ControllerLog:
         if not self._pending:
             self._batch_scaling = (self.cpr, self.quantum)
         self._pending.append(item)
-        if len(self._pending) >= CYCLE_BATCH:
+        if len(self._pending) >= (CYCLE_BATCH_HERE if self._here else CYCLE_BATCH):
             out += self._cycle_batch()
         return out
 
