@@ -81,8 +81,8 @@ class Messages:
         self.t_start = self.t_end = 0
 
     def __reduce__(self) -> tuple:
-        """Pickled as its fields (for the writer process): copyreg's generic reduce of a
-        slotted object runs in Python, a tenth of a send's time."""
+        """Pickled as its fields (for the writer process), not by copyreg's generic
+        reduce of a slotted object, which runs in Python."""
         return _messages, (self.data, self.counts, self.n, self.t_start, self.t_end)
 
     def add(self, channel: int, log_time: int, data: bytes, publish_time: int,
