@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from servohil.commands.board import Board, Publisher, Tally, status_line
-from servohil.controller.cyclic import Record
+from servohil.controller.record import Record
 
 
 def _filled_record(board: Board, n: int, k: int) -> Record:

@@ -576,7 +576,7 @@ def test_cycles_translated_in_batches_are_those_translated_one_at_a_time(monkeyp
     writer process."""
     import argparse
 
-    from servohil.controller.cyclic import Record
+    from servohil.controller.record import Record
     from servohil.plant import machine
     from servohil.telemetry import controller_log
     from servohil.telemetry.common import TimeBase

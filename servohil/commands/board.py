@@ -1,7 +1,7 @@
 """The controller's progress board: a control run's numbers, shared between processes.
 
 The controller's 1 kHz loop must not format or write anything: it shares a `Board` with
-whoever draws.  The loop's own record (`cyclic.Record`) lives in the board's shared
+whoever draws.  The loop's own record (`record.Record`) lives in the board's shared
 memory, so the loop publishes by doing what it does anyway; the controller's main thread
 sets the phase between the steps of its start-up.  `Watch` reads the board from another
 process (`servohil run`'s supervisor, or the watcher `servohil control` starts on a TTY:
@@ -36,7 +36,7 @@ _HEADER = 4096  # bytes: the ints and floats below, then the arrays page-aligned
 _INTS = ("magic", "phase", "n", "axes", "realtime", "phase_ns")
 _FLOATS = ("ts", "um_per_count_0", "um_per_count_1", "um_per_count_2", "um_per_count_3")
 SHARED = ("counts", "bridged", "sync_time", "scheduled")
-"""The arrays of `cyclic.Record` that live on the board (the others are private)."""
+"""The arrays of `record.Record` that live on the board (the others are private)."""
 
 
 class Board:
@@ -114,7 +114,7 @@ class Board:
         self._ints[_INTS.index("phase")] = PHASES.index(name)
 
     def array(self, name: str, shape: tuple[int, ...], dtype: npt.DTypeLike) -> np.ndarray:
-        """Storage for `cyclic.Record`'s array ``name``: on the board if it is `SHARED`."""
+        """Storage for `record.Record`'s array ``name``: on the board if it is `SHARED`."""
         if name in SHARED:
             a = self._arrays[name]
             if a.shape == tuple(shape) and a.dtype == np.dtype(dtype):
@@ -309,7 +309,7 @@ class Publisher:
                  str(os.getpid())], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
 
     def alloc(self, name: str, shape: tuple[int, ...], dtype: npt.DTypeLike) -> np.ndarray:
-        """Storage for `cyclic.Record`'s arrays: on the board where there is one."""
+        """Storage for `record.Record`'s arrays: on the board where there is one."""
         a = np.zeros(shape, dtype) if self.board is None else self.board.array(name, shape,
                                                                               dtype)
         if name == "sync_time":

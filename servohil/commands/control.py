@@ -42,7 +42,7 @@ from servohil import threadlimit
 from servohil.argtypes import positive_float, positive_int
 from servohil.commands import board, options
 from servohil.commands.summary import summary_text
-from servohil.controller import configuration, cyclic, inspection, master, references
+from servohil.controller import configuration, cyclic, inspection, master, record, references
 from servohil.controller.busio import MasterPort
 from servohil.controller.law import TS, AxisLaw, Settings, settings_for
 from servohil.controller.recorder import SessionRecorder
@@ -302,7 +302,7 @@ class Ended:
 
     finished: str = ""  # "dry run" / "configure only": left before enabling, as asked
     load: busload.BusLoad | None = None  # the cycle's bus load, as planned or configured
-    rec: cyclic.Record | None = None  # the run's record
+    rec: record.Record | None = None  # the run's record
     refusal: ServohilError | None = None  # the dry run's: raised once its plan is printed
 
 
@@ -450,7 +450,7 @@ class Session:
                                 reset_faults=args.reset_faults, alloc=self.shown.alloc)
         return self.loop
 
-    def run(self, loop: cyclic.Loop) -> cyclic.Record:
+    def run(self, loop: cyclic.Loop) -> record.Record:
         """The enable phase, the control cycles and the RPDO quick stop (`cyclic.Loop`)."""
         return loop.run()
 
@@ -693,7 +693,7 @@ def _open_log(args, model, names, reference, n):
 
 
 def _summary(args: argparse.Namespace, model: machine.Machine, reference: references.Reference,
-             drives: list[inspection.Drive], settings: dict, rec: cyclic.Record | None,
+             drives: list[inspection.Drive], settings: dict, rec: record.Record | None,
              port: MasterPort) -> dict:
     out: dict = {"drives": [d.as_dict() for d in drives]}
     if rec is not None and rec.cycles:

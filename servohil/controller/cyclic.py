@@ -45,7 +45,6 @@ from __future__ import annotations
 import gc
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -54,6 +53,7 @@ from servohil import realtime as realtime_sched
 from servohil.controller.busio import MasterPort
 from servohil.controller.inspection import Drive
 from servohil.controller.law import AxisLaw
+from servohil.controller.record import Record
 from servohil.controller.recorder import LoopRecorder
 from servohil.plant.machine import Safety
 from servohil.protocol import cia402, frames
@@ -79,79 +79,6 @@ STOP_TPDO_WAIT_S = 0.2
 # EMCYs after which the drive goes on: error reset, and "PDO not processed" (the drive
 # dropped one malformed PDO, CiA 301 7.2.7.1); any other EMCY ends the run
 NOT_FATAL_EMCY = frozenset({0x0000, 0x8210, 0x8220})
-
-
-@dataclass
-class Record:
-    """Everything the loop measured, one row per cycle."""
-
-    n: int
-    axes: tuple[str, ...]
-    counts: np.ndarray = field(init=False)
-    command_permille: np.ndarray = field(init=False)
-    law_out: np.ndarray = field(init=False)
-    """(n, axes, 5): each axis law's `AxisLaw.out` [command N·m, F̂, θ̂, ω̂, ẑ]."""
-    statusword: np.ndarray = field(init=False)
-    bridged: np.ndarray = field(init=False)
-    syncs: np.ndarray = field(init=False)  # SYNCs the port had sent by the cycle's end
-    sync_time: np.ndarray = field(init=False)  # perf_counter at SYNC send [s]
-    scheduled: np.ndarray = field(init=False)
-    compute_s: np.ndarray = field(init=False)  # per cycle: each axis' TPDO in -> RPDO out
-    cycles: int = 0
-    stop_reason: str | None = None
-    interrupted: str | None = None  # what asked the loop to stop (a signal's name)
-    late_tpdo: int = 0
-    enabled: list[bool] = field(init=False)  # per drive: its last TPDO said Operation Enabled
-    limited: list[int] = field(init=False)  # per drive: cycles with statusword bit 11 set
-    alloc: Callable[[str, tuple[int, ...], type], np.ndarray] | None = field(
-        default=None, repr=False)
-    """Where the arrays live, by name (default: np.zeros): e.g. shared memory that a
-    progress display reads from another process while the loop fills it."""
-
-    def __post_init__(self) -> None:
-        self.enabled = [False] * len(self.axes)
-        self.limited = [0] * len(self.axes)
-        shape = (self.n, len(self.axes))
-        alloc = self.alloc or (lambda _name, shape, dtype: np.zeros(shape, dtype))
-        self.counts = alloc("counts", shape, np.int64)
-        self.command_permille = alloc("command_permille", shape, np.int64)
-        self.law_out = alloc("law_out", (*shape, 5), np.float64)
-        self.statusword = alloc("statusword", shape, np.int64)
-        self.bridged = alloc("bridged", shape, np.bool_)
-        self.syncs = alloc("syncs", (self.n,), np.int64)
-        self.sync_time = alloc("sync_time", (self.n,), np.float64)
-        self.scheduled = alloc("scheduled", (self.n,), np.float64)
-        self.compute_s = alloc("compute_s", (self.n,), np.float64)
-        # np.zeros maps pages lazily: write them now, so the loop takes no page faults
-        # (and the process's memory does not grow through the run as the record fills)
-        for a in (self.counts, self.command_permille, self.law_out, self.statusword,
-                  self.bridged, self.syncs, self.sync_time, self.scheduled, self.compute_s):
-            a.fill(0)
-
-    def timing(self, ts: float, realtime: bool) -> dict:
-        """period_error_us, compute_us (p50/p99/p99.9/max), missed cycles and their indices."""
-        n = self.cycles
-        if n == 0:
-            return {}
-        comp = self.compute_s[:n] * 1e6
-        if realtime:
-            err = (self.sync_time[:n] - self.scheduled[:n]) * 1e6
-        else:
-            err = np.abs(np.diff(self.sync_time[:n])) * 1e6 if n > 1 else np.zeros(1)
-        missed = np.flatnonzero((err > 0.5 * ts * 1e6) if realtime else np.zeros(n, bool))
-        missed = np.union1d(missed, np.flatnonzero(self.bridged[:n].any(axis=1)))
-        wall = self.sync_time[n - 1] - self.sync_time[0] if n > 1 else 0.0
-
-        def pct(a):
-            return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
-                    "p99_9": float(np.percentile(a, 99.9)), "max": float(np.max(a))}
-
-        return {"clock": "realtime" if realtime else "lockstep",
-                ("period_error_us" if realtime else "period_us"): pct(err),
-                "compute_us": pct(comp), "cycles": n, "missed_cycles": int(missed.size),
-                "missed_cycle_indices": missed[:1000].tolist(),
-                "wall_s": float(wall), "speed_vs_realtime": float((n - 1) * ts / wall)
-                if wall > 0 else None}
 
 
 _TOWARD_ENABLED = {

@@ -10,7 +10,7 @@ from collections.abc import Callable, Iterable
 from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 if TYPE_CHECKING:
-    from servohil.controller.cyclic import Record
+    from servohil.controller.record import Record
 
 
 @runtime_checkable

@@ -51,7 +51,7 @@ from servohil.telemetry.mcap_file import Block
 from servohil.telemetry.writer import Message
 
 if TYPE_CHECKING:
-    from servohil.controller.cyclic import Record
+    from servohil.controller.record import Record
 
 _pack_frame = schemas.CAN_FRAME.struct.pack  # a frame's fields (`common.message_payload`)
 CYCLE_BATCH = 100
@@ -341,7 +341,7 @@ def _row(record: Record, k: int) -> tuple:
 
 
 class _Columns(NamedTuple):
-    """A batch's cycles, column by column, in the dtypes of `cyclic.Record`."""
+    """A batch's cycles, column by column, in the dtypes of `record.Record`."""
 
     syncs: np.ndarray
     sync_time: np.ndarray
@@ -368,7 +368,7 @@ def _columns(rows: list[tuple], k: np.ndarray) -> _Columns:
 
 _DTYPES = (np.int64, np.float64, np.float64, np.float64, np.int64, np.bool_, np.int64,
            np.float64, np.int64)
-"""`_Columns`' dtypes, those of the arrays of `cyclic.Record`."""
+"""`_Columns`' dtypes, those of the arrays of `record.Record`."""
 
 
 def _nmt_label(state: int | None) -> str:
