@@ -3,6 +3,8 @@
 Written by `cyclic.Loop` as each cycle runs; read after the run for the summary, during
 it by the progress display (arrays on a shared board, `alloc`) and by the controller's
 recording (`recorder.LoopRecorder.cycle`), which makes the cycles' messages from it.
+The arrays are allocated and written once at the start, for the whole run: for two axes
+162 bytes a cycle, 97 MB for ten minutes.
 """
 
 from __future__ import annotations
