@@ -403,7 +403,7 @@ def test_a_recording_translated_in_the_loop_is_the_one_its_writer_process_makes(
     """``encode_here`` (lockstep: the loop translates while it polls, `idle`): the same
     messages in the same order with the same sequence numbers, `update`s taking effect
     where they were made, metadata, a bad item counted, the translator's counts; every
-    kick sends, leaving what `idle` had not reached for later batches."""
+    kick sends, leaving the last few items `idle` had not reached for later batches."""
     from servohil.telemetry import schemas, writer
     from servohil.telemetry.writer import Recorder
 
@@ -429,7 +429,7 @@ def test_a_recording_translated_in_the_loop_is_the_one_its_writer_process_makes(
                 rec.kick()
                 left.append(len(rec._items))
         if here:
-            assert max(left) > 0
+            assert 0 < max(left) <= writer.KICK_LEAVES
         stats = rec.close({"done": True})
         assert stats["dropped"] == 0 and stats["seen"] == 2999, stats
         assert stats["errors"] == ["ValueError: a bad item"], stats
@@ -586,20 +586,24 @@ def test_cycles_translated_in_batches_are_those_translated_one_at_a_time(monkeyp
     n = 1130
     ref = rng.normal(size=(n - 5, 2))
     rec = Record(n=n, axes=("x", "y"))
+    current = Record(n=n, axes=("x", "y"), kept=1)  # for a writer process: copied at once
+    copied = []
     for k in range(n):
-        rec.syncs[k] = k + 7
-        rec.sync_time[k] = 100.0 + k * 1e-3 + rng.random() * 1e-5
-        rec.scheduled[k], rec.compute_s[k] = 100.0 + k * 1e-3, rng.random() * 1e-4
-        for i in range(2):
-            rec.bridged[k, i] = rng.random() < 0.05
-            rec.command_permille[k, i] = rng.integers(-3000, 3000)
-            rec.law_out[k, i] = rng.normal(size=5)
-            if not rec.bridged[k, i]:  # the loop writes no position of a bridged cycle
-                rec.counts[k, i] = rng.integers(-2**30, 2**30)
-                rec.statusword[k, i] = rng.integers(0, 2**16)
+        for r in (rec, current):
+            r.syncs[k % r.kept] = k + 7
+        t = 100.0 + k * 1e-3 + rng.random() * 1e-5, 100.0 + k * 1e-3, rng.random() * 1e-4
+        axes = [(rng.random() < 0.05, rng.integers(-3000, 3000), rng.normal(size=5),
+                 rng.integers(-2**30, 2**30), rng.integers(0, 2**16)) for _ in range(2)]
+        for r in (rec, current):
+            r.sync_time[k], r.scheduled[k], r.compute_s[k] = t
+            for i, (bridged, permille, out, counts, sw) in enumerate(axes):
+                r.bridged[k, i], r.command_permille[k, i] = bridged, permille
+                r.law_out[k % r.kept, i] = out
+                if not bridged:  # the loop writes no position of a bridged cycle
+                    r.counts[k, i], r.statusword[k, i] = counts, sw
+        copied.append(("cycle", k, *controller_log._row(current, k)))
     assert rec.bridged.any()
-    forms = {"record": [("cycle", k, rec) for k in range(n)],
-             "copied": [("cycle", k, *controller_log._row(rec, k)) for k in range(n)]}
+    forms = {"record": [("cycle", k, rec) for k in range(n)], "copied": copied}
     model = machine.load("model")
     time_bases = {lockstep: TimeBase(lockstep, 1e-3, start_ns=1_700_000_000_000_000_000)
                   for lockstep in (False, True)}

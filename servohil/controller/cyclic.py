@@ -272,7 +272,9 @@ class Loop:
         self.realtime, self.max_missing, self.enable_timeout = realtime, max_missing, enable_timeout
         self.reference, self.log, self.stop_requested = reference, log, stop_requested
         self.max_ignored, self.reset_faults = max_ignored, reset_faults
-        self.rec = Record(n=n, axes=tuple(d.axis for d in drives), alloc=alloc)
+        self.rec = Record(n=n, axes=tuple(d.axis for d in drives), alloc=alloc,
+                          kept=n if log is not None and log.reads_rows else 1)
+        self._kept = len(self.rec.syncs)  # rows of what only the recording reads
         self.scales = [d.scale for d in drives]
         self.missing_run = [0] * len(drives)
         self.ignored_run = [0] * len(drives)
@@ -316,7 +318,7 @@ class Loop:
         permille = self.scales[i].permille(torque)
         rec.command_permille[k, i] = permille
         self.cyc.rpdo(i, cia402.ENABLE_OPERATION, permille)  # type: ignore[union-attr]
-        rec.law_out[k, i] = law.out
+        rec.law_out[k % self._kept, i] = law.out
         return None
 
     def _ignored(self, i: int, sw: int) -> str | None:
@@ -393,7 +395,7 @@ class Loop:
             if why:
                 break
         rec.compute_s[k] = compute
-        rec.syncs[k] = port.syncs
+        rec.syncs[k % self._kept] = port.syncs
         rec.cycles = k + 1
         if log is not None and not why:  # every axis had its cycle (`each_drive`)
             log.cycle(rec, k)

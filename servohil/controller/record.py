@@ -4,7 +4,8 @@ Written by `cyclic.Loop` as each cycle runs; read after the run for the summary,
 it by the progress display (arrays on a shared board, `alloc`) and by the controller's
 recording (`recorder.LoopRecorder.cycle`), which makes the cycles' messages from it.
 The arrays are allocated and written once at the start, for the whole run: for two axes
-162 bytes a cycle, 97 MB for ten minutes.
+74 bytes a cycle (44 MB for ten minutes), and 88 more where the recording reads the
+rows after the cycle (``kept``: lockstep, where the loop translates its recording).
 """
 
 from __future__ import annotations
@@ -24,10 +25,12 @@ class Record:
     counts: np.ndarray = field(init=False)
     command_permille: np.ndarray = field(init=False)
     law_out: np.ndarray = field(init=False)
-    """(n, axes, 5): each axis law's `AxisLaw.out` [command N·m, F̂, θ̂, ω̂, ẑ]."""
+    """(kept, axes, 5): each axis law's `AxisLaw.out` [command N·m, F̂, θ̂, ω̂, ẑ], cycle k
+    in row k % kept."""
     statusword: np.ndarray = field(init=False)
     bridged: np.ndarray = field(init=False)
-    syncs: np.ndarray = field(init=False)  # SYNCs the port had sent by the cycle's end
+    syncs: np.ndarray = field(init=False)
+    """(kept,): SYNCs the port had sent by the cycle's end, cycle k in row k % kept."""
     sync_time: np.ndarray = field(init=False)  # perf_counter at SYNC send [s]
     scheduled: np.ndarray = field(init=False)
     compute_s: np.ndarray = field(init=False)  # per cycle: each axis' TPDO in -> RPDO out
@@ -41,6 +44,9 @@ class Record:
         default=None, repr=False)
     """Where the arrays live, by name (default: np.zeros): e.g. shared memory that a
     progress display reads from another process while the loop fills it."""
+    kept: int | None = None
+    """Rows of the arrays only the recording reads (`law_out`, `syncs`): ``n`` (the
+    default) where it reads them after the cycle, 1 where it copies each at once."""
 
     def __post_init__(self) -> None:
         self.enabled = [False] * len(self.axes)
@@ -49,10 +55,11 @@ class Record:
         alloc = self.alloc or (lambda _name, shape, dtype: np.zeros(shape, dtype))
         self.counts = alloc("counts", shape, np.int64)
         self.command_permille = alloc("command_permille", shape, np.int64)
-        self.law_out = alloc("law_out", (*shape, 5), np.float64)
+        self.kept = kept = self.n if self.kept is None else self.kept
+        self.law_out = alloc("law_out", (kept, len(self.axes), 5), np.float64)
         self.statusword = alloc("statusword", shape, np.int64)
         self.bridged = alloc("bridged", shape, np.bool_)
-        self.syncs = alloc("syncs", (self.n,), np.int64)
+        self.syncs = alloc("syncs", (kept,), np.int64)
         self.sync_time = alloc("sync_time", (self.n,), np.float64)
         self.scheduled = alloc("scheduled", (self.n,), np.float64)
         self.compute_s = alloc("compute_s", (self.n,), np.float64)

@@ -27,6 +27,13 @@ class LoopRecorder(Protocol):
         """One record (a frame, an event) for the writer; never blocks."""
         ...
 
+    @property
+    def reads_rows(self) -> bool:
+        """`cycle` leaves the row in the record, read later (the recording translates in
+        the loop's process): the record keeps every cycle's row (`Record.kept`); else
+        `cycle` copies it at once."""
+        ...
+
     def cycle(self, record: Record, k: int) -> None:
         """Cycle k of ``record`` is whole (each axis' row written): its messages will be
         made from the record's rows, read here or copied for a writer process; never

@@ -15,8 +15,8 @@ Channels (schemas in `schemas`):
 
 The loop hands over tuples (`frame`) and its cycles (`cycle`: the record's row, named or
 copied); the translation into messages and derived events, and the cycles' messages in
-batches of `CYCLE_BATCH` (numpy; the contour error against the reference path's k-d
-tree), all run where the recording translates (`writer`): in the writer process, which
+batches (`CYCLE_BATCH`, `CYCLE_BATCH_HERE`; numpy; the contour error against the reference
+path's k-d tree), all run where the recording translates (`writer`): in the writer process, which
 holds its own copy of this object, or in lockstep in the loop itself while it waits.
 State set after the writer started goes through `Recorder.update`, in order with the
 items.
@@ -107,6 +107,11 @@ class ControllerLog:
         self.kick = self.rec.kick
         self.idle = self.rec.idle_work
         self.rec.start()
+
+    @property
+    def reads_rows(self) -> bool:
+        """`LoopRecorder.reads_rows`: where the loop translates (lockstep)."""
+        return self._here
 
     @property
     def lags(self) -> bool:
@@ -334,9 +339,10 @@ class ControllerLog:
 def _row(record: Record, k: int) -> tuple:
     """Cycle k of ``record``, as Python values (for a writer process): `_Columns`' fields
     after ``k``, each axis' as a list."""
-    return (int(record.syncs[k]), float(record.sync_time[k]), float(record.scheduled[k]),
+    kept = k % len(record.syncs)
+    return (int(record.syncs[kept]), float(record.sync_time[k]), float(record.scheduled[k]),
             float(record.compute_s[k]), record.counts[k].tolist(), record.bridged[k].tolist(),
-            record.command_permille[k].tolist(), record.law_out[k].tolist(),
+            record.command_permille[k].tolist(), record.law_out[kept].tolist(),
             record.statusword[k].tolist())
 
 

@@ -58,8 +58,8 @@ def _block_dtype(payload: np.dtype) -> np.dtype:
 class Block(NamedTuple):
     """Messages of one channel whose payloads share a fixed layout, each published at its
     log time: packed by numpy at once (`Messages.add_block`), not one struct call each
-    (a batch of the controller's cycles: a hundred messages a channel in one piece of a
-    loop's wait)."""
+    (a batch of the controller's cycles: hundreds of messages a channel in one piece of
+    work)."""
 
     channel: int
     log_times: np.ndarray

@@ -33,7 +33,7 @@ it has taken in a shared word, which the loop's side compares when it sends.  If
 recording process dies without `close` (SIGKILL), the writer process sees the pipe's
 end, writes what it holds and finishes the file, noting ``"ended": "abandoned"`` in the
 ``recording`` metadata; what is lost is the last unsent batch (≤ `KICK_PERIOD_S`, and
-where the loop translates, the items of its last cycle it had not reached).  If
+where the loop translates, the `KICK_LEAVES` items or fewer the last send left).  If
 both die, the file is unfinished and readable up to its last chunk: the last
 `FLUSH_PERIOD_S` plus what waited unread (< 0.5 s).
 """
@@ -64,6 +64,8 @@ FLUSH_PERIOD_S = 0.25  # with the lag bound below, a killed run loses < 0.5 s
 KICK_PERIOD_S = 0.02  # a kick sends the batch once it is this old: ~50 pipe writes and
 # writer wake-ups a second instead of 1000 (each wake-up costs the loop's CPU an IPI)
 BATCH = 4096  # items: put sends at this size even without a kick (phases without kicks)
+KICK_LEAVES = 16  # items a kick leaves untranslated at most (``encode_here``): about two
+# cycles' frames, left for `idle`; older ones it translates and sends
 BATCH_AGE_S = 0.2  # ... or when the batch is this old
 BUFFER_CAP = 256 << 20  # bytes of pickled batches waiting for the pipe; beyond: dropped
 LAG_BYTES = 256 << 10  # this much not yet taken by the writer process: it `lags`
@@ -322,21 +324,25 @@ class Recorder:
 
     def _take_items(self, whole: bool) -> list:
         """The items to send: as they are, or (``encode_here``) translated: all of them
-        (``whole``), or those `idle` has reached (the rest stay for it, in order)."""
+        (``whole``), or all but the last `KICK_LEAVES` (those stay for `idle`, in order)."""
         if not self.encode_here:
             items, self._items = self._items, []
             return items
-        if whole:
-            self._encode_rest()
-        self._items, self._encoded = self._items[self._encoded:], 0
+        items = self._items
+        for i in range(self._encoded, len(items) if whole else len(items) - KICK_LEAVES):
+            self._encode(items[i])
+            items[i] = None
+            self._encoded = i + 1
+        self._items, self._encoded = items[self._encoded:], 0
         self._cut()
         batch, self._batch = self._batch, []
         return batch
 
     def kick(self) -> None:
         """The loop is about to wait: send the batch if it is `KICK_PERIOD_S` old (never
-        blocks).  Items `idle` has not translated yet stay for it: translated here they
-        would be one piece longer than the wait it begins."""
+        blocks).  The last items `idle` has not translated yet (at most `KICK_LEAVES`)
+        stay for it: translated here they would be one piece longer than the wait the
+        kick begins."""
         if time.monotonic() - self._since >= KICK_PERIOD_S:
             self.send(whole=False)
         elif self._out:
