@@ -15,11 +15,11 @@ Channels (schemas in `schemas`):
 
 The loop hands over tuples (`frame`) and its cycles (`cycle`: the record's row, named or
 copied); the translation into messages and derived events, and the cycles' messages in
-batches (`CYCLE_BATCH`, `CYCLE_BATCH_HERE`; numpy; the contour error against the reference
-path's k-d tree), all run where the recording translates (`writer`): in the writer process, which
-holds its own copy of this object, or in lockstep in the loop itself while it waits.
-State set after the writer started goes through `Recorder.update`, in order with the
-items.
+batches (`CYCLE_BATCH`, `CYCLE_BATCH_HERE`; numpy; the contour error against the
+reference path's k-d tree), all run where the recording translates (`writer`): in the
+writer process, which holds its own copy of this object, or in lockstep in the loop
+itself while it waits.  State set after the writer started goes through
+`Recorder.update`, in order with the items.
 """
 
 from __future__ import annotations
