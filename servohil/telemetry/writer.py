@@ -274,12 +274,9 @@ class Recorder:
         """The loop has time (it polls for a frame): translate one item (``encode_here``
         only); whether there was one.  The item is let go here too: freed at the send, a
         batch's items (their frames) took a piece longer than the wait the send begins."""
-        items, i = self._items, self._encoded
-        if not self.encode_here or not self._pid or i >= len(items):
+        if not self.encode_here or not self._pid or self._encoded >= len(self._items):
             return False
-        self._encode(items[i])
-        items[i] = None
-        self._encoded = i + 1
+        self._encode_to(self._encoded + 1)
         return True
 
     def _encode(self, item: tuple) -> None:
@@ -292,11 +289,17 @@ class Recorder:
         else:
             self._sequence = self._records.add_all(self._messages(item), self._sequence)
 
+    def _encode_to(self, end: int) -> None:
+        """Translate the items up to ``end`` that `idle` has not reached, letting each go."""
+        items = self._items
+        for i in range(self._encoded, end):
+            self._encode(items[i])
+            items[i] = None
+            self._encoded = i + 1
+
     def _encode_rest(self) -> None:
         """Translate what `idle` has not reached yet."""
-        for item in self._items[self._encoded:]:
-            self._encode(item)
-        self._encoded = len(self._items)
+        self._encode_to(len(self._items))
 
     def _cut(self) -> None:
         """The records so far into the batch."""
@@ -328,12 +331,8 @@ class Recorder:
         if not self.encode_here:
             items, self._items = self._items, []
             return items
-        items = self._items
-        for i in range(self._encoded, len(items) if whole else len(items) - KICK_LEAVES):
-            self._encode(items[i])
-            items[i] = None
-            self._encoded = i + 1
-        self._items, self._encoded = items[self._encoded:], 0
+        self._encode_to(len(self._items) - (0 if whole else KICK_LEAVES))
+        self._items, self._encoded = self._items[self._encoded:], 0
         self._cut()
         batch, self._batch = self._batch, []
         return batch
@@ -349,8 +348,8 @@ class Recorder:
             self._push()
 
     def send(self, whole: bool = True) -> None:
-        """Hand the items so far to the writer process (never blocks); ``whole=False``:
-        only those already translated (``encode_here``)."""
+        """Hand the items so far to the writer process (never blocks); ``whole=False``
+        (``encode_here``): all but the last `KICK_LEAVES` not yet translated."""
         if not self._pid:
             return
         if self.closed:  # the writer process is gone (or the file closed): count, forget
