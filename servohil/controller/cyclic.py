@@ -274,7 +274,6 @@ class Loop:
         self.max_ignored, self.reset_faults = max_ignored, reset_faults
         self.rec = Record(n=n, axes=tuple(d.axis for d in drives), alloc=alloc,
                           kept=n if log is not None and log.reads_rows else 1)
-        self._kept = len(self.rec.syncs)  # rows of what only the recording reads
         self.scales = [d.scale for d in drives]
         self.missing_run = [0] * len(drives)
         self.ignored_run = [0] * len(drives)
@@ -318,7 +317,7 @@ class Loop:
         permille = self.scales[i].permille(torque)
         rec.command_permille[k, i] = permille
         self.cyc.rpdo(i, cia402.ENABLE_OPERATION, permille)  # type: ignore[union-attr]
-        rec.law_out[k % self._kept, i] = law.out
+        rec.law_out[k % rec.kept, i] = law.out
         return None
 
     def _ignored(self, i: int, sw: int) -> str | None:
@@ -395,7 +394,7 @@ class Loop:
             if why:
                 break
         rec.compute_s[k] = compute
-        rec.syncs[k % self._kept] = port.syncs
+        rec.syncs[k % rec.kept] = port.syncs
         rec.cycles = k + 1
         if log is not None and not why:  # every axis had its cycle (`each_drive`)
             log.cycle(rec, k)

@@ -15,6 +15,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+DTYPES = {"counts": np.int64, "command_permille": np.int64, "law_out": np.float64,
+          "statusword": np.int64, "bridged": np.bool_, "syncs": np.int64,
+          "sync_time": np.float64, "scheduled": np.float64, "compute_s": np.float64}
+"""Each array's dtype (also of the rows the recording copies: `telemetry.controller_log`)."""
+
 
 @dataclass
 class Record:
@@ -44,30 +49,27 @@ class Record:
         default=None, repr=False)
     """Where the arrays live, by name (default: np.zeros): e.g. shared memory that a
     progress display reads from another process while the loop fills it."""
-    kept: int | None = None
-    """Rows of the arrays only the recording reads (`law_out`, `syncs`): ``n`` (the
-    default) where it reads them after the cycle, 1 where it copies each at once."""
+    kept: int = 0
+    """Rows of the arrays only the recording reads (`law_out`, `syncs`): ``n`` (0, the
+    default, means it) where it reads them after the cycle, 1 where it copies each at
+    once."""
 
     def __post_init__(self) -> None:
         self.enabled = [False] * len(self.axes)
         self.limited = [0] * len(self.axes)
-        shape = (self.n, len(self.axes))
+        self.kept = kept = self.kept or self.n
+        axes = len(self.axes)
+        shapes = {"counts": (self.n, axes), "command_permille": (self.n, axes),
+                  "law_out": (kept, axes, 5), "statusword": (self.n, axes),
+                  "bridged": (self.n, axes), "syncs": (kept,), "sync_time": (self.n,),
+                  "scheduled": (self.n,), "compute_s": (self.n,)}
         alloc = self.alloc or (lambda _name, shape, dtype: np.zeros(shape, dtype))
-        self.counts = alloc("counts", shape, np.int64)
-        self.command_permille = alloc("command_permille", shape, np.int64)
-        self.kept = kept = self.n if self.kept is None else self.kept
-        self.law_out = alloc("law_out", (kept, len(self.axes), 5), np.float64)
-        self.statusword = alloc("statusword", shape, np.int64)
-        self.bridged = alloc("bridged", shape, np.bool_)
-        self.syncs = alloc("syncs", (kept,), np.int64)
-        self.sync_time = alloc("sync_time", (self.n,), np.float64)
-        self.scheduled = alloc("scheduled", (self.n,), np.float64)
-        self.compute_s = alloc("compute_s", (self.n,), np.float64)
-        # np.zeros maps pages lazily: write them now, so the loop takes no page faults
-        # (and the process's memory does not grow through the run as the record fills)
-        for a in (self.counts, self.command_permille, self.law_out, self.statusword,
-                  self.bridged, self.syncs, self.sync_time, self.scheduled, self.compute_s):
+        for name, dtype in DTYPES.items():
+            a = alloc(name, shapes[name], dtype)
+            # np.zeros maps pages lazily: write them now, so the loop takes no page faults
+            # (and the process's memory does not grow through the run as the record fills)
             a.fill(0)
+            setattr(self, name, a)
 
     def timing(self, ts: float, realtime: bool) -> dict:
         """period_error_us, compute_us (p50/p99/p99.9/max), missed cycles and their indices."""

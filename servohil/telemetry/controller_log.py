@@ -28,13 +28,14 @@ import argparse
 import math
 import time
 from collections.abc import Iterable, Sequence
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import Any, NamedTuple
 
 import can
 import numpy as np
 
 from servohil.controller.contour import ContourPath
 from servohil.controller.inspection import Drive
+from servohil.controller.record import DTYPES, Record
 from servohil.plant.machine import Machine
 from servohil.protocol import cia402, frames
 from servohil.protocol import objects as obj
@@ -49,9 +50,6 @@ from servohil.telemetry.common import (
 )
 from servohil.telemetry.mcap_file import Block
 from servohil.telemetry.writer import Message
-
-if TYPE_CHECKING:
-    from servohil.controller.record import Record
 
 _pack_frame = schemas.CAN_FRAME.struct.pack  # a frame's fields (`common.message_payload`)
 CYCLE_BATCH = 100
@@ -339,7 +337,7 @@ class ControllerLog:
 def _row(record: Record, k: int) -> tuple:
     """Cycle k of ``record``, as Python values (for a writer process): `_Columns`' fields
     after ``k``, each axis' as a list."""
-    kept = k % len(record.syncs)
+    kept = k % record.kept
     return (int(record.syncs[kept]), float(record.sync_time[k]), float(record.scheduled[k]),
             float(record.compute_s[k]), record.counts[k].tolist(), record.bridged[k].tolist(),
             record.command_permille[k].tolist(), record.law_out[kept].tolist(),
@@ -368,13 +366,8 @@ def _columns(rows: list[tuple], k: np.ndarray) -> _Columns:
     if record is not None and all(len(r) == 3 and r[2] is record for r in rows):
         return _Columns(*(getattr(record, f)[k] for f in _Columns._fields))
     values = [r[2:] if len(r) > 3 else _row(r[2], r[1]) for r in rows]
-    return _Columns(*(np.array([v[j] for v in values], dtype=dt)
-                      for j, dt in enumerate(_DTYPES)))
-
-
-_DTYPES = (np.int64, np.float64, np.float64, np.float64, np.int64, np.bool_, np.int64,
-           np.float64, np.int64)
-"""`_Columns`' dtypes, those of the arrays of `record.Record`."""
+    return _Columns(*(np.array([v[j] for v in values], dtype=DTYPES[f])
+                      for j, f in enumerate(_Columns._fields)))
 
 
 def _nmt_label(state: int | None) -> str:
