@@ -64,8 +64,9 @@ FLUSH_PERIOD_S = 0.25  # with the lag bound below, a killed run loses < 0.5 s
 KICK_PERIOD_S = 0.02  # a kick sends the batch once it is this old: ~50 pipe writes and
 # writer wake-ups a second instead of 1000 (each wake-up costs the loop's CPU an IPI)
 BATCH = 4096  # items: put sends at this size even without a kick (phases without kicks)
-KICK_LEAVES = 16  # items a kick leaves untranslated at most (``encode_here``): about two
-# cycles' frames, left for `idle`; older ones it translates and sends
+KICK_LEAVES = 16  # items a kick leaves untranslated at most (``encode_here``): the last
+# two or three cycles' (six a cycle: five frames, the cycle), left for `idle`; older ones
+# it translates and sends
 BATCH_AGE_S = 0.2  # ... or when the batch is this old
 BUFFER_CAP = 256 << 20  # bytes of pickled batches waiting for the pipe; beyond: dropped
 LAG_BYTES = 256 << 10  # this much not yet taken by the writer process: it `lags`
