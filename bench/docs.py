@@ -28,6 +28,7 @@ BENCHES: dict[str, list[str]] = {
     "simulate": ["--duration", "60"],
     "sweep": [],
     "loop_timing": ["--realtime-s", "60"],
+    "bus_send": [],
     "recording": [],
     "host_tick": [],
     "stop_time": [],

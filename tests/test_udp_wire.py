@@ -209,3 +209,49 @@ def test_ready_tells_a_waiting_frame_without_taking_it():
         assert not ready()
     with can.Bus(interface="virtual", channel="ready-test") as virtual:
         assert waiting_check(virtual) is None  # no cheap look: a receive tells
+
+
+def test_lean_bus_sends_on_a_connected_socket_with_the_bus_sockets_hop_limit():
+    """The sender is connected to the bus's group and port on the interface the bus
+    socket joined it on, with its hop limit (0: never off this host); a send with a
+    timeout leaves the receive socket blocking as it was (the lean receive stays lean)."""
+    spec = multicast_spec()
+    with open_bus(spec) as lean, _python_can_bus(spec) as plain:
+        sender, sock = lean._sender, lean._socket
+        assert sender is not None
+        group, port = resolve(spec)["channel"], resolve(spec)["port"]
+        peer = sender.getpeername()
+        assert peer[:2] == (group, port)
+        assert udp_wire.joined_interfaces(socket.inet_pton(socket.AF_INET6, group)) == {peer[3]}
+        hops = (socket.IPPROTO_IPV6, socket.IPV6_MULTICAST_HOPS)
+        assert sender.getsockopt(*hops) == sock.getsockopt(*hops) == 0
+        for i, timeout in enumerate((None, 0.5, None)):
+            lean.send(can.Message(arbitration_id=0x181, data=bytes([i]), is_extended_id=False),
+                      timeout)
+            got = _recv(plain)
+            assert got is not None and got.data == bytes([i])
+        assert sock.gettimeout() is None
+
+
+def test_joined_interfaces_reads_the_kernels_table(tmp_path):
+    group = socket.inet_pton(socket.AF_INET6, "ff11::1234")
+    table = tmp_path / "igmp6"
+    rows = ["1    lo              ff010000000000000000000000000001     1 00000008 0",
+            f"4    eth0            {group.hex()}     1 00000004 0"]
+    table.write_text("\n".join(rows) + "\n")
+    assert udp_wire.joined_interfaces(group, str(table)) == {4}
+    table.write_text("\n".join([*rows, f"2    eth1            {group.hex()}     1 4 0"]))
+    assert udp_wire.joined_interfaces(group, str(table)) == {2, 4}
+    assert udp_wire.joined_interfaces(group, str(tmp_path / "absent")) == set()
+
+
+def test_a_group_joined_on_no_one_interface_is_sent_with_sendto(tmp_path, monkeypatch):
+    """Where the interface of a scoped group is not known (no table, or several rows),
+    there is no connected sender and the bus sends with python-can's ``sendto``."""
+    spec = multicast_spec()
+    monkeypatch.setattr(udp_wire, "IGMP6", str(tmp_path / "absent"))
+    with open_bus(spec) as lean, _python_can_bus(spec) as plain:
+        assert lean._sender is None
+        lean.send(can.Message(arbitration_id=0x182, data=b"\x09", is_extended_id=False))
+        got = _recv(plain)
+        assert got is not None and got.arbitration_id == 0x182 and got.data == b"\x09"

@@ -13,8 +13,11 @@ build; anything else (another layout, a channel, CAN FD, a value outside the che
 the result is python-can's in every case (tests/test_udp_wire.py compares both ways).
 
 `LeanUdpMulticastBus` is python-can's `UdpMulticastBus` (its socket, options, filters,
-shutdown) with `send` and `recv` through these, on the same socket: every process on the
-bus, lean or not, reads what the others write.  `open_bus` opens it for ``udp_multicast``.
+shutdown) with `send` and `recv` through these: every process on the bus, lean or not,
+reads what the others write.  It receives on python-can's socket and sends on a second
+one connected to the group (`connected_sender`): the same datagrams reach the same
+sockets, without the kernel's route lookup and Python's address parsing per datagram.
+`open_bus` opens it for ``udp_multicast``.
 """
 
 from __future__ import annotations
@@ -162,12 +165,64 @@ def receive_timestamp(ancillary: list[tuple[int, int, bytes]]) -> float:
 
 
 _LOG = logging.getLogger("can.bus")  # where BusABC.recv logs what it received
+IGMP6 = "/proc/net/igmp6"
+"""Linux's table of the IPv6 groups joined on each interface (index, name, group, …)."""
+
+
+def joined_interfaces(group: bytes, table: str | None = None) -> set[int]:
+    """The indexes of the interfaces on which this host has joined the IPv6 ``group``
+    (16 bytes), from ``table`` (default `IGMP6`); empty where it cannot be read."""
+    try:
+        with open(IGMP6 if table is None else table) as f:
+            rows = [line.split() for line in f]
+    except OSError:
+        return set()
+    wanted = group.hex()
+    return {int(row[0]) for row in rows if len(row) >= 3 and row[2] == wanted
+            and row[0].isdigit()}
+
+
+def connected_sender(sock: socket.socket, group: str, port: int) -> socket.socket | None:
+    """A UDP socket connected to ``(group, port)`` whose datagrams go where those of the
+    bus socket ``sock``'s ``sendto`` go: the same hop limit (0 on servohil's own groups:
+    never off this host), the same interface.  A group that needs a scope (interface- or
+    link-local IPv6, as servohil's are) is sent on the one interface the bus socket
+    joined it on (the route the kernel took for the join is the one ``sendto`` takes);
+    None where that is not one interface, or the socket cannot be made: send with
+    ``sendto`` then."""
+    family = sock.family
+    out = socket.socket(family, socket.SOCK_DGRAM)
+    try:
+        if family == socket.AF_INET6:
+            hops = sock.getsockopt(socket.IPPROTO_IPV6, socket.IPV6_MULTICAST_HOPS)
+            out.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_MULTICAST_HOPS, hops)
+            packed = socket.inet_pton(family, group)
+            if packed[1] & 0x0F in (1, 2):  # interface- or link-local: needs an interface
+                where = joined_interfaces(packed)
+                if len(where) != 1:
+                    out.close()
+                    return None
+                out.connect((group, port, 0, where.pop()))
+            else:
+                out.connect((group, port))
+        elif family == socket.AF_INET:
+            ttl = sock.getsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL)
+            out.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, ttl)
+            out.connect((group, port))
+        else:
+            out.close()
+            return None
+    except OSError:
+        out.close()
+        return None
+    return out
 
 
 class LeanUdpMulticastBus(UdpMulticastBus):
-    """python-can's `UdpMulticastBus` whose `send` and `recv` use `pack` and `unpack` on
-    its own socket: the same frames, the same timestamps, filters and errors.  Where the
-    socket has no nanosecond timestamps (not Linux) it is python-can's bus unchanged."""
+    """python-can's `UdpMulticastBus` whose `send` and `recv` use `pack` and `unpack`
+    (sending on a `connected_sender` where one can be made): the same frames, the same
+    timestamps, filters and errors.  Where the socket has no nanosecond timestamps (not
+    Linux) it is python-can's bus unchanged."""
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
@@ -177,6 +232,9 @@ class LeanUdpMulticastBus(UdpMulticastBus):
         self._lean = multicast.timestamp_nanosecond
         self._waiting = select.poll()
         self._waiting.register(self._socket, select.POLLIN)
+        self._sender = (connected_sender(self._socket, multicast.group, multicast.port)
+                        if self._lean else None)
+        self._send_timeout: float | None = None
 
     def ready(self) -> bool:
         """Whether a datagram waits on the socket: one ``poll``, cheaper than a `recv(0)`
@@ -187,7 +245,29 @@ class LeanUdpMulticastBus(UdpMulticastBus):
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if self._can_protocol is not CanProtocol.CAN_FD and msg.is_fd:
             raise can.CanOperationError("cannot send FD message over bus with CAN FD disabled")
-        self._multicast.send(pack(msg), timeout)
+        sender = self._sender
+        if sender is None:
+            self._multicast.send(pack(msg), timeout)
+            return
+        data = pack(msg)
+        if timeout != self._send_timeout:  # as python-can's send: the timeout is the socket's
+            self._send_timeout = timeout
+            sender.settimeout(timeout)
+        try:
+            if sender.send(data) < len(data):
+                raise TimeoutError()
+        except TimeoutError:
+            raise can.CanTimeoutError() from None
+        except OSError as error:
+            raise can.CanOperationError("failed to send via socket") from error
+
+    def shutdown(self) -> None:
+        if self._sender is not None:
+            try:
+                self._sender.close()
+            except OSError as exc:
+                _LOG.error("could not close IP socket: %s", exc)
+        super().shutdown()
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         """The next frame that passes the filters, or None after ``timeout`` seconds (None:
