@@ -16,7 +16,8 @@ the result is python-can's in every case (tests/test_udp_wire.py compares both w
 shutdown) with `send` and `recv` through these: every process on the bus, lean or not,
 reads what the others write.  It receives on python-can's socket and sends on a second
 one connected to the group (`connected_sender`): the same datagrams reach the same
-sockets, without the kernel's route lookup and Python's address parsing per datagram.
+sockets (from another source port, which no receiver reads), without the kernel's route
+lookup and Python's address parsing per datagram.
 `open_bus` opens it for ``udp_multicast``.
 """
 
