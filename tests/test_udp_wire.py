@@ -211,10 +211,14 @@ def test_ready_tells_a_waiting_frame_without_taking_it():
         assert waiting_check(virtual) is None  # no cheap look: a receive tells
 
 
+MAX_BYTES = 4096
+
+
 def test_lean_bus_sends_on_a_connected_socket_with_the_bus_sockets_hop_limit():
-    """The sender is connected to the bus's group and port on the interface the bus
-    socket joined it on, with its hop limit (0: never off this host); a send with a
-    timeout leaves the receive socket blocking as it was (the lean receive stays lean)."""
+    """The sender is bound to the bus's port and connected to its group on the interface
+    the bus socket joined it on, with its hop limit (0: never off this host), and hears
+    nothing; a send with a timeout leaves the receive socket blocking as it was (the lean
+    receive stays lean)."""
     spec = multicast_spec()
     with open_bus(spec) as lean, _python_can_bus(spec) as plain:
         sender, sock = lean._sender, lean._socket
@@ -222,6 +226,7 @@ def test_lean_bus_sends_on_a_connected_socket_with_the_bus_sockets_hop_limit():
         group, port = resolve(spec)["channel"], resolve(spec)["port"]
         peer = sender.getpeername()
         assert peer[:2] == (group, port)
+        assert sender.getsockname()[1] == sock.getsockname()[1] == port  # no other port held
         assert udp_wire.joined_interfaces(socket.inet_pton(socket.AF_INET6, group)) == {peer[3]}
         hops = (socket.IPPROTO_IPV6, socket.IPV6_MULTICAST_HOPS)
         assert sender.getsockopt(*hops) == sock.getsockopt(*hops) == 0
@@ -231,6 +236,10 @@ def test_lean_bus_sends_on_a_connected_socket_with_the_bus_sockets_hop_limit():
             got = _recv(plain)
             assert got is not None and got.data == bytes([i])
         assert sock.gettimeout() is None
+        plain.send(can.Message(arbitration_id=0x182, data=b"\x01", is_extended_id=False))
+        assert _recv(lean) is not None
+        with pytest.raises(BlockingIOError):  # connected to the group: it receives nothing
+            sender.recv(MAX_BYTES, socket.MSG_DONTWAIT)
 
 
 def test_joined_interfaces_reads_the_kernels_table(tmp_path):
@@ -243,6 +252,19 @@ def test_joined_interfaces_reads_the_kernels_table(tmp_path):
     table.write_text("\n".join([*rows, f"2    eth1            {group.hex()}     1 4 0"]))
     assert udp_wire.joined_interfaces(group, str(table)) == {2, 4}
     assert udp_wire.joined_interfaces(group, str(tmp_path / "absent")) == set()
+
+
+def test_a_sender_that_cannot_be_made_is_none(monkeypatch):
+    """A socket the system refuses (no descriptor left) leaves the bus on ``sendto``."""
+    spec = multicast_spec()
+    with open_bus(spec) as lean:
+        def refuse(*args, **kwargs):
+            raise OSError(24, "Too many open files")
+
+        monkeypatch.setattr(udp_wire.socket, "socket", refuse)
+        assert udp_wire.connected_sender(lean._socket, resolve(spec)["channel"],
+                                         resolve(spec)["port"]) is None
+        monkeypatch.undo()
 
 
 def test_a_group_joined_on_no_one_interface_is_sent_with_sendto(tmp_path, monkeypatch):

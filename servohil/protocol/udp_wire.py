@@ -15,9 +15,9 @@ the result is python-can's in every case (tests/test_udp_wire.py compares both w
 `LeanUdpMulticastBus` is python-can's `UdpMulticastBus` (its socket, options, filters,
 shutdown) with `send` and `recv` through these: every process on the bus, lean or not,
 reads what the others write.  It receives on python-can's socket and sends on a second
-one connected to the group (`connected_sender`): the same datagrams reach the same
-sockets (from another source port, which no receiver reads), without the kernel's route
-lookup and Python's address parsing per datagram.
+one connected to the group (`connected_sender`, on the same port): the same datagrams
+reach the same sockets, without the kernel's route lookup and Python's address parsing
+per datagram.
 `open_bus` opens it for ``udp_multicast``.
 """
 
@@ -185,15 +185,25 @@ def joined_interfaces(group: bytes, table: str | None = None) -> set[int]:
 
 def connected_sender(sock: socket.socket, group: str, port: int) -> socket.socket | None:
     """A UDP socket connected to ``(group, port)`` whose datagrams go where those of the
-    bus socket ``sock``'s ``sendto`` go: the same hop limit (0 on servohil's own groups:
-    never off this host), the same interface.  A group that needs a scope (interface- or
-    link-local IPv6, as servohil's are) is sent on the one interface the bus socket
-    joined it on (the route the kernel took for the join is the one ``sendto`` takes);
-    None where that is not one interface, or the socket cannot be made: send with
-    ``sendto`` then."""
+    bus socket ``sock``'s ``sendto`` go: from the bus's port (bound beside ``sock``, as
+    python-can binds it, so a bus holds no other port), with the same hop limit (0 on
+    servohil's own groups: never off this host), on the same interface.  A group that
+    needs a scope (interface- or link-local IPv6, as servohil's are) is sent on the one
+    interface the bus socket joined it on (the route the kernel took for the join is the
+    one ``sendto`` takes).  Being connected to the group, it receives nothing.  None where
+    the interface is not one, or the socket cannot be made: send with ``sendto`` then."""
     family = sock.family
-    out = socket.socket(family, socket.SOCK_DGRAM)
+    if family not in (socket.AF_INET, socket.AF_INET6):
+        return None
     try:
+        out = socket.socket(family, socket.SOCK_DGRAM)
+    except OSError:
+        return None
+    try:
+        out.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        if hasattr(socket, "SO_REUSEPORT"):
+            out.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+        peer: tuple[str, int] | tuple[str, int, int, int] = (group, port)
         if family == socket.AF_INET6:
             hops = sock.getsockopt(socket.IPPROTO_IPV6, socket.IPV6_MULTICAST_HOPS)
             out.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_MULTICAST_HOPS, hops)
@@ -203,16 +213,12 @@ def connected_sender(sock: socket.socket, group: str, port: int) -> socket.socke
                 if len(where) != 1:
                     out.close()
                     return None
-                out.connect((group, port, 0, where.pop()))
-            else:
-                out.connect((group, port))
-        elif family == socket.AF_INET:
+                peer = (group, port, 0, where.pop())
+        else:
             ttl = sock.getsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL)
             out.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, ttl)
-            out.connect((group, port))
-        else:
-            out.close()
-            return None
+        out.bind(("", port))
+        out.connect(peer)
     except OSError:
         out.close()
         return None
@@ -263,12 +269,14 @@ class LeanUdpMulticastBus(UdpMulticastBus):
             raise can.CanOperationError("failed to send via socket") from error
 
     def shutdown(self) -> None:
-        if self._sender is not None:
+        """python-can's (periodic tasks stopped, its socket closed), then the sender's."""
+        super().shutdown()
+        sender = getattr(self, "_sender", None)  # None too where __init__ did not finish
+        if sender is not None:
             try:
-                self._sender.close()
+                sender.close()
             except OSError as exc:
                 _LOG.error("could not close IP socket: %s", exc)
-        super().shutdown()
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         """The next frame that passes the filters, or None after ``timeout`` seconds (None:
