@@ -211,9 +211,6 @@ def test_ready_tells_a_waiting_frame_without_taking_it():
         assert waiting_check(virtual) is None  # no cheap look: a receive tells
 
 
-MAX_BYTES = 4096
-
-
 def test_lean_bus_sends_on_a_connected_socket_with_the_bus_sockets_hop_limit():
     """The sender is bound to the bus's port and connected to its group on the interface
     the bus socket joined it on, with its hop limit (0: never off this host), and hears
@@ -239,7 +236,7 @@ def test_lean_bus_sends_on_a_connected_socket_with_the_bus_sockets_hop_limit():
         plain.send(can.Message(arbitration_id=0x182, data=b"\x01", is_extended_id=False))
         assert _recv(lean) is not None
         with pytest.raises(BlockingIOError):  # connected to the group: it receives nothing
-            sender.recv(MAX_BYTES, socket.MSG_DONTWAIT)
+            sender.recv(udp_wire.MAX_DATAGRAM, socket.MSG_DONTWAIT)
 
 
 def test_joined_interfaces_reads_the_kernels_table(tmp_path):

@@ -17,8 +17,7 @@ shutdown) with `send` and `recv` through these: every process on the bus, lean o
 reads what the others write.  It receives on python-can's socket and sends on a second
 one connected to the group (`connected_sender`, on the same port): the same datagrams
 reach the same sockets, without the kernel's route lookup and Python's address parsing
-per datagram.
-`open_bus` opens it for ``udp_multicast``.
+per datagram.  `open_bus` opens it for ``udp_multicast``.
 """
 
 from __future__ import annotations
