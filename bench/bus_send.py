@@ -4,7 +4,7 @@ Run: ``.venv/bin/python bench/bus_send.py [--frames 2000] [--rounds 7] [--markdo
 
 On a multicast group of its own, with a second bus joined to it (the other side's
 socket, which the kernel delivers every frame to), it sends blocks of ``--frames`` RPDO
-frames by three paths in turn, round after round, and drains both sockets between
+frames by three paths in turn, round after round, and drains every bus between
 blocks: python-can's own `UdpMulticastBus.send` (msgpack, ``sendto``); the lean bus
 through the bus socket's ``sendto`` (`udp_wire.pack`, as before the connected sender);
 and the lean bus as it sends now, on its socket connected to the group
@@ -28,6 +28,10 @@ from can.interfaces.udp_multicast import UdpMulticastBus
 from servohil.protocol import udp_wire
 from servohil.protocol.bus import open_bus, resolve
 from servohil.protocol.multicast import multicast_spec
+
+PYTHON_CAN = "python-can's UdpMulticastBus.send"
+SENDTO = "lean, the bus socket's sendto"
+CONNECTED = "lean, the connected socket (now)"
 
 
 def _drain(*buses: can.BusABC) -> None:
@@ -54,10 +58,9 @@ def main() -> int:
             print("bench/bus_send.py: no connected sender on this host (not Linux, or the "
                   "group's interface is not known): nothing to compare", file=sys.stderr)
             return 1
-        paths = {"python-can's UdpMulticastBus.send": plain.send,
-                 "lean, the bus socket's sendto": lambda m: lean._multicast.send(
-                     udp_wire.pack(m)),
-                 "lean, the connected socket (now)": lean.send}
+        paths = {PYTHON_CAN: plain.send,
+                 SENDTO: lambda m: lean._multicast.send(udp_wire.pack(m)),
+                 CONNECTED: lean.send}
         us: dict[str, list[float]] = {name: [] for name in paths}
         for _round in range(args.rounds):
             for name, send in paths.items():
@@ -67,10 +70,8 @@ def main() -> int:
                     send(msg)
                 us[name].append((time.perf_counter() - t) / args.frames * 1e6)
         _drain(lean, other, plain)
-    names = list(paths)
-    now, before, python_can = (us[names[2]], us[names[1]], us[names[0]])
-    ratio_before = [a / b for a, b in zip(now, before, strict=True)]
-    ratio_plain = [a / b for a, b in zip(now, python_can, strict=True)]
+    ratio_before = [a / b for a, b in zip(us[CONNECTED], us[SENDTO], strict=True)]
+    ratio_plain = [a / b for a, b in zip(us[CONNECTED], us[PYTHON_CAN], strict=True)]
     result = {"frames": args.frames, "rounds": args.rounds, "us_per_frame": us,
               "connected_over_sendto": statistics.median(ratio_before),
               "connected_over_python_can": statistics.median(ratio_plain)}
