@@ -32,7 +32,8 @@ MATRIX = [
     ("burst=500:20", "no TPDO for 10 cycles", (500, 512)),
     ("sync_loss=800", "no TPDO for 10 cycles", (800, 812)),
     ("reset=700", "unexpected boot-up", (685, 702)),
-    ("fault=600", "left Operation Enabled (Fault", (585, 602)),
+    ("fault=600", "left Operation Enabled (Fault, statusword 0x0238); node 1 reports error "
+     "code 0x603F = 0x2310 (continuous over current)", (585, 602)),
 ]
 
 

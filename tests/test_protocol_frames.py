@@ -6,7 +6,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from servohil.protocol import frames, objects
-from servohil.protocol.emcy import Emcy, EmcyCode, ErrorRegister, decode_emcy, encode_emcy
+from servohil.protocol.emcy import (
+    Emcy,
+    EmcyCode,
+    ErrorRegister,
+    decode_emcy,
+    encode_emcy,
+    error_text,
+)
 from servohil.protocol.frames import (
     FrameError,
     Heartbeat,
@@ -240,3 +247,13 @@ def test_decoders_on_well_formed_frames_of_any_content(cob_id, data, decoder):
 def test_decoders_on_non_messages(thing, decoder):
     with pytest.raises(FrameError):
         decoder(thing)
+
+
+def test_an_error_code_is_named_by_its_entry_else_its_class():
+    """CiA 301/402 names where the code has one; a manufacturer's code by the class its
+    high byte or nibble names; hex alone otherwise."""
+    assert error_text(0x8130) == "0x8130 (heartbeat or life guard)"
+    assert error_text(0x2350) == "0x2350 (a current error)"
+    assert error_text(0x8180) == "0x8180 (a communication error)"
+    assert error_text(0xFF42) == "0xFF42 (a device specific error)"
+    assert error_text(0x7500) == "0x7500"

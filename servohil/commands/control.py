@@ -264,6 +264,7 @@ def _run(args: argparse.Namespace, signals: _Signals, model: machine.Machine,
                 raise
             ended = Ended(load=session.load)  # signals.first says which
         problems = session.stop()
+        session.name_faults(ended.rec)
         interrupted = signals.first
         if ended.finished and interrupted is None:
             report = _configuration_report(args, session.drives, model, ended.load,
@@ -471,6 +472,17 @@ class Session:
         if self.port is not None:
             self.port.heartbeat_period = None
         return self.problems
+
+    def name_faults(self, rec: record.Record | None) -> None:
+        """A stop on a drive's Fault gets the fault as the drive states it, asked once the
+        drives are stopped (`master.fault_cause`)."""
+        loop, port = self.loop, self.port
+        if rec is None or not rec.stop_reason or loop is None or port is None:
+            return
+        for node in sorted(loop.faulted):
+            cause = master.fault_cause(port, node, silent=node in loop.silent)
+            if cause:
+                rec.stop_reason += f"; node {node} reports {cause}"
 
     # --- what it leaves ----------------------------------------------------------------------
 

@@ -209,10 +209,11 @@ class _Cycle:
 
 def _enable(cyc: _Cycle, timeout: float, enabled: list[bool],
             stop_requested: Callable[[], str | None] = lambda: None,
-            reset_faults: bool = False) -> str | None:
+            reset_faults: bool = False, faulted: set[int] | None = None) -> str | None:
     """Walk every drive to Operation Enabled through RPDO controlwords (zero torque); a
     reason on failure.  ``enabled`` follows what the TPDOs say.  A drive found in Fault
-    is reset (controlword bit 7) only with ``reset_faults``; else that is the reason.
+    is reset (controlword bit 7) only with ``reset_faults``; else that is the reason (its
+    node id added to ``faulted``).
 
     A stop requested meanwhile ends the walk at once (None: the caller sees the request).
     """
@@ -232,6 +233,8 @@ def _enable(cyc: _Cycle, timeout: float, enabled: list[bool],
         for i, s in enumerate(states):
             cw = next_controlword(s, previous[i], reset_faults)
             if cw is None:
+                if faulted is not None:
+                    faulted.add(cyc.drives[i].node_id)
                 return (f"node {cyc.drives[i].node_id}: went to Fault during the enable "
                         "sequence; not reset without --reset-faults")
             previous[i] = cw
@@ -283,6 +286,8 @@ class Loop:
         self.silent: set[int] = set()
         self.cyc: _Cycle | None = None
         self._emcy_seen = 0  # EMCYs already judged
+        self.faulted: set[int] = set()
+        """The drives whose Fault stopped the loop (their cause is asked after the stop)."""
 
     def _axis(self, k: int, i: int, fields: dict | None) -> str | None:
         """Cycle k of drive i from its TPDO (None: bridged): RPDO out; a stop reason."""
@@ -301,6 +306,8 @@ class Loop:
             state = cia402.state_from_statusword(sw)
             rec.enabled[i] = state == cia402.State.OPERATION_ENABLED
             if not rec.enabled[i]:
+                if state in (cia402.State.FAULT, cia402.State.FAULT_REACTION_ACTIVE):
+                    self.faulted.add(d.node_id)
                 return (f"node {d.node_id}: drive left Operation Enabled "
                         f"({state.value}, statusword 0x{sw:04X})")
             why = self._ignored(i, sw)
@@ -351,7 +358,7 @@ class Loop:
         self.cyc = cyc = _Cycle(port, self.drives, self.ts, self.realtime, self.log)
         try:
             rec.stop_reason = _enable(cyc, self.enable_timeout, rec.enabled,
-                                      self.stop_requested, self.reset_faults)
+                                      self.stop_requested, self.reset_faults, self.faulted)
             if rec.stop_reason is None and not rec.interrupted:
                 self._cycles(cyc)
         finally:

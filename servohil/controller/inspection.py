@@ -16,7 +16,7 @@ from servohil.controller.busio import MASTER_NODE_ID, MasterPort, SdoError
 from servohil.errors import ServohilError
 from servohil.protocol import cia402, scaling
 from servohil.protocol import objects as obj
-from servohil.protocol.emcy import EmcyCode
+from servohil.protocol.emcy import error_text
 from servohil.protocol.od import DataType, Value
 from servohil.protocol.pdo import (
     COB_ID_NOT_VALID,
@@ -91,8 +91,7 @@ class Drive:
         """0x603F, 0x1001 and 0x1003 as one clause."""
         parts = []
         if self.error_code is not None:
-            parts.append(f"error code 0x603F = 0x{self.error_code:04X}"
-                         f"{_emcy_name(self.error_code)}")
+            parts.append(f"error code 0x603F = {error_text(self.error_code)}")
         if self.error_register is not None:
             parts.append(f"error register 0x1001 = 0x{self.error_register:02X}")
         if self.error_history is not None:
@@ -118,13 +117,6 @@ class Drive:
                                   else [f"0x{e:08X}" for e in self.error_history]),
                 "quick_stop_option": self.quick_stop_option,
                 "units": self.units}
-
-
-def _emcy_name(code: int) -> str:
-    try:
-        return f" ({EmcyCode(code).name.lower().replace('_', ' ')})"
-    except ValueError:
-        return ""
 
 
 

@@ -7,6 +7,7 @@ all: `find` reads 0x1000 of each node, so that on a shared bus it changes nothin
 `stop` is the SDO half of the stop sequence (the RPDO half is `cyclic.quick_stop`):
 controlwords by SDO for drives the cyclic phase did not stop, the watchdogs disarmed,
 NMT pre-operational, per node; a silent node gets one short try, never the retries.
+`fault_cause` then asks a drive whose Fault stopped the run what the fault is.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from servohil.controller.inspection import Drive
 from servohil.errors import ServohilError
 from servohil.protocol import cia402, frames
 from servohil.protocol import objects as obj
+from servohil.protocol.emcy import error_text
 from servohil.protocol.od import DataType
 
 RESET_RETRY_S = 3.0
@@ -117,6 +119,25 @@ def stop(port: MasterPort, drives: list[Drive], cycled: set[int] | None = None,
         if not port.nmt(frames.NmtCommand.ENTER_PRE_OPERATIONAL, node):
             problems.append(f"node {node}: NMT pre-operational not sent (bus refused it)")
     return problems
+
+
+def fault_cause(port: MasterPort, node: int, silent: bool = False) -> str | None:
+    """What a drive in Fault says of it, after the stop: its error code 0x603F (one short
+    SDO read; the node is pre-operational), else the last EMCY it sent with an error in
+    it; None when it says neither.  Nothing is written: the fault stays as it is.
+    ``silent``: the node stopped answering, so only its EMCYs are looked at."""
+    if not silent:
+        try:
+            code = int(port.read(node, *obj.ERROR_CODE, DataType.UNSIGNED16,
+                                 timeout=SILENT_SDO_TIMEOUT_S, tries=1))
+        except (SdoError, TypeError, ValueError):
+            code = 0
+        if code:
+            return f"error code 0x603F = {error_text(code)}"
+    for _t, n, emcy in reversed(port.emcy):
+        if n == node and emcy:
+            return f"EMCY {error_text(emcy)}"
+    return None
 
 
 def nodes_silent(port: MasterPort, nodes: Iterable[int], since: float) -> set[int]:

@@ -82,6 +82,25 @@ class Emcy:
             return self.error_code
 
 
+def error_text(code: int) -> str:
+    """An error code (EMCY, 0x603F) as hex, with its CiA 301/402 name where it has one, or
+    else the class its high bits name (a manufacturer's 0x2350: a current error)."""
+    try:
+        return f"0x{code:04X} ({_name(EmcyCode(code))})"
+    except ValueError:
+        pass
+    for mask in (0xFF00, 0xF000):
+        try:
+            return f"0x{code:04X} (a {_name(EmcyCode(code & mask))} error)"
+        except ValueError:
+            continue
+    return f"0x{code:04X}"
+
+
+def _name(code: EmcyCode) -> str:
+    return code.name.lower().replace("_", " ")
+
+
 def encode_emcy(
     node_id: int, error_code: int, error_register: int, manufacturer: bytes = b""
 ) -> can.Message:
