@@ -102,7 +102,7 @@ def test_an_sdo_request_the_bus_refused_is_not_waited_for():
 
 def test_a_faults_cause_comes_from_0x603f_else_the_last_emcy():
     """`master.fault_cause`: 0x603F where the drive answers with an error in it; else the
-    last EMCY of that node with an error in it; a silent node is not asked."""
+    last EMCY of that node, unless it was the error reset; a silent node is not asked."""
     from servohil.controller import master
 
     class Port:
@@ -115,12 +115,15 @@ def test_a_faults_cause_comes_from_0x603f_else_the_last_emcy():
                 raise SdoError("no such object", node, index, subindex, 0x06020000)
             return self.code
 
-    emcy = [(0.1, 1, 0x8130), (0.2, 2, 0x2310), (0.3, 1, 0x0000)]
-    assert master.fault_cause(Port(0x5530, emcy), 1) == ("error code 0x603F = 0x5530 "
-                                                         "(a device hardware error)")
-    assert master.fault_cause(Port(None, emcy), 1) == "EMCY 0x8130 (heartbeat or life guard)"
-    assert master.fault_cause(Port(0, emcy), 2) == "EMCY 0x2310 (continuous over current)"
+    emcy = [(0.1, 1, 0x8130), (0.2, 2, 0x2310), (0.3, 3, 0x2310), (0.4, 3, 0x0000)]
+    assert master.fault_cause(Port(0x5530, emcy), 1) == (
+        "node 1 reports error code 0x603F = 0x5530 (device hardware, class 0x5000)")
+    assert master.fault_cause(Port(None, emcy), 1) == (
+        "node 1's last EMCY was 0x8130 (heartbeat or life guard)")
+    assert master.fault_cause(Port(0, emcy), 2) == (
+        "node 2's last EMCY was 0x2310 (continuous over current)")
+    assert master.fault_cause(Port(None, emcy), 3) is None  # reset since: gone
     assert master.fault_cause(Port(None, []), 1) is None
     silent = Port(0x2310, emcy)
-    assert master.fault_cause(silent, 1, silent=True).startswith("EMCY 0x8130")
+    assert master.fault_cause(silent, 1, silent=True).startswith("node 1's last EMCY was 0x8130")
     assert silent.asked == 0

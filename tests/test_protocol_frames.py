@@ -251,9 +251,13 @@ def test_decoders_on_non_messages(thing, decoder):
 
 def test_an_error_code_is_named_by_its_entry_else_its_class():
     """CiA 301/402 names where the code has one; a manufacturer's code by the class its
-    high byte or nibble names; hex alone otherwise."""
+    high byte or nibble names (never by 0x0000, no error); hex alone otherwise."""
     assert error_text(0x8130) == "0x8130 (heartbeat or life guard)"
-    assert error_text(0x2350) == "0x2350 (a current error)"
-    assert error_text(0x8180) == "0x8180 (a communication error)"
-    assert error_text(0xFF42) == "0xFF42 (a device specific error)"
-    assert error_text(0x7500) == "0x7500"
+    assert error_text(0x2350) == "0x2350 (current, class 0x2000)"
+    assert error_text(0x8180) == "0x8180 (communication, class 0x8100)"
+    assert error_text(0x8300) == "0x8300 (monitoring, class 0x8000)"
+    assert error_text(0x7500) == "0x7500 (additional modules, class 0x7000)"
+    assert error_text(0x9001) == "0x9001 (external error, class 0x9000)"
+    assert error_text(0xF001) == "0xF001 (additional functions, class 0xF000)"
+    assert error_text(0xFF42) == "0xFF42 (device specific, class 0xFF00)"
+    assert error_text(0x0042) == "0x0042"

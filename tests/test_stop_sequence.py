@@ -220,8 +220,9 @@ def test_a_drive_that_faults_in_the_run_is_stopped_and_its_fault_named(glue_bus,
     err = capsys.readouterr().err.strip()
     assert rc == 1
     assert "node 1: drive left Operation Enabled (Fault" in err and "\n" not in err
-    assert "node 1 reports error code 0x603F = 0x2350 (a current error)" in err
+    assert "node 1 reports error code 0x603F = 0x2350 (current, class 0x2000)" in err
     assert drives[0].state == "fault" and drives[0].states[-1] == "fault"
+    assert drives[0].get(0x603F) == 0x2350 and drives[0].nmt[-1] == 0x80  # pre-operational
     assert not any(cw & 0x80 for cw in drives[0].controlwords)  # never a fault reset
     wait_for(lambda: drives[1].nmt and drives[1].nmt[-1] == 0x80)
     assert drives[1].state == "switch on disabled"

@@ -482,7 +482,7 @@ class Session:
         for node in sorted(loop.faulted):
             cause = master.fault_cause(port, node, silent=node in loop.silent)
             if cause:
-                rec.stop_reason += f"; node {node} reports {cause}"
+                rec.stop_reason += f"; {cause}"
 
     # --- what it leaves ----------------------------------------------------------------------
 

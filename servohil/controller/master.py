@@ -122,10 +122,11 @@ def stop(port: MasterPort, drives: list[Drive], cycled: set[int] | None = None,
 
 
 def fault_cause(port: MasterPort, node: int, silent: bool = False) -> str | None:
-    """What a drive in Fault says of it, after the stop: its error code 0x603F (one short
-    SDO read; the node is pre-operational), else the last EMCY it sent with an error in
-    it; None when it says neither.  Nothing is written: the fault stays as it is.
-    ``silent``: the node stopped answering, so only its EMCYs are looked at."""
+    """What a drive in Fault says of it, after the stop, as a clause naming the node: its
+    error code 0x603F (one short SDO read; the node is pre-operational), else its last
+    EMCY unless that was the error reset (0x0000: the errors before it are gone); None
+    when it says neither.  Nothing is written: the fault stays as it is.  ``silent``: the
+    node stopped answering, so only its EMCYs are looked at."""
     if not silent:
         try:
             code = int(port.read(node, *obj.ERROR_CODE, DataType.UNSIGNED16,
@@ -133,11 +134,9 @@ def fault_cause(port: MasterPort, node: int, silent: bool = False) -> str | None
         except (SdoError, TypeError, ValueError):
             code = 0
         if code:
-            return f"error code 0x603F = {error_text(code)}"
-    for _t, n, emcy in reversed(port.emcy):
-        if n == node and emcy:
-            return f"EMCY {error_text(emcy)}"
-    return None
+            return f"node {node} reports error code 0x603F = {error_text(code)}"
+    last = next((c for _t, n, c in reversed(port.emcy) if n == node), 0)
+    return f"node {node}'s last EMCY was {error_text(last)}" if last else None
 
 
 def nodes_silent(port: MasterPort, nodes: Iterable[int], since: float) -> set[int]:

@@ -51,6 +51,10 @@ class EmcyCode(IntEnum):
     POSITION_CONTROLLER = 0x8600
     FOLLOWING_ERROR = 0x8611
     REFERENCE_LIMIT = 0x8612
+    ADDITIONAL_MODULES = 0x7000
+    MONITORING = 0x8000
+    EXTERNAL_ERROR = 0x9000
+    ADDITIONAL_FUNCTIONS = 0xF000
     DEVICE_SPECIFIC = 0xFF00
 
 
@@ -84,14 +88,17 @@ class Emcy:
 
 def error_text(code: int) -> str:
     """An error code (EMCY, 0x603F) as hex, with its CiA 301/402 name where it has one, or
-    else the class its high bits name (a manufacturer's 0x2350: a current error)."""
+    else the class its high byte or nibble names (a manufacturer's 0x2350: current, class
+    0x2000)."""
     try:
         return f"0x{code:04X} ({_name(EmcyCode(code))})"
     except ValueError:
         pass
     for mask in (0xFF00, 0xF000):
+        if code & mask == 0:  # 0x0000 is no error, not a class
+            continue
         try:
-            return f"0x{code:04X} (a {_name(EmcyCode(code & mask))} error)"
+            return f"0x{code:04X} ({_name(EmcyCode(code & mask))}, class 0x{code & mask:04X})"
         except ValueError:
             continue
     return f"0x{code:04X}"
