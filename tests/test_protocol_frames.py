@@ -253,7 +253,9 @@ def test_an_error_code_is_named_by_its_entry_else_its_class():
     """CiA 301/402 names where the code has one; a manufacturer's code by the class its
     high byte or nibble names (never by 0x0000, no error); hex alone otherwise."""
     assert error_text(0x8130) == "0x8130 (heartbeat or life guard)"
-    assert error_text(0x2350) == "0x2350 (current, class 0x2000)"
+    assert error_text(0x23A0) == "0x23A0 (current device output side, class 0x2300)"
+    assert error_text(0x2050) == "0x2050 (current, class 0x2000)"
+    assert error_text(0x8201) == "0x8201 (protocol error, class 0x8200)"
     assert error_text(0x8180) == "0x8180 (communication, class 0x8100)"
     assert error_text(0x8300) == "0x8300 (monitoring, class 0x8000)"
     assert error_text(0x7500) == "0x7500 (additional modules, class 0x7000)"

@@ -214,15 +214,16 @@ def test_a_drive_that_faults_in_the_run_is_stopped_and_its_fault_named(glue_bus,
     """A drive that goes to Fault mid-run (no EMCY): the one stderr line names the fault as
     its 0x603F states it, read after the stop; the fault is left as it is (no reset)."""
     network, channel = glue_bus
-    drives = [CanopenDrive(network, 1, PDO1_INVALID, fault_after=(100, 0x2350)),
+    drives = [CanopenDrive(network, 1, PDO1_INVALID, fault_after=(100, 0x23A0)),
               CanopenDrive(network, 2)]
     rc = control.main(control_args(channel))
     err = capsys.readouterr().err.strip()
     assert rc == 1
     assert "node 1: drive left Operation Enabled (Fault" in err and "\n" not in err
-    assert "node 1 reports error code 0x603F = 0x2350 (current, class 0x2000)" in err
+    assert ("node 1 reports error code 0x603F = 0x23A0 (current device output side, "
+            "class 0x2300)") in err
     assert drives[0].state == "fault" and drives[0].states[-1] == "fault"
-    assert drives[0].get(0x603F) == 0x2350 and drives[0].nmt[-1] == 0x80  # pre-operational
+    assert drives[0].get(0x603F) == 0x23A0 and drives[0].nmt[-1] == 0x80  # pre-operational
     assert not any(cw & 0x80 for cw in drives[0].controlwords)  # never a fault reset
     wait_for(lambda: drives[1].nmt and drives[1].nmt[-1] == 0x80)
     assert drives[1].state == "switch on disabled"

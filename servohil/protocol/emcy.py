@@ -22,26 +22,40 @@ class EmcyCode(IntEnum):
     NO_ERROR = 0x0000  # error reset: all errors gone
     GENERIC = 0x1000
     CURRENT = 0x2000
+    CURRENT_DEVICE_INPUT_SIDE = 0x2100
+    CURRENT_INSIDE_THE_DEVICE = 0x2200
+    CURRENT_DEVICE_OUTPUT_SIDE = 0x2300
     CONTINUOUS_OVER_CURRENT = 0x2310
     SHORT_CIRCUIT = 0x2320
     VOLTAGE = 0x3000
+    MAINS_VOLTAGE = 0x3100
+    VOLTAGE_INSIDE_THE_DEVICE = 0x3200
     DC_LINK_OVER_VOLTAGE = 0x3210
     DC_LINK_UNDER_VOLTAGE = 0x3220
+    OUTPUT_VOLTAGE = 0x3300
     TEMPERATURE = 0x4000
+    AMBIENT_TEMPERATURE = 0x4100
+    DEVICE_TEMPERATURE = 0x4200
     DEVICE_OVER_TEMPERATURE = 0x4210
     MOTOR_OVER_TEMPERATURE = 0x4310
     DEVICE_HARDWARE = 0x5000
     DEVICE_SOFTWARE = 0x6000
+    INTERNAL_SOFTWARE = 0x6100
+    USER_SOFTWARE = 0x6200
+    DATA_SET = 0x6300
     PARAMETER_ERROR = 0x6320
+    ADDITIONAL_MODULES = 0x7000
     MOTOR_BLOCKED = 0x7121
     SENSOR = 0x7300
     POSITION_SENSOR = 0x7305
+    MONITORING = 0x8000
     COMMUNICATION = 0x8100
     CAN_OVERRUN = 0x8110
     CAN_ERROR_PASSIVE = 0x8120
     HEARTBEAT_OR_LIFE_GUARD = 0x8130
     RECOVERED_FROM_BUS_OFF = 0x8140
     COB_ID_COLLISION = 0x8150
+    PROTOCOL_ERROR = 0x8200
     PDO_LENGTH_ERROR = 0x8210  # PDO not processed due to length error
     PDO_LENGTH_EXCEEDED = 0x8220
     DAM_MPDO_NOT_PROCESSED = 0x8230
@@ -51,8 +65,6 @@ class EmcyCode(IntEnum):
     POSITION_CONTROLLER = 0x8600
     FOLLOWING_ERROR = 0x8611
     REFERENCE_LIMIT = 0x8612
-    ADDITIONAL_MODULES = 0x7000
-    MONITORING = 0x8000
     EXTERNAL_ERROR = 0x9000
     ADDITIONAL_FUNCTIONS = 0xF000
     DEVICE_SPECIFIC = 0xFF00
@@ -88,8 +100,8 @@ class Emcy:
 
 def error_text(code: int) -> str:
     """An error code (EMCY, 0x603F) as hex, with its CiA 301/402 name where it has one, or
-    else the class its high byte or nibble names (a manufacturer's 0x2350: current, class
-    0x2000)."""
+    else the class its high byte or nibble names (0x23A0: current device output side,
+    class 0x2300)."""
     try:
         return f"0x{code:04X} ({_name(EmcyCode(code))})"
     except ValueError:
