@@ -227,3 +227,18 @@ def test_a_drive_that_faults_in_the_run_is_stopped_and_its_fault_named(glue_bus,
     assert not any(cw & 0x80 for cw in drives[0].controlwords)  # never a fault reset
     wait_for(lambda: drives[1].nmt and drives[1].nmt[-1] == 0x80)
     assert drives[1].state == "switch on disabled"
+
+
+def test_an_emcy_from_an_enabled_drive_stops_the_run_and_is_named(glue_bus, capsys):
+    """A drive that stays enabled but sends an EMCY of an error: the run stops on it, the
+    line names the code, and both drives get the whole stop sequence."""
+    network, channel = glue_bus
+    drives = [CanopenDrive(network, 1, PDO1_INVALID),
+              CanopenDrive(network, 2, emcy_after=(100, 0x4210))]
+    rc = control.main(control_args(channel))
+    err = capsys.readouterr().err.strip()
+    assert rc == 1 and "\n" not in err
+    assert "node 2: EMCY 0x4210 (device over temperature)" in err
+    for d in drives:
+        wait_for(lambda d=d: d.nmt and d.nmt[-1] == 0x80)
+        assert d.state == "switch on disabled"

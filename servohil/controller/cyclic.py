@@ -59,6 +59,7 @@ from servohil.plant.machine import Safety
 from servohil.protocol import cia402, frames
 from servohil.protocol import objects as obj
 from servohil.protocol.bus import LOCKSTEP_SPIN_S
+from servohil.protocol.emcy import error_text
 
 SPIN_S = 3e-4  # wait on the bus until this long before a SYNC, then spin
 LOCKSTEP_TPDO_TIMEOUT_S = 0.5
@@ -422,7 +423,7 @@ class Loop:
             _t, node, code = port.emcy[self._emcy_seen]
             self._emcy_seen += 1
             if code not in NOT_FATAL_EMCY:
-                return f"node {node}: EMCY 0x{code:04X}"
+                return f"node {node}: EMCY {error_text(code)}"
         return None
 
 

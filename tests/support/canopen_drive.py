@@ -71,8 +71,8 @@ class CanopenDrive:
                  fault: int | None = None, silent_after: int | None = None,
                  reboot_after: int | None = None, local: bool = False,
                  ignore_torque_after: int | None = None, own_limit: int | None = None,
-                 static_rpdo: bool = False, fault_after: tuple[int, int] | None = None
-                 ) -> None:
+                 static_rpdo: bool = False, fault_after: tuple[int, int] | None = None,
+                 emcy_after: tuple[int, int] | None = None) -> None:
         self.node = canopen.LocalNode(node_id, str(eds))
         network.add_node(self.node)
         self.network, self.id, self.od = network, node_id, self.node.object_dictionary
@@ -94,6 +94,7 @@ class CanopenDrive:
         self.own_limit = own_limit  # a limit of its own [per mille] beside 0x6072 (bit 11)
         self.static_rpdo = static_rpdo  # RPDO mappings read-only, as on some drives
         self.fault_after = fault_after  # (SYNCs, error code): a fault while enabled, no EMCY
+        self.emcy_after = emcy_after  # (SYNCs, error code): an EMCY once, the drive enabled
         self.silent = False
         self._pending: bytes | None = None  # a synchronous RPDO's data, for the next SYNC
         self._tpdo_last: dict[int, bytes] = {}
@@ -267,6 +268,10 @@ class CanopenDrive:
                 and self.state == "enabled":
             self._fault(self.fault_after[1])
             self.states.append("fault")
+        if self.emcy_after is not None and self.syncs == self.emcy_after[0]:
+            code = self.emcy_after[1]
+            self.network.send_message(0x080 + self.id,
+                                      code.to_bytes(2, "little") + b"\x01" + bytes(5))
         if self.state == "enabled" and (self.get(0x6061) == 10):
             self.position += self.torque  # a crude plant: counts follow torque
         if self.state == "quick stop" and self.ramp_left:
