@@ -403,7 +403,8 @@ def test_a_recording_translated_in_the_loop_is_the_one_its_writer_process_makes(
     """``encode_here`` (lockstep: the loop translates while it polls, `idle`): the same
     messages in the same order with the same sequence numbers, `update`s taking effect
     where they were made, metadata, a bad item counted, the translator's counts; every
-    kick sends, leaving the last few items `idle` had not reached for later batches."""
+    kick sends, leaving the last few items `idle` had not reached for later batches.
+    Items `append`ed (the frames' hook) go with those put, across every send."""
     from servohil.telemetry import schemas, writer
     from servohil.telemetry.writer import Recorder
 
@@ -418,8 +419,8 @@ def test_a_recording_translated_in_the_loop_is_the_one_its_writer_process_makes(
         cid = rec.channel("/controller/events", schemas.EVENT)
         rec.start()
         left = []  # items put and not yet translated as a kick sent
-        for i in range(3000):
-            rec.put((cid, "bad") if i == 700 else (cid, i))
+        for i in range(3000):  # every other item appended without put's checks
+            (rec.append if i % 2 else rec.put)((cid, "bad") if i == 700 else (cid, i))
             if i == 1000:
                 rec.update(scale=3)
                 rec.metadata("middle", {"at": i})
@@ -442,6 +443,27 @@ def test_a_recording_translated_in_the_loop_is_the_one_its_writer_process_makes(
     assert len(files[True][0]) == stats["messages"]
     assert files[True][1] == files[False][1]
     assert json.loads(files[True][1]["recording"]["seen"]) == 2999
+
+
+def test_items_only_appended_are_sent_by_idle_once_old(tmp_path, monkeypatch):
+    """A phase where the loop only appends (frames, no put, no kick) and polls: `idle`
+    translates them and, with nothing left and the batch `BATCH_AGE_S` old, sends it."""
+    from servohil.telemetry import schemas, writer
+    from servohil.telemetry.writer import Recorder
+
+    rec = Recorder(str(tmp_path / "a.mcap"), "servohil test", _Translator().translate,
+                   encode_here=True)
+    cid = rec.channel("/controller/events", schemas.EVENT)
+    rec.start()
+    for i in range(10):
+        rec.append((cid, i))
+    while rec.idle():
+        pass
+    assert rec._records.n > 0 and not rec._waiting  # translated, not yet old: kept
+    monkeypatch.setattr(writer, "BATCH_AGE_S", 0.0)
+    assert not rec.idle()
+    assert rec._records.n == 0 and len(rec._waiting) == 1  # sent
+    assert rec.close(None)["messages"] == 15
 
 
 def test_a_block_packs_the_bytes_of_its_messages_one_by_one():

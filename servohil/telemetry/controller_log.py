@@ -27,7 +27,7 @@ from __future__ import annotations
 import argparse
 import math
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from typing import Any, NamedTuple
 
 import can
@@ -102,6 +102,12 @@ class ControllerLog:
         self._last_sync: float | None = None
         self.put = self.rec.put
         self._here = self.rec.encode_here
+        self.frame: Callable[[tuple], None] = self.rec.append if self._here else self._to_writer
+        """The bus port's hook: (direction, t, syncs, can.Message) → the recorder.  Where
+        the loop translates itself (lockstep) the item goes as it is, appended to the items
+        in one builtin call (`Recorder.append`; the cycle's put and the kick send), the
+        frame copied only when translated, off the loop's path (no frame changes once it
+        has passed); to a writer process as a `FrameRecord`, which pickles ~10x faster."""
         self.kick = self.rec.kick
         self.idle = self.rec.idle_work
         self.rec.start()
@@ -133,15 +139,9 @@ class ControllerLog:
         them passes the kernel's echo filter is an echo, counted, not logged."""
         self.rec.update(echo_ids=frozenset(cob_ids))
 
-    def frame(self, item: tuple) -> None:
-        """The bus port's hook: (direction, t, syncs, can.Message) → the recorder.  Where
-        the loop translates itself (lockstep) the item goes as it is, the frame copied
-        only when translated, off the loop's path (no frame changes once it has passed);
-        to a writer process as a `FrameRecord`, which pickles ~10x faster."""
-        if self._here:
-            self.put(item)
-        else:
-            self.put((item[0], item[1], item[2], frame_record(item[3])))
+    def _to_writer(self, item: tuple) -> None:
+        """`frame` where a writer process translates."""
+        self.put((item[0], item[1], item[2], frame_record(item[3])))
 
     def event(self, node: int, name: str, detail: object = "", syncs: int = 0) -> None:
         self.put(("event", time.perf_counter(), syncs, node, name, str(detail)))

@@ -6,9 +6,9 @@ with a thread and uncompressed chunks, 14 ms with zstd, against ~0.1 ms without
 recording).  The writer process has its own interpreter, so translating, encoding and
 compressing cost the loop nothing but a core's share.
 
-The loop's side is `put` (one ``list.append``) and `kick` (the loop has finished its
-cycle and will idle: every `KICK_PERIOD_S` the batch so far is pickled and written to a
-non-blocking pipe).
+The loop's side is `put` (a ``list.append`` and a look at the batch's age; `append`
+without the look) and `kick` (the loop has finished its cycle and will idle: every
+`KICK_PERIOD_S` the batch so far is pickled and written to a non-blocking pipe).
 A batch the pipe cannot take waits in a bounded buffer (`BUFFER_CAP` bytes); beyond it
 batches are dropped and counted, never waited for.  The writer process (forked in
 `start`, so it inherits the ``translate`` callable and everything it refers to) turns
@@ -167,6 +167,10 @@ class Recorder:
         self.written = 0  # messages (known in the parent only after close)
         self.errors: list[str] = []
         self._items: list = []
+        self.append = self._items.append
+        """`put` without its checks, for a loop whose own puts and kicks send (one builtin
+        call: the controller's frames in lockstep, five a cycle); `idle` sends the batch
+        if it is old, for the phases where nothing else does."""
         self._encoded = 0  # of _items, how many `idle` has translated into _records
         self._records = Messages()  # what they made
         self._batch: list = []  # records and other items, in order, for the next send
@@ -275,7 +279,11 @@ class Recorder:
         """The loop has time (it polls for a frame): translate one item (``encode_here``
         only); whether there was one.  The item is let go here too: freed at the send, a
         batch's items (their frames) took a piece longer than the wait the send begins."""
-        if not self.encode_here or not self._pid or self._encoded >= len(self._items):
+        if not self.encode_here or not self._pid:
+            return False
+        if self._encoded >= len(self._items):
+            if time.monotonic() - self._since > BATCH_AGE_S:
+                self.send()
             return False
         self._encode_to(self._encoded + 1)
         return True
@@ -330,10 +338,12 @@ class Recorder:
         """The items to send: as they are, or (``encode_here``) translated: all of them
         (``whole``), or all but the last `KICK_LEAVES` (those stay for `idle`, in order)."""
         if not self.encode_here:
-            items, self._items = self._items, []
+            items = self._items.copy()
+            self._items.clear()  # the same list: `append` stays bound to it
             return items
         self._encode_to(len(self._items) - (0 if whole else KICK_LEAVES))
-        self._items, self._encoded = self._items[self._encoded:], 0
+        del self._items[:self._encoded]
+        self._encoded = 0
         self._cut()
         batch, self._batch = self._batch, []
         return batch
@@ -356,7 +366,8 @@ class Recorder:
         if self.closed:  # the writer process is gone (or the file closed): count, forget
             self._cut()
             self.dropped += _count(self._batch) + len(self._items) - self._encoded
-            self._items, self._encoded, self._batch = [], 0, []
+            self._items.clear()
+            self._encoded, self._batch = 0, []
             return
         self._since = time.monotonic()
         items = self._take_items(whole) if (self._items or self._batch
@@ -524,7 +535,7 @@ class Recorder:
                 self._items.append(self.end_item)
             for item in self._items:
                 self._add(item)
-            self._items = []
+            self._items.clear()
             with contextlib.suppress(OSError, ValueError):
                 if summary is not None:
                     self.metadata("summary", summary)
