@@ -447,10 +447,11 @@ def test_a_recording_translated_in_the_loop_is_the_one_its_writer_process_makes(
 
 def test_items_only_appended_are_sent_by_idle_once_old(tmp_path, monkeypatch):
     """A phase where the loop only appends (frames, no put, no kick) and polls: `idle`
-    translates them and, with nothing left and the batch `BATCH_AGE_S` old, sends it."""
+    translates them and sends the batch once it is `BATCH_AGE_S` old."""
     from servohil.telemetry import schemas, writer
     from servohil.telemetry.writer import Recorder
 
+    monkeypatch.setattr(writer, "BATCH_AGE_S", 1e9)  # not old yet, however slow the host
     rec = Recorder(str(tmp_path / "a.mcap"), "servohil test", _Translator().translate,
                    encode_here=True)
     cid = rec.channel("/controller/events", schemas.EVENT)
@@ -463,7 +464,27 @@ def test_items_only_appended_are_sent_by_idle_once_old(tmp_path, monkeypatch):
     monkeypatch.setattr(writer, "BATCH_AGE_S", 0.0)
     assert not rec.idle()
     assert rec._records.n == 0 and len(rec._waiting) == 1  # sent
-    assert rec.close(None)["messages"] == 15
+    for i in range(10, 40):  # idle falling behind: still sent once old, all but the last few
+        rec.append((cid, i))
+    rec.idle()
+    assert len(rec._waiting) == 2 and len(rec._items) <= writer.KICK_LEAVES
+    assert rec.close(None)["messages"] == 60
+
+
+def test_an_xy_log_of_no_cycles_opens(tmp_path):
+    """A reference of no samples (`--duration` under one period): the contour path is
+    empty and the log still opens and closes."""
+    import argparse
+
+    from servohil.plant import machine
+    from servohil.telemetry.common import TimeBase
+    from servohil.telemetry.controller_log import ControllerLog
+
+    for n in (0, 1):
+        log = ControllerLog(str(tmp_path / f"c{n}.mcap"), "r", argparse.Namespace(),
+                            machine.load("model"), ["x", "y"], np.zeros((n, 2)),
+                            TimeBase(True, 1e-3))
+        assert log.close(None)["dropped"] == 0
 
 
 def test_a_block_packs_the_bytes_of_its_messages_one_by_one():

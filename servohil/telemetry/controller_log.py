@@ -87,8 +87,9 @@ class ControllerLog:
             rs = [model.axis(n).screw_constant for n in names]
             self.contour = ContourPath(np.column_stack([reference_rad[:, i] * rs[i]
                                                         for i in range(len(names))]))
-            self.contour.distance(self.contour.path[:1])  # its kernel loaded now, not in
-            # the loop's first batch (a lockstep loop translates there: ~6 ms of one cycle)
+            if self.contour.tree is not None:  # its kernel loaded now, not in the loop's
+                # first batch (a lockstep loop translates there: ~6 ms of one cycle)
+                self.contour.distance(self.contour.path[:1])
         self._pending: list[tuple] = []  # cycle items not translated yet
         self._batch_scaling: tuple[list, list] = ([], [])  # (cpr, quantum) they were made with
         self.cpr = [model.axis(n).encoder_counts for n in names]

@@ -170,7 +170,7 @@ class Recorder:
         self.append = self._items.append
         """`put` without its checks, for a loop whose own puts and kicks send (one builtin
         call: the controller's frames in lockstep, five a cycle); `idle` sends the batch
-        if it is old, for the phases where nothing else does."""
+        once it is `BATCH_AGE_S` old, for the phases where nothing else does."""
         self._encoded = 0  # of _items, how many `idle` has translated into _records
         self._records = Messages()  # what they made
         self._batch: list = []  # records and other items, in order, for the next send
@@ -281,9 +281,9 @@ class Recorder:
         batch's items (their frames) took a piece longer than the wait the send begins."""
         if not self.encode_here or not self._pid:
             return False
+        if time.monotonic() - self._since > BATCH_AGE_S:  # where no put or kick sends
+            self.send(whole=False)
         if self._encoded >= len(self._items):
-            if time.monotonic() - self._since > BATCH_AGE_S:
-                self.send()
             return False
         self._encode_to(self._encoded + 1)
         return True
