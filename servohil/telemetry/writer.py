@@ -278,10 +278,12 @@ class Recorder:
     def idle(self) -> bool:
         """The loop has time (it polls for a frame): translate one item (``encode_here``
         only); whether there was one.  The item is let go here too: freed at the send, a
-        batch's items (their frames) took a piece longer than the wait the send begins."""
+        batch's items (their frames) took a piece longer than the wait the send begins.
+        A batch `BATCH_AGE_S` old is sent first, for the phases where no put or kick
+        sends (items only `append`ed)."""
         if not self.encode_here or not self._pid:
             return False
-        if time.monotonic() - self._since > BATCH_AGE_S:  # where no put or kick sends
+        if time.monotonic() - self._since > BATCH_AGE_S:
             self.send(whole=False)
         if self._encoded >= len(self._items):
             return False
